@@ -1,0 +1,335 @@
+"""Pose accuracy of a reconstruction against reference poses.
+
+Structure-from-motion recovers poses only up to a similarity (scale, rotation, translation),
+so the estimate is first aligned to the reference by a robust similarity fit, then each
+frame's rotation and camera-centre errors are measured in the reference frame.
+
+The rotation of the alignment comes from the camera orientations, not from a Kabsch fit on
+the camera centres: centres on a straight line (a forward-moving camera) leave a Kabsch fit
+free to spin about the line, while orientations pin the rotation down for any trajectory.
+Scale and translation then come from the centres in closed form.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ace0_core.geometry import camera_centers, make_pose, rotation_angle_deg
+
+
+@dataclass(frozen=True, eq=False)
+class Similarity:
+    """The map x -> s R x + t from the estimate's world to the reference world."""
+
+    scale: float
+    """s > 0."""
+    rotation: np.ndarray
+    """R, a rotation matrix (3, 3)."""
+    translation: np.ndarray
+    """t, (3,)."""
+
+    def apply_to_points(self, points: np.ndarray) -> np.ndarray:
+        """World points (..., 3) -> s R x + t (..., 3)."""
+        return self.scale * np.asarray(points, dtype=np.float64) @ self.rotation.T + self.translation
+
+    def apply_to_poses(self, c2w: np.ndarray) -> np.ndarray:
+        """Camera-to-world poses (..., 4, 4) -> the same cameras in the new world (..., 4, 4).
+
+        The camera rotates with the world (R @ R_cam) and its centre moves as a point; the
+        scale touches only the centre, so the result is still a rigid camera-to-world pose.
+        """
+        c2w = np.asarray(c2w, dtype=np.float64)
+        return make_pose(self.rotation @ c2w[..., :3, :3], self.apply_to_points(camera_centers(c2w)))
+
+    def inverse(self) -> "Similarity":
+        """The map back: x = R^T (x' - t) / s."""
+        rot_t = self.rotation.T
+        return Similarity(1.0 / self.scale, rot_t, -rot_t @ self.translation / self.scale)
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable form: scale, rotation as nested lists, translation as a list."""
+        return {
+            "scale": float(self.scale),
+            "rotation": self.rotation.tolist(),
+            "translation": self.translation.tolist(),
+        }
+
+
+def scene_size(c2w: np.ndarray) -> float:
+    """Median distance of the camera centres of poses (N, 4, 4) to their centroid."""
+    centres = camera_centers(c2w)
+    return float(np.median(np.linalg.norm(centres - centres.mean(axis=0), axis=1)))
+
+
+def pose_errors(est_c2w: np.ndarray, ref_c2w: np.ndarray, similarity: Similarity) -> tuple[np.ndarray, np.ndarray]:
+    """Errors of aligned estimated poses against reference poses, both (N, 4, 4).
+
+    Returns (rotation error in degrees (N,), centre distance in reference units (N,)).
+    """
+    aligned = similarity.apply_to_poses(est_c2w)
+    rot_deg = rotation_angle_deg(aligned[:, :3, :3], np.asarray(ref_c2w)[:, :3, :3])
+    centre_dist = np.linalg.norm(camera_centers(aligned) - camera_centers(ref_c2w), axis=1)
+    return rot_deg, centre_dist
+
+
+def _nearest_rotation(m: np.ndarray) -> np.ndarray:
+    """Projection of a 3x3 matrix onto SO(3) (the rotation closest in Frobenius norm)."""
+    u, _, vt = np.linalg.svd(m)
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def _fit_similarity(est_c2w: np.ndarray, ref_c2w: np.ndarray) -> Similarity | None:
+    """Least-squares similarity of poses (N, 4, 4), N >= 2; None if the centres cannot fix it.
+
+    R maximises sum_i tr(R_ref_i^T R R_est_i), i.e. the projection onto SO(3) of
+    sum_i R_ref_i R_est_i^T; given R, s and t minimise sum_i |s R c_est_i + t - c_ref_i|^2.
+    """
+    rotation = _nearest_rotation(np.einsum("nij,nkj->ik", ref_c2w[:, :3, :3], est_c2w[:, :3, :3]))
+    est_c, ref_c = camera_centers(est_c2w), camera_centers(ref_c2w)
+    est_mean, ref_mean = est_c.mean(axis=0), ref_c.mean(axis=0)
+    est_spread = (est_c - est_mean) @ rotation.T
+    ref_spread = ref_c - ref_mean
+    denominator = np.sum(est_spread**2)
+    if denominator <= 1e-24 * max(1.0, float(np.sum(est_c**2))):
+        return None
+    scale = float(np.sum(est_spread * ref_spread) / denominator)
+    # A non-positive scale mirrors the centres through their mean, which no camera motion
+    # can do: the frames disagree, so this is no hypothesis at all.
+    if scale <= 0.0:
+        return None
+    return Similarity(scale, rotation, ref_mean - scale * rotation @ est_mean)
+
+
+def align_similarity(
+    est_c2w: np.ndarray,
+    ref_c2w: np.ndarray,
+    *,
+    rng_seed: int = 0,
+    iterations: int = 256,
+    rot_threshold_deg: float = 5.0,
+    centre_threshold: float = 0.05,
+    refits: int = 5,
+) -> tuple[Similarity, np.ndarray]:
+    """Robustly fit the similarity that maps estimated poses onto reference poses.
+
+    RANSAC over frames: each hypothesis is fit to 2 frames (rotation from their
+    orientations, scale and translation from their centres); a frame is an inlier when its
+    rotation error is below `rot_threshold_deg` and its centre error below
+    `centre_threshold` times the reference scene size (`scene_size`). The hypothesis with
+    the most inliers is then refit by least squares to its inliers, and again to the
+    refit's inliers, until the inlier set holds (at most `refits` times). When there are
+    at most `iterations` frame pairs, all of them are tried; otherwise `iterations` random
+    pairs drawn with `rng_seed`.
+
+    Args:
+        est_c2w: estimated camera-to-world poses (N, 4, 4).
+        ref_c2w: reference poses of the same frames, in the same order (N, 4, 4).
+
+    Returns:
+        (similarity mapping the estimate onto the reference, inlier mask (N,) bool).
+
+    Raises:
+        ValueError: on fewer than 2 frames, mismatched shapes, identical reference centres
+            (no scene size), or estimated centres that cannot fix a positive scale.
+    """
+    est_c2w = np.asarray(est_c2w, dtype=np.float64)
+    ref_c2w = np.asarray(ref_c2w, dtype=np.float64)
+    if est_c2w.shape != ref_c2w.shape or est_c2w.ndim != 3 or est_c2w.shape[1:] != (4, 4):
+        raise ValueError(f"need two pose stacks of equal shape (N, 4, 4), got {est_c2w.shape} and {ref_c2w.shape}")
+    n = len(est_c2w)
+    if n < 2:
+        raise ValueError(f"a similarity needs at least 2 frames, got {n}")
+    size = scene_size(ref_c2w)
+    if not size > 0.0:
+        raise ValueError("all reference camera centres are identical: the scene has no size to measure errors by")
+    max_dist = centre_threshold * size
+
+    def inliers_of(sim: Similarity) -> np.ndarray:
+        rot_deg, centre_dist = pose_errors(est_c2w, ref_c2w, sim)
+        return (rot_deg < rot_threshold_deg) & (centre_dist < max_dist)
+
+    if n * (n - 1) // 2 <= iterations:
+        first, second = np.triu_indices(n, 1)
+    else:
+        rng = np.random.default_rng(rng_seed)
+        first = rng.integers(n, size=iterations)
+        second = (first + rng.integers(1, n, size=iterations)) % n
+
+    best, best_inliers = None, None
+    for i, j in zip(first, second):
+        sim = _fit_similarity(est_c2w[[i, j]], ref_c2w[[i, j]])
+        if sim is None:
+            continue
+        inliers = inliers_of(sim)
+        if best is None or inliers.sum() > best_inliers.sum():
+            best, best_inliers = sim, inliers
+    if best is None:
+        raise ValueError(
+            "no pair of frames gives a similarity with a positive scale: the estimated camera "
+            "centres are identical or mirror the reference"
+        )
+
+    # Always keep the least-squares refit, even when it drops frames: a 2-frame hypothesis
+    # can split a bad frame's error until it passes, and only the refit exposes it.
+    for _ in range(refits):
+        refit = _fit_similarity(est_c2w[best_inliers], ref_c2w[best_inliers]) if best_inliers.sum() >= 2 else None
+        if refit is None:
+            break
+        inliers = inliers_of(refit)
+        converged = np.array_equal(inliers, best_inliers)
+        best, best_inliers = refit, inliers
+        if converged:
+            break
+    return best, best_inliers
+
+
+def pose_auc(errors: np.ndarray, threshold: float) -> float:
+    """Area under the recall curve of pose errors (N,) over thresholds 0..`threshold`, in [0, 1].
+
+    The recall at tau is the share of errors below tau; its integral over [0, T] divided by
+    T is exactly the mean of clip(1 - e / T, 0, 1), so no threshold grid is needed.
+    Infinite errors (missing frames) contribute 0.
+    """
+    errors = np.asarray(errors, dtype=np.float64)
+    if errors.size == 0:
+        return 0.0
+    return float(np.mean(np.clip(1.0 - errors / threshold, 0.0, 1.0)))
+
+
+def _none_if_inf(value: float | None) -> float | None:
+    return None if value is None or not np.isfinite(value) else float(value)
+
+
+@dataclass
+class PoseMetrics:
+    """Pose accuracy of an estimate against a reference, over all reference frames.
+
+    Every share, median and AUC counts each reference frame once; a reference frame that
+    the estimate did not pose has infinite error, so posing few frames cannot look good
+    (a median is infinite once more than half of the frames are missing).
+    Relative centre errors are fractions of the reference scene size (`scene_size` of all
+    reference poses); absolute ones are in reference units.
+    """
+
+    num_reference: int
+    """Frames in the reference."""
+    num_registered: int
+    """Reference frames that the estimate posed."""
+    registration_rate: float
+    """num_registered / num_reference."""
+    median_rotation_deg: float
+    """Median rotation error in degrees (missing frames at infinity)."""
+    median_centre_error: float
+    """Median centre error as a fraction of the reference scene size (missing at infinity)."""
+    median_centre_error_abs: float
+    """Median centre error in reference units (missing at infinity)."""
+    share_5deg_5pct: float
+    """Share of reference frames within 5 degrees and 5% of the scene size."""
+    share_2deg_2pct: float
+    """Share of reference frames within 2 degrees and 2% of the scene size."""
+    share_5cm_5deg: float | None
+    """Share within 5 degrees and 0.05 reference units (5 cm); None unless the reference is metric."""
+    auc_5: float
+    """AUC of max(rotation deg, 100 * relative centre error) over thresholds 0..5, in [0, 1]."""
+    auc_10: float
+    """The same AUC over thresholds 0..10."""
+    per_frame: dict[str, tuple[float, float, float]] = field(repr=False)
+    """Reference frame name -> (rotation deg, relative centre error, absolute centre error); inf if missing."""
+    similarity: Similarity = field(repr=False)
+    """The alignment used, mapping the estimate's world onto the reference world."""
+
+    def to_dict(self) -> dict:
+        """JSON-serialisable form; infinite errors (missing frames) become None."""
+        return {
+            "num_reference": self.num_reference,
+            "num_registered": self.num_registered,
+            "registration_rate": self.registration_rate,
+            "median_rotation_deg": _none_if_inf(self.median_rotation_deg),
+            "median_centre_error": _none_if_inf(self.median_centre_error),
+            "median_centre_error_abs": _none_if_inf(self.median_centre_error_abs),
+            "share_5deg_5pct": self.share_5deg_5pct,
+            "share_2deg_2pct": self.share_2deg_2pct,
+            "share_5cm_5deg": self.share_5cm_5deg,
+            "auc_5": self.auc_5,
+            "auc_10": self.auc_10,
+            "per_frame": {name: [_none_if_inf(v) for v in errs] for name, errs in self.per_frame.items()},
+            "similarity": self.similarity.to_dict(),
+        }
+
+    def summary(self) -> str:
+        """One line for a log or a table caption."""
+        metric = "" if self.share_5cm_5deg is None else f", 5cm/5deg {100 * self.share_5cm_5deg:.1f}%"
+        return (
+            f"registered {self.num_registered}/{self.num_reference} ({100 * self.registration_rate:.1f}%)"
+            f" | median rot {self.median_rotation_deg:.3g} deg, centre {100 * self.median_centre_error:.3g}%"
+            f" ({self.median_centre_error_abs:.3g} units)"
+            f" | 5deg/5% {100 * self.share_5deg_5pct:.1f}%, 2deg/2% {100 * self.share_2deg_2pct:.1f}%{metric}"
+            f" | AUC@5 {self.auc_5:.3f}, AUC@10 {self.auc_10:.3f}"
+        )
+
+
+def evaluate_poses(
+    estimate: dict[str, np.ndarray],
+    reference: dict[str, np.ndarray],
+    *,
+    metric_reference: bool = False,
+) -> PoseMetrics:
+    """Align an estimate to a reference and measure every reference frame's pose error.
+
+    Args:
+        estimate: image name -> estimated camera-to-world pose (4, 4). Names absent from
+            the reference are ignored.
+        reference: image name -> reference camera-to-world pose (4, 4).
+        metric_reference: the reference is in metres, so `share_5cm_5deg` is reported.
+
+    Raises:
+        ValueError: when fewer than 2 reference frames are posed or `align_similarity`
+            cannot fit a similarity (see there).
+    """
+    if not reference:
+        raise ValueError("the reference has no poses")
+    common = [name for name in reference if name in estimate]
+    if len(common) < 2:
+        raise ValueError(f"only {len(common)} of {len(reference)} reference frames are posed; alignment needs 2")
+    est_c2w = _stack_poses(estimate, common, "estimate")
+    ref_c2w = _stack_poses(reference, common, "reference")
+    similarity, _ = align_similarity(est_c2w, ref_c2w)
+    size = scene_size(_stack_poses(reference, list(reference), "reference"))
+
+    rot_deg, abs_err = pose_errors(est_c2w, ref_c2w, similarity)
+    per_frame = {name: (np.inf, np.inf, np.inf) for name in reference}
+    per_frame.update(
+        (name, (float(r), float(a / size), float(a))) for name, r, a in zip(common, rot_deg, abs_err)
+    )
+    rot, rel, absolute = (np.array(column) for column in zip(*per_frame.values()))
+
+    def share(max_rot: float, centre_err: np.ndarray, max_centre: float) -> float:
+        return float(np.mean((rot < max_rot) & (centre_err < max_centre)))
+
+    combined = np.maximum(rot, 100.0 * rel)
+    return PoseMetrics(
+        num_reference=len(reference),
+        num_registered=len(common),
+        registration_rate=len(common) / len(reference),
+        median_rotation_deg=float(np.median(rot)),
+        median_centre_error=float(np.median(rel)),
+        median_centre_error_abs=float(np.median(absolute)),
+        share_5deg_5pct=share(5.0, rel, 0.05),
+        share_2deg_2pct=share(2.0, rel, 0.02),
+        share_5cm_5deg=share(5.0, absolute, 0.05) if metric_reference else None,
+        auc_5=pose_auc(combined, 5.0),
+        auc_10=pose_auc(combined, 10.0),
+        per_frame=per_frame,
+        similarity=similarity,
+    )
+
+
+def _stack_poses(poses: dict[str, np.ndarray], names: list[str], what: str) -> np.ndarray:
+    """Poses of `names` from a name -> (4, 4) dict as one (N, 4, 4) float64 array."""
+    stacked = np.asarray([poses[name] for name in names], dtype=np.float64)
+    if stacked.shape[1:] != (4, 4):
+        raise ValueError(f"{what} poses must be 4x4 camera-to-world matrices, got shape {stacked.shape[1:]}")
+    return stacked

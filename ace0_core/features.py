@@ -1,0 +1,124 @@
+"""Images of a collection as the engine sees them: resized, encoded once, features cached."""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from collections import OrderedDict
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from ace0_core.encoder import Encoder, crop_to_stride, image_to_tensor
+from ace0_core.geometry import Intrinsics
+
+
+class ImageSource(Protocol):
+    """What the engine needs of an image collection (see `ace0_core.images.ImageCollection`)."""
+
+    names: list[str]
+
+    def __len__(self) -> int: ...
+
+    def load(self, index: int) -> tuple[np.ndarray, Intrinsics]:
+        """(image (H, W, 3) uint8 RGB at the network's resolution, its intrinsics)."""
+
+
+class FeatureCache:
+    """Features of un-augmented images, kept in fp16 up to `max_bytes` in memory, then on disk.
+
+    Least recently used maps move to a temporary folder (deleted with the cache), so a
+    collection of any size can be registered round after round without re-encoding.
+    """
+
+    def __init__(self, max_bytes: int = 2 << 30, spill_dir: Path | None = None) -> None:
+        self.max_bytes = max_bytes
+        self._memory: OrderedDict[int, torch.Tensor] = OrderedDict()
+        self._bytes = 0
+        self._spill_root = Path(tempfile.mkdtemp(prefix="ace0_features_", dir=spill_dir))
+        self._on_disk: set[int] = set()
+
+    def __contains__(self, index: int) -> bool:
+        return index in self._memory or index in self._on_disk
+
+    def __len__(self) -> int:
+        return len(self._memory) + len(self._on_disk)
+
+    def get(self, index: int) -> torch.Tensor:
+        """The (C, h, w) fp16 feature map of image `index`."""
+        if index in self._memory:
+            self._memory.move_to_end(index)
+            return self._memory[index]
+        feats = torch.load(self._spill_root / f"{index}.pt", weights_only=True)
+        self._on_disk.discard(index)
+        self.put(index, feats)
+        return feats
+
+    def put(self, index: int, feats: torch.Tensor) -> None:
+        """Store image `index`'s (C, h, w) features (kept on the CPU in fp16)."""
+        feats = feats.detach().to("cpu", torch.float16).contiguous()
+        if index in self._memory:
+            self._bytes -= self._memory.pop(index).nbytes
+        self._memory[index] = feats
+        self._bytes += feats.nbytes
+        while self._bytes > self.max_bytes and len(self._memory) > 1:
+            old_index, old = self._memory.popitem(last=False)
+            self._bytes -= old.nbytes
+            torch.save(old, self._spill_root / f"{old_index}.pt")
+            self._on_disk.add(old_index)
+
+    def close(self) -> None:
+        """Delete the spilled features."""
+        shutil.rmtree(self._spill_root, ignore_errors=True)
+
+    def __del__(self) -> None:
+        self.close()
+
+
+class EncodedImages:
+    """An image source with its frozen encoder: network-resolution images and cached features.
+
+    Images are cropped at the bottom/right to multiples of the encoder's stride, which keeps
+    the pixel coordinates (and so the intrinsics) of the resized image unchanged.
+    """
+
+    def __init__(self, source: ImageSource, encoder: Encoder, device: str | torch.device = "cpu",
+                 cache: FeatureCache | None = None) -> None:
+        self.source = source
+        self.encoder = encoder
+        self.device = torch.device(device)
+        self.cache = cache if cache is not None else FeatureCache()
+        self._intrinsics: dict[int, Intrinsics] = {}
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.source.names)
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def image(self, index: int) -> tuple[np.ndarray, Intrinsics]:
+        """(image (H', W', 3) cropped to the stride, intrinsics at the network resolution)."""
+        image, intrinsics = self.source.load(index)
+        self._intrinsics[index] = intrinsics
+        return crop_to_stride(image, self.encoder.stride), intrinsics
+
+    def intrinsics(self, index: int) -> Intrinsics:
+        """Initial intrinsics of image `index` at the network resolution."""
+        if index not in self._intrinsics:
+            self.image(index)
+        return self._intrinsics[index]
+
+    @torch.no_grad()
+    def encode(self, image: np.ndarray) -> torch.Tensor:
+        """Features (C, H/8, W/8) of an (H, W, 3) uint8 image (dims multiples of the stride)."""
+        return self.encoder(image_to_tensor(image, self.device))[0]
+
+    def features(self, index: int) -> torch.Tensor:
+        """Cached fp16 features (C, h, w) of the un-augmented image `index`."""
+        if index not in self.cache:
+            image, _ = self.image(index)
+            self.cache.put(index, self.encode(image))
+        return self.cache.get(index)

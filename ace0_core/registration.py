@@ -1,0 +1,131 @@
+"""Relocalization: register images against the scene model with RANSAC + PnP.
+
+Every cell centre of an image's 1/8 feature map gets the head's predicted scene coordinate;
+poselib's LO-RANSAC (minimal P3P hypotheses, non-linear refinement on the growing inlier
+set) solves the camera pose from these 2D-3D correspondences. Confidence = inlier count.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import poselib
+import torch
+
+from ace0_core.console import progress_bar
+from ace0_core.encoder import cell_centers
+from ace0_core.features import EncodedImages
+from ace0_core.geometry import Intrinsics, make_pose, invert_pose
+from ace0_core.head import SceneCoordinateHead
+
+# The paper's inlier thresholds are counts for 640x480 images at 1/8: 80 x 60 = 4800 cells.
+REFERENCE_CELLS = 4800
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """RANSAC-PnP settings and the confidence thresholds."""
+
+    inlier_threshold_px: float = 10.0
+    """Reprojection error below which a correspondence is an inlier."""
+    min_hypotheses: int = 32
+    """Minimal-sample hypotheses RANSAC draws at least."""
+    max_hypotheses: int = 1000
+    """Cap on hypotheses (RANSAC stops earlier once it is confident)."""
+    register_inliers: float = 500
+    """An image with more inliers is registered (joins mapping), for 4800 cells."""
+    reliable_inliers: float = 1000
+    """An image with more inliers has a reliable pose (used for NeRF training), for 4800 cells."""
+    scale_thresholds_with_cells: bool = True
+    """Scale both thresholds by (image cells / 4800), so portrait or small images are not penalised."""
+
+    def thresholds(self, num_cells: int) -> tuple[float, float]:
+        """(register, reliable) inlier thresholds for an image with `num_cells` feature cells."""
+        factor = num_cells / REFERENCE_CELLS if self.scale_thresholds_with_cells else 1.0
+        return self.register_inliers * factor, self.reliable_inliers * factor
+
+
+@dataclass
+class RegistrationResult:
+    """Poses of the queried images, in query order."""
+
+    indices: np.ndarray
+    """(Q,) image indices."""
+    poses: np.ndarray
+    """(Q, 4, 4) camera-to-world; identity where RANSAC found nothing."""
+    inliers: np.ndarray
+    """(Q,) inlier counts (the confidence)."""
+    num_cells: np.ndarray
+    """(Q,) correspondences per image (the thresholds scale with it)."""
+    registered: np.ndarray
+    """(Q,) bool: inliers above the registration threshold."""
+    reliable: np.ndarray
+    """(Q,) bool: inliers above the reliable threshold."""
+    seconds_per_image: float
+    """Head inference + RANSAC time per image, encoding excluded."""
+
+
+def solve_pose(pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics,
+               config: RegistrationConfig = RegistrationConfig()) -> tuple[np.ndarray, int]:
+    """RANSAC-PnP on (M, 2) pixels and (M, 3) world points -> (camera-to-world (4, 4), inliers)."""
+    finite = np.isfinite(points).all(axis=1)
+    if finite.sum() < 4:
+        return np.eye(4), 0
+    camera = {"model": "PINHOLE", "width": intrinsics.width, "height": intrinsics.height,
+              "params": [intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy]}
+    ransac = {"max_reproj_error": config.inlier_threshold_px, "min_iterations": config.min_hypotheses,
+              "max_iterations": config.max_hypotheses}
+    try:
+        pose, info = poselib.estimate_absolute_pose(
+            pixels[finite].astype(np.float64), points[finite].astype(np.float64), camera, ransac, {})
+    except RuntimeError:
+        return np.eye(4), 0
+    inliers = int(info.get("num_inliers", 0))
+    if inliers < 4:
+        return np.eye(4), 0
+    w2c = make_pose(np.asarray(pose.R), np.asarray(pose.t))
+    return invert_pose(w2c), inliers
+
+
+def register_images(
+    head: SceneCoordinateHead,
+    images: EncodedImages,
+    indices: Sequence[int],
+    focal_scale: float = 1.0,
+    config: RegistrationConfig = RegistrationConfig(),
+    description: str = "registering",
+) -> RegistrationResult:
+    """Estimate the pose of every image in `indices` against `head`.
+
+    The intrinsics are each image's initial ones with the focal multiplied by `focal_scale`
+    (the refined calibration).
+    """
+    indices = np.asarray(list(indices), dtype=np.int64)
+    poses = np.tile(np.eye(4), (len(indices), 1, 1))
+    inliers = np.zeros(len(indices), dtype=np.int64)
+    cells = np.zeros(len(indices), dtype=np.int64)
+    param = next(head.parameters())
+    spent = 0.0
+    with progress_bar() as bar:
+        task = bar.add_task(description, total=len(indices), info="")
+        for q, index in enumerate(indices):
+            feats = images.features(int(index))  # (C, h, w)
+            start = time.perf_counter()
+            with torch.no_grad(), torch.autocast(param.device.type, dtype=torch.bfloat16):
+                points = head.predict_map(feats).float().cpu().numpy()  # (h*w, 3)
+            pixels = cell_centers(feats.shape[1], feats.shape[2], images.encoder.stride)
+            k = images.intrinsics(int(index)).with_focal_scale(focal_scale)
+            poses[q], inliers[q] = solve_pose(pixels, points, k, config)
+            cells[q] = len(pixels)
+            spent += time.perf_counter() - start
+            bar.advance(task)
+            bar.update(task, info=f"{inliers[q]} inliers")
+    thresholds = np.array([config.thresholds(int(c)) for c in cells]).reshape(-1, 2)
+    return RegistrationResult(
+        indices=indices, poses=poses, inliers=inliers, num_cells=cells,
+        registered=inliers > thresholds[:, 0], reliable=inliers > thresholds[:, 1],
+        seconds_per_image=spent / max(1, len(indices)),
+    )

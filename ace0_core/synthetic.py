@@ -1,0 +1,473 @@
+"""Synthetic scenes with exactly known cameras, for the tests of every stage.
+
+The world is a closed, axis-aligned room (world z up, floor at z = 0) with a few axis-aligned
+boxes standing on its floor. Every face carries its own procedural texture: multi-octave colour
+value noise under thousands of random discs, polygons and line segments at several scales, with
+fine noise over everything, so that no patch of an image is flat or a copy of another. Images
+are rendered by casting one ray per pixel against the boxes' slabs in numpy, so poses,
+intrinsics and per-pixel depth are exact.
+
+Pixel convention: the centre of pixel column i, row j has the continuous pixel coordinates
+(i + 0.5, j + 0.5), and the principal point is the image centre (W / 2, H / 2). `geometry.project`
+gives coordinates in this convention: a world point that projects to (x, y) is seen in pixel
+(floor(x), floor(y)).
+
+A seed fixes the world (textures and boxes); the trajectory kind only chooses the cameras, so
+scenes of one seed with different trajectories share their world coordinates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from ace0_core.errors import Ace0Error, exit_on_user_error
+from ace0_core.geometry import Intrinsics, c2w_to_nerfstudio, default_focal, make_pose
+
+ROOM = np.array([[-3.5, -2.8, 0.0], [3.5, 2.8, 2.8]])
+"""The room's inner bounds (min, max) in metres, world z up."""
+
+TRAJECTORIES = ("orbit", "walk", "random")
+
+# 128 texels per metre is about one texel per pixel for a wall 2 m away at 320 x 240.
+_TEXELS_PER_METRE = 128.0
+# Mip levels keep far, oblique surfaces from aliasing (level l has 2^-l of the texels).
+_MIP_LEVELS = 5
+# The orbit's ellipse (semi-axes in x and y); central boxes stay well inside it and the corner
+# and wall boxes outside it, so orbiting cameras never enter a box.
+_ELLIPSE = np.array([2.4, 1.8])
+_LIGHT = np.array([0.35, 0.5, 0.8]) / np.linalg.norm([0.35, 0.5, 0.8])
+
+
+@dataclass(frozen=True, eq=False)
+class SyntheticWorld:
+    """A textured room with boxes on its floor, rendered by analytic ray casting."""
+
+    room: np.ndarray
+    """Inner bounds of the room, (2, 3): min and max corner."""
+    boxes: np.ndarray
+    """Boxes standing on the floor, (B, 2, 3): min and max corner of each."""
+    _face_id: np.ndarray = field(repr=False)
+    """(1 + B, 3, 2) face index of object (0 = room), normal axis, side (0 = min, 1 = max)."""
+    _face_axes: np.ndarray = field(repr=False)
+    """(F, 3) normal axis and the two tangent axes of each face."""
+    _face_origin: np.ndarray = field(repr=False)
+    """(F, 2) the face's min corner along its two tangent axes, in metres."""
+    _texels: np.ndarray = field(repr=False)
+    """(T, 3) float32 RGB in [0, 1]: every face's texture at every mip level, flattened."""
+    _tex_offset: np.ndarray = field(repr=False)
+    """(L, F) index of each texture's first texel in `_texels`."""
+    _tex_size: np.ndarray = field(repr=False)
+    """(L, F, 2) width and height of each texture."""
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest hit of rays from one `origin` (3,) inside the room along `dirs` (P, 3).
+
+        Returns (t (P,), face (P,) int) with the hit point at origin + t * dirs.
+        """
+        safe = np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
+        inv = 1.0 / safe
+        lows = np.concatenate([self.room[None, 0], self.boxes[:, 0]])  # (O, 3)
+        highs = np.concatenate([self.room[None, 1], self.boxes[:, 1]])
+        t_low = (lows[:, None, :] - origin) * inv  # (O, P, 3)
+        t_high = (highs[:, None, :] - origin) * inv
+        t_enter, t_exit = np.minimum(t_low, t_high), np.maximum(t_low, t_high)
+        rows = np.arange(len(dirs))
+        positive = (safe > 0).astype(np.int64)  # (P, 3): a ray moving + leaves through max sides
+
+        # From inside, a ray meets the room where it leaves the room's slab.
+        axis = t_exit[0].argmin(axis=1)
+        t = t_exit[0, rows, axis]
+        face = self._face_id[0, axis, positive[rows, axis]]
+
+        near = t_enter[1:].max(axis=2)  # (B, P)
+        far = t_exit[1:].min(axis=2)
+        near = np.where((near <= far) & (near > 0.0), near, np.inf)
+        box = near.argmin(axis=0)
+        t_box = near[box, rows]
+        box_axis = t_enter[1 + box, rows].argmax(axis=1)
+        box_face = self._face_id[1 + box, box_axis, 1 - positive[rows, box_axis]]
+        closer = t_box < t
+        return np.where(closer, t_box, t), np.where(closer, box_face, face)
+
+    def render(self, c2w: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+        """Render one view: -> (image (H, W, 3) uint8 RGB, depth (H, W) float32, z in camera)."""
+        c2w = np.asarray(c2w, dtype=np.float64)
+        w, h = intrinsics.width, intrinsics.height
+        xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+        rays = camera_rays(xs.ravel(), ys.ravel(), intrinsics)  # (P, 3), z = 1
+        dirs = rays @ c2w[:3, :3].T
+        origin = c2w[:3, 3]
+        t, face = self.cast(origin, dirs)  # t is the camera z, as the rays have z = 1
+        points = origin + t[:, None] * dirs
+        rows = np.arange(len(t))
+
+        normal_axis, u_axis, v_axis = self._face_axes[face].T
+        u = (points[rows, u_axis] - self._face_origin[face, 0]) * _TEXELS_PER_METRE
+        v = (points[rows, v_axis] - self._face_origin[face, 1]) * _TEXELS_PER_METRE
+        # Texels one pixel spans: depth / focal along the view, stretched by obliquity.
+        cos = np.abs(dirs[rows, normal_axis]) / np.linalg.norm(dirs, axis=1)
+        focal = np.sqrt(intrinsics.fx * intrinsics.fy)
+        footprint = t * _TEXELS_PER_METRE / focal / np.sqrt(np.maximum(cos, 0.05))
+        level = np.clip(np.rint(np.log2(np.maximum(footprint, 1.0))), 0, _MIP_LEVELS - 1).astype(np.int64)
+
+        colour = self._sample(level, face, u, v)
+        image = np.clip(np.rint(colour * 255.0), 0, 255).astype(np.uint8).reshape(h, w, 3)
+        return image, t.astype(np.float32).reshape(h, w)
+
+    def _sample(self, level: np.ndarray, face: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Bilinear texture lookup at level-0 texel coordinates (u, v), (P,) each -> (P, 3)."""
+        scale = 0.5 ** level
+        # Level l averages 2^l x 2^l texels of level 0, so its texel centres sit half a block in.
+        u = (u + 0.5) * scale - 0.5
+        v = (v + 0.5) * scale - 0.5
+        width, height = self._tex_size[level, face].T
+        u = np.clip(u, 0.0, width - 1.0)
+        v = np.clip(v, 0.0, height - 1.0)
+        u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        u1, v1 = np.minimum(u0 + 1, width - 1), np.minimum(v0 + 1, height - 1)
+        fu, fv = (u - u0)[:, None], (v - v0)[:, None]
+        base = self._tex_offset[level, face]
+        tex = self._texels
+        top = tex[base + v0 * width + u0] * (1 - fu) + tex[base + v0 * width + u1] * fu
+        bottom = tex[base + v1 * width + u0] * (1 - fu) + tex[base + v1 * width + u1] * fu
+        return top * (1 - fv) + bottom * fv
+
+
+def camera_rays(x: np.ndarray, y: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """Camera-frame ray directions (..., 3) with z = 1 through continuous pixel coordinates (x, y)."""
+    x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+    return np.stack([(x - intrinsics.cx) / intrinsics.fx, (y - intrinsics.cy) / intrinsics.fy, np.ones_like(x)], -1)
+
+
+# --- the world -----------------------------------------------------------------------------
+
+def _upsampled_noise(rng: np.random.Generator, width: int, height: int, cell: float) -> np.ndarray:
+    """Smooth colour value noise (height, width, 3) in [-1, 1] with features about `cell` texels wide."""
+    gw, gh = int(np.ceil(width / cell)) + 1, int(np.ceil(height / cell)) + 1
+    grid = rng.uniform(-1.0, 1.0, (3, gh, gw)).astype(np.float32)
+    return np.stack(
+        [np.asarray(Image.fromarray(g).resize((width, height), Image.Resampling.BICUBIC)) for g in grid], -1
+    )
+
+
+def _random_colour(rng: np.random.Generator) -> tuple[int, int, int]:
+    # No near-black: fine noise cannot show on a colour clipped at zero.
+    return tuple(int(c) for c in rng.integers(24, 256, 3))
+
+
+def _face_texture(rng: np.random.Generator, width: int, height: int, brightness: float) -> np.ndarray:
+    """One face's texture (height, width, 3) float32 in [0, 1]: noise, shapes, fine noise."""
+    base = rng.uniform(0.25, 0.75, 3).astype(np.float32)
+    for cell, amplitude in ((96, 0.22), (40, 0.16), (16, 0.12)):
+        base = base + amplitude * _upsampled_noise(rng, width, height, cell)
+    canvas = Image.fromarray(np.clip(base * 255.0, 0, 255).astype(np.uint8))
+    draw = ImageDraw.Draw(canvas)
+
+    # Large shapes first so that small ones stay visible on top of them.
+    count = max(8, width * height // 500)
+    radii = np.sort(np.exp(rng.uniform(np.log(2.0), np.log(40.0), count)))[::-1]
+    for r in radii:
+        cx, cy = rng.uniform(-r, width + r), rng.uniform(-r, height + r)
+        kind = rng.integers(0, 5)
+        if kind == 0:
+            rx, ry = r, r * rng.uniform(0.4, 1.0)
+            draw.ellipse([cx - rx, cy - ry, cx + rx, cy + ry], fill=_random_colour(rng))
+        elif kind == 1:
+            draw.ellipse([cx - r, cy - r, cx + r, cy + r], outline=_random_colour(rng),
+                         width=int(rng.integers(1, 4)))
+        elif kind == 2:
+            corners = int(rng.integers(3, 6))
+            angles = np.sort(rng.uniform(0.0, 2 * np.pi, corners))
+            lengths = r * rng.uniform(0.5, 1.0, corners)
+            draw.polygon([(cx + l * np.cos(a), cy + l * np.sin(a)) for a, l in zip(angles, lengths)],
+                         fill=_random_colour(rng))
+        elif kind == 3:
+            a = rng.uniform(0.0, np.pi)
+            dx, dy = 1.5 * r * np.cos(a), 1.5 * r * np.sin(a)
+            draw.line([(cx - dx, cy - dy), (cx + dx, cy + dy)], fill=_random_colour(rng),
+                      width=int(rng.integers(1, 5)))
+        else:
+            draw.rectangle([cx - r, cy - 0.6 * r, cx + r, cy + 0.6 * r], fill=_random_colour(rng))
+
+    texture = np.asarray(canvas, dtype=np.float32) / 255.0
+    # Fine noise over the shapes leaves no flat patch, even inside the largest disc.
+    for cell, amplitude in ((8, 0.1), (3, 0.06)):
+        noise = _upsampled_noise(rng, width, height, cell)
+        # Half of it shared by the channels, so it shows in grey too.
+        texture = texture + amplitude * (noise + noise.mean(axis=2, keepdims=True))
+    return np.clip(texture * brightness, 0.0, 1.0)
+
+
+def _halved(texture: np.ndarray) -> np.ndarray:
+    """The next mip level: 2 x 2 texel averages, the edge repeated for odd sizes."""
+    h, w = texture.shape[:2]
+    padded = np.pad(texture, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+    return padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2, 3).mean(axis=(1, 3))
+
+
+def _boxes(rng: np.random.Generator) -> np.ndarray:
+    """(B, 2, 3) boxes on the floor: two near the centre, two in corners, one against a wall."""
+    boxes = []
+    for offset, half_max in ((0.25, 0.4), (0.55, 0.22)):
+        centre = rng.uniform(-offset, offset, 2)
+        half = rng.uniform(0.6 * half_max, half_max, 2)
+        boxes.append((centre - half, centre + half, rng.uniform(0.45, 1.0)))
+    corners = rng.choice(4, size=2, replace=False)
+    for corner in corners:
+        sign = np.array([1.0 if corner & 1 else -1.0, 1.0 if corner & 2 else -1.0])
+        size = rng.uniform(0.5, 0.9, 2)
+        outer = sign * ROOM[1, :2]
+        boxes.append((np.minimum(outer, outer - sign * size), np.maximum(outer, outer - sign * size),
+                      rng.uniform(0.4, 1.2)))
+    wall_x = ROOM[1, 0] * rng.choice([-1.0, 1.0])
+    y = rng.uniform(-1.0, 1.0)
+    depth, half_width = 0.6, rng.uniform(0.3, 0.5)
+    x_in = wall_x - np.sign(wall_x) * depth
+    boxes.append((np.array([min(wall_x, x_in), y - half_width]), np.array([max(wall_x, x_in), y + half_width]),
+                  rng.uniform(0.3, 0.7)))
+    return np.array([[[lo[0], lo[1], 0.0], [hi[0], hi[1], top]] for lo, hi, top in boxes])
+
+
+@functools.lru_cache(maxsize=2)
+def make_world(seed: int = 0) -> SyntheticWorld:
+    """The textured room with boxes of `seed` (cached: building the textures is the slow part)."""
+    rng = np.random.default_rng([seed, 0])
+    boxes = _boxes(rng)
+    objects = np.concatenate([ROOM[None], boxes])  # (O, 2, 3), object 0 is the room
+    face_id = np.zeros((len(objects), 3, 2), dtype=np.int64)
+    axes, origins, textures = [], [], []
+    for obj, (low, high) in enumerate(objects):
+        for normal_axis in range(3):
+            u_axis, v_axis = [a for a in range(3) if a != normal_axis]
+            for side in range(2):
+                # The room's faces are seen from inside, a box's from outside.
+                outward = (1.0 if side else -1.0) * (-1.0 if obj == 0 else 1.0)
+                normal = np.zeros(3)
+                normal[normal_axis] = outward
+                brightness = 0.72 + 0.2 * max(0.0, float(normal @ _LIGHT)) + rng.uniform(0.0, 0.08)
+                size = np.ceil((high - low)[[u_axis, v_axis]] * _TEXELS_PER_METRE).astype(int) + 1
+                face_id[obj, normal_axis, side] = len(textures)
+                axes.append((normal_axis, u_axis, v_axis))
+                origins.append(low[[u_axis, v_axis]])
+                textures.append(_face_texture(rng, int(size[0]), int(size[1]), brightness))
+
+    levels = [textures]
+    for _ in range(_MIP_LEVELS - 1):
+        levels.append([_halved(t) for t in levels[-1]])
+    sizes = np.array([[(t.shape[1], t.shape[0]) for t in level] for level in levels], dtype=np.int64)
+    counts = sizes.prod(axis=2).ravel()
+    offsets = (np.cumsum(counts) - counts).reshape(sizes.shape[:2])
+    texels = np.concatenate([t.reshape(-1, 3) for level in levels for t in level]).astype(np.float32)
+    arrays = (ROOM.copy(), boxes, face_id, np.array(axes), np.array(origins), texels, offsets, sizes)
+    for array in arrays:
+        array.flags.writeable = False  # the cache shares the world between callers
+    return SyntheticWorld(*arrays)
+
+
+# --- trajectories --------------------------------------------------------------------------
+
+def look_at(eyes: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """Camera-to-world poses (N, 4, 4) of cameras at `eyes` (N, 3) looking at `targets` (N, 3), world z up."""
+    forward = targets - eyes
+    forward /= np.linalg.norm(forward, axis=1, keepdims=True)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right, axis=1, keepdims=True)
+    down = np.cross(forward, right)
+    return make_pose(np.stack([right, down, forward], axis=2), eyes)
+
+
+def _orbit(n: int, rng: np.random.Generator, arc_deg: float) -> np.ndarray:
+    """Cameras on the ellipse looking at the room's centre, height gently varying."""
+    full = arc_deg >= 360.0
+    steps = np.arange(n) / (n if full or n == 1 else n - 1)
+    angle = rng.uniform(0.0, 2 * np.pi) + np.radians(arc_deg) * steps
+    eyes = np.stack([_ELLIPSE[0] * np.cos(angle), _ELLIPSE[1] * np.sin(angle), 1.5 + 0.15 * np.sin(3 * angle)], 1)
+    targets = np.tile([0.0, 0.0, 0.8], (n, 1))
+    return look_at(eyes, targets)
+
+
+def _walk(n: int, rng: np.random.Generator) -> np.ndarray:
+    """A walk along the room's long axis beside the central boxes, turning in, yaw and pitch swaying."""
+    side = rng.choice([-1.0, 1.0])
+    progress = np.linspace(0.0, 1.0, n)
+    phase = rng.uniform(0.0, 2 * np.pi)
+    wave = np.sin(3 * np.pi * progress + phase)
+    eyes = np.stack([-2.9 + 4.0 * progress, side * 1.3 + 0.1 * wave, 1.5 + 0.03 * np.sin(8 * np.pi * progress)], 1)
+    # Turning toward the room's middle keeps the central boxes in view and the end wall far.
+    yaw = np.radians(12.0) * wave - side * np.radians(5.0 + 35.0 * progress)
+    pitch = np.radians(-8.0 + 3.0 * np.cos(3 * np.pi * progress + phase))
+    forward = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], 1)
+    return look_at(eyes, eyes + forward)
+
+
+def _random(n: int, rng: np.random.Generator, boxes: np.ndarray) -> np.ndarray:
+    """Random cameras around the central boxes looking at random points near the centre.
+
+    Each camera's angle around the room is jittered within its own 1/n of the circle, so that
+    consecutive views stay neighbours and share much of what they see.
+    """
+    eyes = []
+    start = rng.uniform(0.0, 2 * np.pi)
+    while len(eyes) < n:
+        angle = start + 2 * np.pi * (len(eyes) + rng.uniform(-0.4, 0.4)) / n
+        scale = rng.uniform(0.8, 1.2)
+        xy = np.clip(scale * _ELLIPSE * [np.cos(angle), np.sin(angle)], -ROOM[1, :2] + 0.5, ROOM[1, :2] - 0.5)
+        if np.any(np.all((xy > boxes[:, 0, :2] - 0.4) & (xy < boxes[:, 1, :2] + 0.4), axis=1)):
+            continue
+        eyes.append([xy[0], xy[1], rng.uniform(1.1, 1.8)])
+    targets = rng.uniform([-0.5, -0.4, 0.6], [0.5, 0.4, 1.1], (n, 3))
+    return look_at(np.array(eyes), targets)
+
+
+# --- scenes --------------------------------------------------------------------------------
+
+@dataclass
+class SyntheticScene:
+    """Rendered images with their exact poses, intrinsics and depth, sorted by name."""
+
+    names: list[str]
+    """Image file names, e.g. "frame_000.png", unique and sorted."""
+    images: list[np.ndarray]
+    """RGB images, each (H, W, 3) uint8."""
+    depths: list[np.ndarray]
+    """Depth (z in camera, metres) of every pixel, each (H, W) float32."""
+    c2w: np.ndarray
+    """Camera-to-world poses (N, 4, 4), OpenCV camera axes (the engine's convention)."""
+    intrinsics: Intrinsics
+    """The one pinhole camera of every image."""
+    bounds: np.ndarray
+    """The scene's bounding box (2, 3): min and max corner (the room)."""
+    trajectory_index: np.ndarray
+    """(N,) int: where each image lies along the camera path (0 = first)."""
+    world: SyntheticWorld = field(repr=False)
+    """The world the images show; `world.render` renders further views of it."""
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def point_at(self, i: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """World points (..., 3) seen in image `i` at pixel column `x`, row `y` (ints or int arrays).
+
+        The point lies on the ray through the pixel's centre (x + 0.5, y + 0.5) at the pixel's depth.
+        """
+        x, y = np.asarray(x), np.asarray(y)
+        depth = self.depths[i][y, x].astype(np.float64)
+        cam = camera_rays(x + 0.5, y + 0.5, self.intrinsics) * depth[..., None]
+        return cam @ self.c2w[i, :3, :3].T + self.c2w[i, :3, 3]
+
+
+def make_scene(
+    num_images: int = 30,
+    width: int = 320,
+    height: int = 240,
+    trajectory: str = "orbit",
+    seed: int = 0,
+    focal: Optional[float] = None,
+    arc_deg: float = 360.0,
+    shuffle: bool = False,
+) -> SyntheticScene:
+    """Render `num_images` views of the world of `seed` along a camera path.
+
+    trajectory: "orbit" (an ellipse around the central boxes, looking in; `arc_deg` of it),
+    "walk" (forward along the room with gentle yaw), "random" (random places around the centre,
+    looking at random points near it). focal defaults to `geometry.default_focal(width, height)`.
+    shuffle: name the images in a seeded random order, so that sorted names are not the path.
+    """
+    if trajectory not in TRAJECTORIES:
+        raise Ace0Error(f"unknown trajectory {trajectory!r}; choose one of {', '.join(TRAJECTORIES)}")
+    if num_images < 1 or width < 1 or height < 1:
+        raise Ace0Error(f"need at least one image of at least 1x1 pixels, got {num_images} of {width}x{height}")
+    world = make_world(seed)
+    rng = np.random.default_rng([seed, 1])
+    if trajectory == "orbit":
+        path = _orbit(num_images, rng, arc_deg)
+    elif trajectory == "walk":
+        path = _walk(num_images, rng)
+    else:
+        path = _random(num_images, rng, world.boxes)
+    intrinsics = Intrinsics.centered(default_focal(width, height) if focal is None else focal, width, height)
+
+    name_of_step = np.arange(num_images)
+    if shuffle and num_images > 1:
+        name_of_step = np.random.default_rng([seed, 2]).permutation(num_images)
+        if np.all(name_of_step == np.arange(num_images)):
+            name_of_step = np.roll(name_of_step, 1)
+    order = np.argsort(name_of_step)  # image j (by name) is step order[j] of the path
+    digits = max(3, len(str(num_images - 1)))
+    views = [world.render(path[step], intrinsics) for step in order]
+    return SyntheticScene(
+        names=[f"frame_{j:0{digits}d}.png" for j in range(num_images)],
+        images=[image for image, _ in views],
+        depths=[depth for _, depth in views],
+        c2w=path[order],
+        intrinsics=intrinsics,
+        bounds=world.room.copy(),
+        trajectory_index=order,
+        world=world,
+    )
+
+
+def _require_empty_folder(path: Path | str) -> Path:
+    path = Path(path)
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise Ace0Error(f"{path} is not an empty folder; choose a new or empty folder for the synthetic scene")
+    return path
+
+
+def write_scene_folder(scene: SyntheticScene, path: Path | str, subset: Optional[Iterable[int]] = None) -> Path:
+    """Write `path/images/<name>` PNGs and `path/reference.json` (nerfstudio style) -> `path`.
+
+    subset: indices of the images to write (all by default). The reference poses are the
+    nerfstudio `transform_matrix` (OpenGL axes) of the exact camera-to-world poses.
+    """
+    path = _require_empty_folder(path)
+    indices = range(len(scene)) if subset is None else list(subset)
+    (path / "images").mkdir(parents=True, exist_ok=True)
+    intr = scene.intrinsics
+    frames = []
+    for i in indices:
+        Image.fromarray(scene.images[i]).save(path / "images" / scene.names[i])
+        frames.append({
+            "file_path": f"images/{scene.names[i]}",
+            "transform_matrix": c2w_to_nerfstudio(scene.c2w[i]).tolist(),
+            "fl_x": intr.fx, "fl_y": intr.fy, "cx": intr.cx, "cy": intr.cy, "w": intr.width, "h": intr.height,
+        })
+    reference = {"camera_model": "PINHOLE", "reference_source": "synthetic", "frames": frames}
+    (path / "reference.json").write_text(json.dumps(reference, indent=2))
+    return path
+
+
+@exit_on_user_error
+def main(argv: Optional[list[str]] = None) -> None:
+    """`python -m ace0_core.synthetic OUT ...`: render a synthetic scene into a folder."""
+    parser = argparse.ArgumentParser(description="Render a synthetic scene with exact poses into a folder.")
+    parser.add_argument("out", type=Path, help="new or empty folder to write images/ and reference.json into")
+    parser.add_argument("--num-images", type=int, default=30, help="number of views")
+    parser.add_argument("--width", type=int, default=320, help="image width in pixels")
+    parser.add_argument("--height", type=int, default=240, help="image height in pixels")
+    parser.add_argument("--trajectory", choices=TRAJECTORIES, default="orbit", help="camera path")
+    parser.add_argument("--seed", type=int, default=0, help="fixes the world and the path")
+    parser.add_argument("--focal", type=float, default=None, help="focal length in pixels (default: 70%% of the diagonal)")
+    parser.add_argument("--arc-deg", type=float, default=360.0, help="orbit arc in degrees")
+    parser.add_argument("--shuffle", action="store_true", help="name the images in random order")
+    args = parser.parse_args(argv)
+    _require_empty_folder(args.out)
+    start = time.perf_counter()
+    scene = make_scene(args.num_images, args.width, args.height, args.trajectory, args.seed, args.focal,
+                       args.arc_deg, args.shuffle)
+    seconds = time.perf_counter() - start
+    write_scene_folder(scene, args.out)
+    print(f"rendered {len(scene)} images of {args.width}x{args.height} in {seconds:.2f} s into {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""nerfstudio adapter for the ACE0 engine (`ace0_core`)."""

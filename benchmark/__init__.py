@@ -1,0 +1,1 @@
+"""ACE0 vs COLMAP benchmark: pose accuracy and Nerfacto view synthesis."""
