@@ -13,6 +13,7 @@ import os
 import struct
 import zlib
 from concurrent.futures import ThreadPoolExecutor
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -114,12 +115,17 @@ class ImageCollection:
     """Image files, in the collection's order."""
     sizes: tuple[tuple[int, int], ...]
     """(width, height) of each image at its original resolution, after EXIF orientation."""
-    target_height: int = 480
-    """Height in pixels of the images `load` returns (the network's working resolution)."""
+    short_side: int = 480
+    """Shorter side in pixels of the images `load` returns (the network's working resolution).
+
+    The paper resizes to 480 px height, assuming landscape images; the shorter side gives the
+    same for landscape and keeps portrait images (phone videos) from losing 2/3 of their cells."""
     focal: float | None = None
     """Initial focal length in pixels of the original images; None: 70% of each diagonal."""
     skipped: tuple[Path, ...] = ()
     """Files left out because they could not be decoded (with `skip_corrupt`)."""
+    cameras: tuple[Intrinsics | None, ...] | None = None
+    """Known intrinsics per image (e.g. from a pose file), overriding the centred default."""
 
     @property
     def names(self) -> list[str]:
@@ -130,21 +136,24 @@ class ImageCollection:
         return len(self.paths)
 
     def intrinsics(self, i: int) -> Intrinsics:
-        """Initial camera of image `i` at its original resolution, principal point centred."""
+        """Initial camera of image `i` at its original resolution: known, else centred."""
         width, height = self.sizes[i]
+        if self.cameras is not None and self.cameras[i] is not None:
+            return self.cameras[i].resized(width, height)
         focal = self.focal if self.focal is not None else default_focal(width, height)
         return Intrinsics.centered(focal, width, height)
 
     def resized_intrinsics(self, i: int) -> Intrinsics:
-        """Initial camera of image `i` as `load` returns it (height `target_height`)."""
+        """Initial camera of image `i` as `load` returns it (shorter side `short_side`)."""
         width, height = self.sizes[i]
-        new_width = max(1, int(width * self.target_height / height + 0.5))
-        return self.intrinsics(i).resized(new_width, self.target_height)
+        scale = self.short_side / min(width, height)
+        new_width, new_height = (max(1, int(v * scale + 0.5)) for v in (width, height))
+        return self.intrinsics(i).resized(new_width, new_height)
 
     def load(self, i: int) -> tuple[np.ndarray, Intrinsics]:
-        """Image `i` resized to height `target_height`, keeping its aspect ratio.
+        """Image `i` resized so its shorter side is `short_side`, keeping its aspect ratio.
 
-        Returns the image (target_height, W, 3) uint8 RGB and its intrinsics at that size.
+        Returns the image (H, W, 3) uint8 RGB and its intrinsics at that size.
         """
         image = read_image(self.paths[i])
         height, width = image.shape[:2]
@@ -159,6 +168,11 @@ class ImageCollection:
         return image, intrinsics
 
 
+def with_cameras(collection: ImageCollection, cameras: dict[str, Intrinsics]) -> ImageCollection:
+    """The collection with known intrinsics for the images named in `cameras` (any resolution)."""
+    return dataclasses.replace(collection, cameras=tuple(cameras.get(n) for n in collection.names))
+
+
 def _displayed_size(path: Path) -> tuple[int, int] | Ace0Error:
     """(width, height) of a fully decoded image, or the error that decoding it raised."""
     try:
@@ -170,7 +184,7 @@ def _displayed_size(path: Path) -> tuple[int, int] | Ace0Error:
 
 def load_image_collection(
     source: Path | str | Sequence[Path | str],
-    target_height: int = 480,
+    short_side: int = 480,
     focal: float | None = None,
     skip_corrupt: bool = False,
     min_images: int = 2,
@@ -182,8 +196,8 @@ def load_image_collection(
     original images and is used for every image; by default each image gets 70% of its own
     diagonal, so images of different sizes get different focal lengths.
     """
-    if target_height < 1:
-        raise Ace0Error(f"the image height {target_height} is not positive: pass a height of at least 1 pixel")
+    if short_side < 1:
+        raise Ace0Error(f"the image size {short_side} is not positive: pass a size of at least 1 pixel")
     if focal is not None and not focal > 0:
         raise Ace0Error(f"the focal length {focal} is not positive: pass a focal length in pixels, or none for the default")
     paths = list_images(source, min_images=min_images)
@@ -203,4 +217,4 @@ def load_image_collection(
             sizes.append(result)
     if skipped and len(kept_paths) < min_images:
         raise Ace0Error(f"only {len(kept_paths)} readable image(s) left after skipping {len(skipped)} unreadable: at least {min_images} are needed")
-    return ImageCollection(tuple(kept_paths), tuple(sizes), int(target_height), focal, tuple(skipped))
+    return ImageCollection(tuple(kept_paths), tuple(sizes), int(short_side), focal, tuple(skipped))

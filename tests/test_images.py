@@ -184,7 +184,7 @@ def test_corrupt_file_stops_the_scan_or_is_skipped(tmp_path, caplog):
 def test_resize_and_intrinsics(tmp_path):
     Image.fromarray(random_rgb(960, 1280)).save(tmp_path / "big.png")
     Image.fromarray(random_rgb(300, 500)).save(tmp_path / "small.png")
-    collection = load_image_collection(tmp_path, target_height=480)
+    collection = load_image_collection(tmp_path, short_side=480)
     assert collection.names == ["big.png", "small.png"]
     assert collection.sizes == ((1280, 960), (500, 300))
     assert len(collection) == 2
@@ -210,7 +210,7 @@ def test_resize_and_intrinsics(tmp_path):
 def test_resize_rounds_the_width(tmp_path):
     for name in ("a.png", "b.png"):
         Image.fromarray(random_rgb(100, 333)).save(tmp_path / name)
-    image, intrinsics = load_image_collection(tmp_path, target_height=48).load(0)
+    image, intrinsics = load_image_collection(tmp_path, short_side=48).load(0)
     assert image.shape == (48, 160, 3)  # 333 * 0.48 = 159.84
     assert intrinsics.width == 160
 
@@ -219,7 +219,7 @@ def test_resize_averages_when_shrinking(tmp_path):
     checker = np.indices((64, 64)).sum(axis=0) % 2 * 255
     for name in ("a.png", "b.png"):
         Image.fromarray(np.repeat(checker[..., None], 3, 2).astype(np.uint8)).save(tmp_path / name)
-    image, _ = load_image_collection(tmp_path, target_height=16).load(0)
+    image, _ = load_image_collection(tmp_path, short_side=16).load(0)
     np.testing.assert_allclose(image, 127.5, atol=1)  # area averaging, no aliasing
 
 
@@ -227,22 +227,23 @@ def test_mixed_sizes_get_their_own_intrinsics(tmp_path):
     save_rgb(tmp_path / "landscape.png", width=400, height=300)
     save_rgb(tmp_path / "portrait.png", width=300, height=400)
     save_rgb(tmp_path / "wide.png", width=800, height=200)
-    collection = load_image_collection(tmp_path, target_height=100)
+    collection = load_image_collection(tmp_path, short_side=100)
     for i, (width, height) in enumerate(collection.sizes):
         assert collection.intrinsics(i).fx == pytest.approx(default_focal(width, height))
         image, intrinsics = collection.load(i)
-        new_width = round(width * 100 / height)
-        assert image.shape[:2] == (100, new_width)
-        # x and y scale separately, as the rounded width changes the aspect slightly.
+        scale = 100 / min(width, height)  # the shorter side becomes 100 px
+        new_width, new_height = round(width * scale), round(height * scale)
+        assert image.shape[:2] == (new_height, new_width)
+        # x and y scale separately, as the rounded side changes the aspect slightly.
         assert intrinsics.fx == pytest.approx(default_focal(width, height) * new_width / width)
-        assert intrinsics.fy == pytest.approx(default_focal(width, height) * 100 / height)
+        assert intrinsics.fy == pytest.approx(default_focal(width, height) * new_height / height)
         assert intrinsics.cx == pytest.approx(image.shape[1] / 2)
 
 
 def test_given_focal_is_in_original_pixels(tmp_path):
     save_rgb(tmp_path / "a.png", width=400, height=300)
     save_rgb(tmp_path / "b.png", width=800, height=600)
-    collection = load_image_collection(tmp_path, target_height=150, focal=500.0)
+    collection = load_image_collection(tmp_path, short_side=150, focal=500.0)
     assert collection.intrinsics(0).fx == collection.intrinsics(1).fx == 500.0
     assert collection.load(0)[1].fx == pytest.approx(250.0)
     assert collection.load(1)[1].fx == pytest.approx(125.0)

@@ -1,0 +1,53 @@
+"""What a reconstruction produces, in memory, and how it is read back from its folder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ace0_core.geometry import Intrinsics
+
+TRANSFORMS_FILE = "transforms.json"
+POSES_FILE = "poses.txt"
+MODEL_FILE = "scene_model.pt"
+POINT_CLOUD_FILE = "point_cloud.ply"
+CAMERAS_FILE = "cameras.ply"
+PLOT_FILE = "reconstruction.png"
+STATS_FILE = "stats.json"
+
+
+@dataclass
+class Reconstruction:
+    """Poses of an image collection (engine convention) and what comes with them.
+
+    Every input image is listed; one that never registered keeps the identity pose with
+    `registered` False and its confidence (inlier count) as found.
+    """
+
+    names: list[str]
+    """Original image file names (the keys everywhere)."""
+    paths: list[Path]
+    """Image files."""
+    poses: np.ndarray
+    """(N, 4, 4) camera-to-world, OpenCV axes."""
+    intrinsics: list[Intrinsics]
+    """Per image, at its original resolution, with the refined focal length."""
+    confidence: np.ndarray
+    """(N,) RANSAC inlier count of the final registration."""
+    registered: np.ndarray
+    """(N,) bool: confidence above the registration threshold."""
+    reliable: np.ndarray
+    """(N,) bool: confidence above the reliable threshold (use for NeRF training)."""
+    joined_round: np.ndarray
+    """(N,) int: the round an image first registered in (0 = seed), -1 if never."""
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """(P, 3) point cloud from the predicted scene coordinates of reliable images."""
+    colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.uint8))
+    """(P, 3) uint8 RGB of the points."""
+    rounds: list[dict] = field(default_factory=list)
+    """Per-round statistics (registered count, iterations, seconds, focal)."""
+
+    def __len__(self) -> int:
+        return len(self.names)

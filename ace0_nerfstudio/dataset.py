@@ -1,0 +1,157 @@
+"""A reconstruction as a nerfstudio dataset (and as a COLMAP model), the way nerfstudio's own
+converters lay one out:
+
+    OUT/transforms.json          OpenGL camera-to-world, shared intrinsics, per-frame confidence
+    OUT/images/<original name>   the images, as the reconstruction saw them
+    OUT/images_2/, images_4/...  each halved again, floor(size / factor) as nerfstudio expects
+    OUT/colmap/sparse/0/         optional, cameras/images/points3D for COLMAP, hloc and gsplat
+
+Only the frames meant for training are written: the reliable ones, or with `keep_unreliable`
+every registered one. A frame that never registered has no pose and is always left out.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from io import BytesIO
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from ace0_core.console import progress_bar
+from ace0_core.errors import Ace0Error
+from ace0_core.geometry import Intrinsics
+from ace0_core.images import read_image
+from ace0_core.io import PosedFrame, atomic_write_bytes, write_colmap_model, write_transforms
+from ace0_core.result import TRANSFORMS_FILE, Reconstruction
+
+IMAGES_FOLDER = "images"
+COLMAP_MODEL_FOLDER = Path("colmap") / "sparse" / "0"
+"""Where nerfstudio's ColmapDataParser looks by default, relative to the dataset."""
+
+# nerfstudio reads pixels with a plain PIL open: no EXIF rotation, and palette, CMYK, 16-bit
+# or alpha images would not be the RGB the reconstruction saw. Only these modes, unrotated,
+# are copied byte for byte; every other image is written again as 8-bit RGB.
+_COPYABLE_MODES = ("RGB", "L")
+_EXIF_ORIENTATION = 0x0112
+_JPEG_QUALITY = 95
+
+
+def training_frames(reconstruction: Reconstruction, keep_unreliable: bool = False) -> list[PosedFrame]:
+    """The frames a NeRF should train on, with `file_path` "images/<original name>"."""
+    keep = reconstruction.registered if keep_unreliable else reconstruction.reliable
+    indices = np.flatnonzero(np.asarray(keep, dtype=bool))
+    if len(indices) == 0:
+        registered = int(np.count_nonzero(reconstruction.registered))
+        hint = "pass --keep-unreliable to use them anyway" if registered else "check the images overlap, or pass --focal"
+        raise Ace0Error(f"no frame of {len(reconstruction)} is {'registered' if keep_unreliable else 'reliable'} ({registered} registered): {hint}")
+    return [
+        PosedFrame(
+            name=reconstruction.names[i],
+            file_path=f"{IMAGES_FOLDER}/{reconstruction.names[i]}",
+            c2w=reconstruction.poses[i],
+            intrinsics=reconstruction.intrinsics[i],
+            confidence=float(reconstruction.confidence[i]),
+        )
+        for i in indices
+    ]
+
+
+def write_nerfstudio_dataset(
+    reconstruction: Reconstruction,
+    output_dir: Path,
+    *,
+    num_downscales: int = 3,
+    keep_unreliable: bool = False,
+    ply: Path | None = None,
+) -> Path:
+    """Write the nerfstudio dataset of `reconstruction` into `output_dir` -> its transforms.json.
+
+    Images keep their original file names. `ply` is the point cloud for `ply_file_path`:
+    referenced where it lies if that is inside `output_dir`, else copied there as
+    `point_cloud.ply`; without it the dataset has no point cloud. Files of the same names are
+    replaced; nothing else in `output_dir` is touched, so callers check that it may be written.
+    """
+    output_dir = Path(output_dir)
+    frames = training_frames(reconstruction, keep_unreliable)
+    smallest = min(min(frame.intrinsics.width, frame.intrinsics.height) for frame in frames)
+    if smallest < 2**num_downscales:
+        raise Ace0Error(f"images of {smallest} pixels cannot be halved {num_downscales} times: pass a smaller --num-downscales")
+
+    sources = {name: Path(path) for name, path in zip(reconstruction.names, reconstruction.paths)}
+    with progress_bar() as progress, ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+        task = progress.add_task("Writing images", total=len(frames), info="")
+        jobs = [pool.submit(_write_images, sources[f.name], f.intrinsics, output_dir, num_downscales) for f in frames]
+        for job in jobs:
+            job.result()
+            progress.advance(task)
+
+    # Our world frame is the saved one: without this, nerfstudio assumes COLMAP's axis swap
+    # whenever colmap/sparse/0 exists next to transforms.json.
+    top_level: dict = {"applied_transform": np.eye(4)[:3].tolist()}
+    if ply is not None:
+        top_level["ply_file_path"] = _place_point_cloud(Path(ply), output_dir)
+    transforms = output_dir / TRANSFORMS_FILE
+    write_transforms(transforms, frames, extra_top_level=top_level)
+    return transforms
+
+
+def write_colmap_export(reconstruction: Reconstruction, output_dir: Path, *, keep_unreliable: bool = False) -> Path:
+    """The same frames as `write_nerfstudio_dataset`, as a binary COLMAP model -> its folder.
+
+    The model goes to `output_dir/colmap/sparse/0`, image names are the original file names
+    (the images are `output_dir/images`), and points3D is the reconstruction's point cloud.
+    """
+    folder = Path(output_dir) / COLMAP_MODEL_FOLDER
+    points = reconstruction.points if len(reconstruction.points) else None
+    colors = reconstruction.colors if len(reconstruction.colors) else None
+    write_colmap_model(folder, training_frames(reconstruction, keep_unreliable), points, colors)
+    return folder
+
+
+def _write_images(source: Path, intrinsics: Intrinsics, output_dir: Path, num_downscales: int) -> None:
+    """images/<name> and its downscales of one frame, each written atomically."""
+    pixels = read_image(source)  # (H, W, 3) uint8, as displayed
+    height, width = pixels.shape[:2]
+    if (width, height) != (intrinsics.width, intrinsics.height):
+        raise Ace0Error(f"image {source} is {width}x{height} but was reconstructed at {intrinsics.width}x{intrinsics.height}: it changed since, run the reconstruction again")
+    target = output_dir / IMAGES_FOLDER / source.name
+    if _copyable(source):
+        if not (target.exists() and os.path.samefile(source, target)):
+            atomic_write_bytes(target, source.read_bytes())
+    else:
+        atomic_write_bytes(target, _encode(pixels, source.suffix))
+    for level in range(1, num_downscales + 1):
+        factor = 2**level
+        # nerfstudio scales its cameras to floor(size / factor); INTER_AREA averages without aliasing.
+        small = cv2.resize(pixels, (width // factor, height // factor), interpolation=cv2.INTER_AREA)
+        atomic_write_bytes(output_dir / f"{IMAGES_FOLDER}_{factor}" / source.name, _encode(small, source.suffix))
+
+
+def _copyable(path: Path) -> bool:
+    """Whether nerfstudio reads the file's bytes as the same RGB image that `read_image` gives."""
+    with Image.open(path) as image:
+        return image.mode in _COPYABLE_MODES and image.getexif().get(_EXIF_ORIENTATION, 1) == 1
+
+
+def _encode(pixels: np.ndarray, suffix: str) -> bytes:
+    """(H, W, 3) uint8 RGB -> the bytes of an image file in the format its suffix names."""
+    image_format = Image.registered_extensions()[suffix.lower()]
+    buffer = BytesIO()
+    options = {"quality": _JPEG_QUALITY} if image_format == "JPEG" else {}
+    Image.fromarray(pixels).save(buffer, format=image_format, **options)
+    return buffer.getvalue()
+
+
+def _place_point_cloud(ply: Path, output_dir: Path) -> str:
+    """`ply_file_path` for `ply`: its path inside `output_dir`, copying it there if outside."""
+    if not ply.is_file():
+        raise Ace0Error(f"point cloud {ply} does not exist: pass the reconstruction's point_cloud.ply, or none")
+    try:
+        return ply.resolve().relative_to(output_dir.resolve()).as_posix()
+    except ValueError:
+        atomic_write_bytes(output_dir / "point_cloud.ply", ply.read_bytes())
+        return "point_cloud.ply"

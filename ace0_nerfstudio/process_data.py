@@ -1,0 +1,249 @@
+"""`ns-process-data ace0`: pose images with ACE0 instead of COLMAP and write a nerfstudio dataset.
+
+nerfstudio has no plugin hook for process-data subcommands, so this module's `entrypoint` is
+a whole `ns-process-data`: nerfstudio's own subcommands (`images`, `video`, `polycam`, ...),
+run exactly as nerfstudio runs them, plus `ace0`. The same entry point is installed as
+`ns-process-data-ace0`, which keeps working when reinstalling nerfstudio puts its own
+`ns-process-data` script back.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional, Union
+
+import numpy as np
+import torch
+import tyro
+from nerfstudio.scripts import process_data as nerfstudio_process_data
+from nerfstudio.utils.rich_utils import CONSOLE as NERFSTUDIO_CONSOLE
+from typing_extensions import Annotated
+
+from ace0_core.console import CONSOLE
+from ace0_core.errors import Ace0Error, exit_on_user_error
+from ace0_core.images import list_images, load_image_collection
+from ace0_core.io import read_poses
+from ace0_core.result import POINT_CLOUD_FILE, Reconstruction
+from ace0_nerfstudio.dataset import COLMAP_MODEL_FOLDER, training_frames, write_colmap_export, write_nerfstudio_dataset
+
+VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mts")
+"""File name endings `--data` reads as a video, compared case-insensitively."""
+
+ENGINE_FOLDER = "ace0"
+"""The reconstruction's own outputs (poses.txt, scene_model.pt, ...), inside the output folder."""
+
+VIDEO_FRAMES_FOLDER = "video_frames"
+"""Frames extracted from a video, inside the output folder."""
+
+
+def _default_device() -> str:
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+@dataclass
+class ProcessAce0:
+    """Pose images with ACE0 (learning-based structure-from-motion, no COLMAP) into a nerfstudio dataset.
+
+    1. Extracts frames if --data is a video.
+    2. Reconstructs the scene: poses, focal length and a point cloud, in OUTPUT_DIR/ace0.
+    3. Writes transforms.json, images/ with downscaled copies and the point cloud link in OUTPUT_DIR.
+    """
+
+    data: Path
+    """Folder of images (not searched recursively), or a video file to extract frames from at --fps."""
+    output_dir: Path
+    """New or empty folder for the dataset; train on it with `ns-train nerfacto --data OUTPUT_DIR`."""
+    preset: Optional[Literal["cpu", "paper"]] = None
+    """Training budget: "paper" follows the ACE0 paper (for a GPU), "cpu" is shorter; default: paper on cuda, else cpu."""
+    focal: Optional[float] = None
+    """Initial focal length in pixels of the original images; default: 70% of the image diagonal."""
+    fixed_focal: bool = False
+    """Keep the focal length as given (or the default) instead of refining it."""
+    max_num_images: Optional[int] = None
+    """Reconstruct at most this many of the images; default: all."""
+    device: str = field(default_factory=_default_device)
+    """Torch device for the reconstruction, e.g. cuda, cuda:1 or cpu."""
+    seed: int = 0
+    """Random seed; a run is repeatable for one seed and device."""
+    resume: bool = False
+    """Continue an interrupted run in OUTPUT_DIR (which may then be non-empty)."""
+    overwrite: bool = False
+    """Write into a non-empty OUTPUT_DIR, replacing the files of an earlier run; other files are kept."""
+    num_downscales: int = 3
+    """Number of halved copies of the images: 3 writes images_2, images_4 and images_8."""
+    keep_unreliable: bool = False
+    """Also train on registered frames below the reliable confidence (left out by default)."""
+    init_from: Optional[Path] = None
+    """Initial poses and focal: a COLMAP sparse model folder (e.g. sparse/0) or a transforms.json; images it lacks are registered onto it."""
+    refine_only: bool = False
+    """With --init-from: only refine its poses, adding no other images."""
+    colmap_export: bool = False
+    """Also write the result as a COLMAP sparse model in OUTPUT_DIR/colmap/sparse/0."""
+    skip_corrupt: bool = False
+    """Leave out images that cannot be decoded, with a warning, instead of stopping."""
+    fps: float = 2.0
+    """Frames per second extracted from a video --data."""
+
+    def main(self) -> None:
+        """Validate every input, reconstruct, then write the dataset and print a summary."""
+        start = time.perf_counter()
+        is_video, posed_names = self._check_inputs()
+        try:
+            from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
+        except ModuleNotFoundError as err:
+            if err.name != "ace0_core.reconstruct":
+                raise
+            raise Ace0Error("the ACE0 reconstruction (ace0_core.reconstruct) is not installed yet: update ace0-nerfstudio") from err
+        output_dir = self.output_dir
+        images: Path | list[Path] = (
+            extract_video_frames(self.data, output_dir / VIDEO_FRAMES_FOLDER, self.fps) if is_video else self.data
+        )
+        image_names = {path.name for path in list_images(images)}
+        if posed_names is not None and not posed_names & image_names:
+            raise Ace0Error(f"--init-from {self.init_from} poses none of the {len(image_names)} images of --data: image file names must match")
+        if self.skip_corrupt:
+            images = list(load_image_collection(images, skip_corrupt=True).paths)
+
+        config = ReconstructionConfig(
+            preset=self.preset or ("paper" if self.device.startswith("cuda") else "cpu"),
+            focal=self.focal,
+            fixed_focal=self.fixed_focal,
+            max_images=self.max_num_images,
+            device=self.device,
+            seed=self.seed,
+        )
+        engine_dir = output_dir / ENGINE_FOLDER
+        reconstruction = run_reconstruction(
+            images, engine_dir, config, init_from=self.init_from, refine_only=self.refine_only,
+            resume=self.resume, overwrite=self.overwrite,
+        )
+
+        ply = engine_dir / POINT_CLOUD_FILE
+        write_nerfstudio_dataset(reconstruction, output_dir, num_downscales=self.num_downscales,
+                                 keep_unreliable=self.keep_unreliable, ply=ply if ply.is_file() else None)
+        if self.colmap_export:
+            write_colmap_export(reconstruction, output_dir, keep_unreliable=self.keep_unreliable)
+        self._print_summary(reconstruction, time.perf_counter() - start)
+
+    def _check_inputs(self) -> tuple[bool, set[str] | None]:
+        """Every check that needs no reconstruction, so that bad input fails at once.
+
+        Returns whether --data is a video, and the image names --init-from poses (if given).
+        """
+        if self.resume and self.overwrite:
+            raise Ace0Error("--resume and --overwrite exclude each other: resume continues the run in OUTPUT_DIR, overwrite starts it again")
+        if self.refine_only and self.init_from is None:
+            raise Ace0Error("--refine-only needs --init-from: pass the COLMAP model or transforms.json whose poses to refine")
+        if self.num_downscales < 0:
+            raise Ace0Error(f"--num-downscales {self.num_downscales} is negative: pass 0 for no downscaled copies")
+        if self.max_num_images is not None and self.max_num_images < 2:
+            raise Ace0Error(f"--max-num-images {self.max_num_images} is below 2: a reconstruction needs at least two images")
+        if self.focal is not None and not self.focal > 0:
+            raise Ace0Error(f"--focal {self.focal} is not positive: pass a focal length in pixels, or leave it out")
+        if not self.fps > 0:
+            raise Ace0Error(f"--fps {self.fps} is not positive: pass the number of frames to extract per second of video")
+
+        if not self.data.exists():
+            raise Ace0Error(f"--data {self.data} does not exist: pass a folder of images or a video file")
+        is_video = self.data.is_file()
+        if is_video and self.data.suffix.lower() not in VIDEO_EXTENSIONS:
+            raise Ace0Error(f"--data {self.data} is neither a folder of images nor a video ({', '.join(VIDEO_EXTENSIONS)})")
+        if not is_video:
+            list_images(self.data)
+        posed_names = None if self.init_from is None else {frame.name for frame in read_poses(self.init_from)}
+
+        out = self.output_dir
+        if out.exists() and not out.is_dir():
+            raise Ace0Error(f"--output-dir {out} is a file: pass a new or empty folder")
+        if out.is_dir() and any(out.iterdir()) and not (self.resume or self.overwrite):
+            raise Ace0Error(f"--output-dir {out} is not empty: pass a new or empty folder, --overwrite to write over it, or --resume to continue its run")
+        return is_video, posed_names
+
+    def _print_summary(self, reconstruction: Reconstruction, seconds: float) -> None:
+        """nerfstudio's closing rule: what was posed, and where everything is."""
+        frames = training_frames(reconstruction, self.keep_unreliable)
+        focals = sorted({round(frame.intrinsics.fx, 1) for frame in frames})
+        focal = f"{focals[0]} px" if len(focals) == 1 else f"{focals[0]} to {focals[-1]} px"
+        out = self.output_dir
+        downscales = ", ".join(f"images_{2**level}" for level in range(1, self.num_downscales + 1))
+        cpu_flag = "" if self.device.startswith("cuda") else " --machine.device-type cpu"
+
+        CONSOLE.rule("[bold green]:tada: ACE0 reconstruction done :tada:")
+        CONSOLE.print(
+            f"registered {int(np.count_nonzero(reconstruction.registered))} of {len(reconstruction)} images, "
+            f"{int(np.count_nonzero(reconstruction.reliable))} reliable; {len(frames)} in the dataset; "
+            f"focal {focal}; {f'{seconds:.0f} s' if seconds < 120 else f'{seconds / 60:.1f} min'}"
+        )
+        CONSOLE.print(f"dataset:      {out / 'transforms.json'}, images/{', ' + downscales if downscales else ''}")
+        CONSOLE.print(f"ACE0 outputs: {out / ENGINE_FOLDER} (poses, scene model, point cloud, plot)")
+        if self.colmap_export:
+            CONSOLE.print(f"COLMAP model: {out / COLMAP_MODEL_FOLDER}")
+        CONSOLE.print(f"train with:   ns-train nerfacto --data {out}{cpu_flag}")
+        CONSOLE.rule()
+
+
+def extract_video_frames(video: Path, folder: Path, fps: float) -> list[Path]:
+    """Extract frames of `video` at `fps` into `folder` as frame_00001.jpg, ... -> their paths.
+
+    Frames come out as displayed (ffmpeg applies the video's rotation). They are extracted
+    into a fresh folder first, so that frames of an earlier extraction left in `folder`
+    are never mistaken for this one's.
+    """
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg is None:
+        import imageio_ffmpeg  # a dependency that ships its own binary
+
+        ffmpeg = imageio_ffmpeg.get_ffmpeg_exe()
+    staging = folder.parent / f".{folder.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp"
+    staging.mkdir(parents=True)
+    try:
+        with CONSOLE.status(f"Extracting frames of {video} at {fps:g} fps"):
+            command = [ffmpeg, "-nostdin", "-loglevel", "error", "-i", str(video), "-vf", f"fps={fps}",
+                       "-q:v", "2", str(staging / "frame_%05d.jpg")]
+            result = subprocess.run(command, capture_output=True, text=True)
+        if result.returncode != 0:
+            reason = (result.stderr.strip().splitlines() or [f"exit status {result.returncode}"])[-1]
+            raise Ace0Error(f"cannot extract frames from {video} ({reason}): pass a readable video or a folder of images")
+        extracted = sorted(staging.iterdir())
+        if len(extracted) < 2:
+            raise Ace0Error(f"{video} gave {len(extracted)} frame(s) at {fps:g} fps: pass a higher --fps or a longer video")
+        folder.mkdir(parents=True, exist_ok=True)
+        frames = []
+        for frame in extracted:
+            os.replace(frame, folder / frame.name)
+            frames.append(folder / frame.name)
+        return frames
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+Commands = Union[
+    nerfstudio_process_data.Commands,
+    Annotated[ProcessAce0, tyro.conf.subcommand(name="ace0")],
+]
+"""nerfstudio's process-data subcommands plus `ace0`."""
+
+
+@exit_on_user_error
+def entrypoint() -> None:
+    """`ns-process-data` and `ns-process-data-ace0`: nerfstudio's subcommands plus `ace0`."""
+    tyro.extras.set_accent_color("bright_yellow")
+    command = tyro.cli(Commands)
+    if isinstance(command, ProcessAce0):
+        command.main()
+        return
+    # nerfstudio's own entry point reports its converters' errors this way; keep it for them.
+    try:
+        command.main()
+    except (RuntimeError, ValueError) as err:
+        NERFSTUDIO_CONSOLE.log("[bold red]" + err.args[0])
+
+
+if __name__ == "__main__":
+    entrypoint()

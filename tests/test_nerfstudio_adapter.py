@@ -1,0 +1,284 @@
+"""The nerfstudio adapter: datasets nerfstudio's own dataparser loads, the ns-process-data
+union, the COLMAP export and the command's one-line errors.
+
+The reconstruction is a synthetic scene's ground truth, so every pose and intrinsic is known;
+the `ace0` command runs against a stand-in engine with `run_reconstruction`'s signature.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import types
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+from PIL import Image
+
+from ace0_core.geometry import c2w_to_nerfstudio
+from ace0_core.images import read_image
+from ace0_core.io import read_colmap_model
+from ace0_core.result import POINT_CLOUD_FILE, Reconstruction
+from ace0_core.synthetic import make_scene
+from ace0_nerfstudio.dataset import write_nerfstudio_dataset
+from ace0_nerfstudio.process_data import ProcessAce0, extract_video_frames
+
+REPO = Path(__file__).resolve().parents[1]
+# Odd sizes: nerfstudio's downscaled cameras are floor(size / factor), and so must the images be.
+WIDTH, HEIGHT = 81, 61
+UNRELIABLE = (2, 5)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene(num_images=8, width=WIDTH, height=HEIGHT, seed=0)
+
+
+@pytest.fixture
+def images_dir(scene, tmp_path) -> Path:
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for name, image in zip(scene.names, scene.images):
+        Image.fromarray(image).save(folder / name)
+    return folder
+
+
+def ground_truth(scene, images_dir: Path, names: list[str] | None = None) -> Reconstruction:
+    """The scene's exact poses as a reconstruction, frames UNRELIABLE registered but unreliable.
+
+    names: file names of the first len(names) images in `images_dir` (default: the scene's).
+    """
+    names = list(scene.names) if names is None else names
+    n = len(names)
+    confidence = np.full(n, 400.0)
+    confidence[[i for i in UNRELIABLE if i < n]] = 60.0
+    ys, xs = np.mgrid[0:HEIGHT:10, 0:WIDTH:10]
+    points = scene.point_at(0, xs.ravel(), ys.ravel())
+    return Reconstruction(
+        names=names,
+        paths=[images_dir / name for name in names],
+        poses=scene.c2w[:n].copy(),
+        intrinsics=[scene.intrinsics] * n,
+        confidence=confidence,
+        registered=np.ones(n, bool),
+        reliable=confidence > 100,
+        joined_round=np.zeros(n, int),
+        points=points,
+        colors=np.random.default_rng(0).integers(0, 256, points.shape, dtype=np.uint8),
+    )
+
+
+def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> Path:
+    header = ["ply", "format ascii 1.0", f"element vertex {len(points)}", "property float x", "property float y",
+              "property float z", "property uchar red", "property uchar green", "property uchar blue", "end_header"]
+    rows = [f"{x:.7f} {y:.7f} {z:.7f} {r} {g} {b}" for (x, y, z), (r, g, b) in zip(points, colors)]
+    path.write_text("\n".join(header + rows) + "\n")
+    return path
+
+
+def parse(data: Path, downscale_factor: int = 1):
+    """nerfstudio's own reading of a dataset, with every normalisation off and every frame kept."""
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+    config = NerfstudioDataParserConfig(
+        data=data, orientation_method="none", center_method="none", auto_scale_poses=False, scale_factor=1.0,
+        eval_mode="all", downscale_factor=downscale_factor, load_3D_points=True,
+    )
+    return config.setup().get_dataparser_outputs("train")
+
+
+def assert_matches(outputs, reconstruction: Reconstruction, indices) -> None:
+    """Cameras, image names and poses of dataparser outputs equal those of `indices`."""
+    names = [Path(p).name for p in outputs.image_filenames]
+    assert names == sorted(reconstruction.names[i] for i in indices)
+    order = [reconstruction.names.index(name) for name in names]
+    cameras = outputs.cameras
+    k = reconstruction.intrinsics[0]
+    for got, want in ((cameras.fx, k.fx), (cameras.fy, k.fy), (cameras.cx, k.cx), (cameras.cy, k.cy)):
+        np.testing.assert_allclose(got.numpy().ravel(), want, rtol=1e-6)
+    assert set(cameras.width.numpy().ravel()) == {k.width} and set(cameras.height.numpy().ravel()) == {k.height}
+    expected = c2w_to_nerfstudio(reconstruction.poses[order])[:, :3, :4]
+    np.testing.assert_allclose(cameras.camera_to_worlds.numpy(), expected, atol=1e-5)
+
+
+def test_dataset_loads_in_nerfstudio_with_reliable_frames_only(scene, images_dir, tmp_path):
+    reconstruction = ground_truth(scene, images_dir)
+    ply = write_ply(tmp_path / "cloud.ply", reconstruction.points, reconstruction.colors)
+    out = tmp_path / "dataset"
+    transforms = write_nerfstudio_dataset(reconstruction, out, ply=ply)
+
+    reliable = [i for i in range(len(scene)) if i not in UNRELIABLE]
+    outputs = parse(out)
+    assert_matches(outputs, reconstruction, reliable)
+    meta = json.loads(transforms.read_text())
+    assert all(key in meta for key in ("fl_x", "fl_y", "cx", "cy", "w", "h")), "shared intrinsics at the top level"
+    assert [frame["confidence"] for frame in meta["frames"]] == [400.0] * len(reliable)
+    assert meta["ply_file_path"] == "point_cloud.ply" and (out / "point_cloud.ply").is_file()
+    np.testing.assert_allclose(outputs.metadata["points3D_xyz"].numpy(), reconstruction.points, atol=1e-5)
+    np.testing.assert_array_equal(outputs.metadata["points3D_rgb"].numpy(), reconstruction.colors)
+
+    # Original names, original bytes, and floor-halved copies nerfstudio's cameras agree with.
+    assert sorted(p.name for p in (out / "images").iterdir()) == sorted(scene.names[i] for i in reliable)
+    for i in reliable:
+        assert (out / "images" / scene.names[i]).read_bytes() == (images_dir / scene.names[i]).read_bytes()
+        for factor in (2, 4, 8):
+            with Image.open(out / f"images_{factor}" / scene.names[i]) as small:
+                assert small.size == (WIDTH // factor, HEIGHT // factor)
+    halved = parse(out, downscale_factor=2)
+    assert all(Path(p).parent.name == "images_2" for p in halved.image_filenames)
+    assert int(halved.cameras.width[0]) == WIDTH // 2 and int(halved.cameras.height[0]) == HEIGHT // 2
+    np.testing.assert_allclose(halved.cameras.fx.numpy().ravel(), scene.intrinsics.fx / 2, rtol=1e-6)
+
+
+def test_keep_unreliable_keeps_every_registered_frame(scene, images_dir, tmp_path):
+    reconstruction = ground_truth(scene, images_dir)
+    reconstruction.registered[0] = reconstruction.reliable[0] = False  # never posed: never trained on
+    out = tmp_path / "dataset"
+    write_nerfstudio_dataset(reconstruction, out, num_downscales=1, keep_unreliable=True)
+    outputs = parse(out)
+    assert_matches(outputs, reconstruction, range(1, len(scene)))
+    assert "ply_file_path" not in json.loads((out / "transforms.json").read_text())
+    assert not (out / "images_4").exists()
+
+
+def test_exif_rotated_image_is_written_as_displayed(scene, tmp_path):
+    """nerfstudio ignores EXIF orientation, so the dataset must hold the pixels ACE0 saw."""
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for name, image in zip(("a.jpg", "b.jpg"), scene.images[:2]):
+        exif = Image.Exif()
+        exif[0x0112] = 6  # displayed = stored turned 90 degrees clockwise
+        Image.fromarray(np.ascontiguousarray(np.rot90(image))).save(folder / name, exif=exif, quality=98)
+    reconstruction = ground_truth(scene, folder, names=["a.jpg", "b.jpg"])
+    out = tmp_path / "dataset"
+    write_nerfstudio_dataset(reconstruction, out, num_downscales=1)
+    with Image.open(out / "images" / "a.jpg") as written:  # a plain open, as nerfstudio reads
+        assert written.size == (WIDTH, HEIGHT)
+        error = np.abs(np.asarray(written, np.float64) - read_image(folder / "a.jpg")).mean()
+    assert error < 8, f"mean pixel error {error:.1f} to the image as displayed"
+
+
+def test_ns_process_data_keeps_nerfstudio_subcommands():
+    result = subprocess.run([sys.executable, "-m", "ace0_nerfstudio.process_data", "--help"],
+                            cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    for subcommand in ("images", "video", "polycam", "odm", "ace0"):
+        assert f"• {subcommand}" in result.stdout, f"{subcommand} missing from ns-process-data --help"
+
+
+@pytest.fixture
+def fake_engine(monkeypatch, scene):
+    """A stand-in `ace0_core.reconstruct` that returns the ground truth and records its call."""
+    calls = []
+
+    @dataclass
+    class ReconstructionConfig:
+        preset: str = "cpu"
+        focal: float | None = None
+        fixed_focal: bool = False
+        max_images: int | None = None
+        device: str = "cpu"
+        seed: int = 0
+
+    def run_reconstruction(images, output, config, *, init_from=None, refine_only=False, resume=False, overwrite=False):
+        calls.append(dict(images=images, output=output, config=config, init_from=init_from, resume=resume))
+        reconstruction = ground_truth(scene, Path(images))
+        output.mkdir(parents=True)
+        write_ply(output / POINT_CLOUD_FILE, reconstruction.points, reconstruction.colors)
+        return reconstruction
+
+    module = types.ModuleType("ace0_core.reconstruct")
+    module.ReconstructionConfig, module.run_reconstruction = ReconstructionConfig, run_reconstruction
+    monkeypatch.setitem(sys.modules, "ace0_core.reconstruct", module)
+    return calls
+
+
+def test_ace0_command_writes_dataset_and_colmap_export(scene, images_dir, tmp_path, fake_engine):
+    out = tmp_path / "out"
+    ProcessAce0(data=images_dir, output_dir=out, device="cpu", max_num_images=8, colmap_export=True).main()
+
+    (call,) = fake_engine
+    assert call["output"] == out / "ace0" and call["config"].max_images == 8 and call["config"].preset == "cpu"
+    meta = json.loads((out / "transforms.json").read_text())
+    assert meta["ply_file_path"] == "ace0/point_cloud.ply", "the engine's point cloud is linked, not copied"
+
+    reconstruction = ground_truth(scene, images_dir)
+    reliable = [i for i in range(len(scene)) if i not in UNRELIABLE]
+    frames = read_colmap_model(out / "colmap" / "sparse" / "0")
+    assert [f.name for f in frames] == [scene.names[i] for i in reliable]
+    for frame, i in zip(frames, reliable):
+        np.testing.assert_allclose(frame.c2w, scene.c2w[i], atol=1e-9)
+        assert frame.intrinsics == scene.intrinsics
+    model = pycolmap.Reconstruction(out / "colmap" / "sparse" / "0")
+    assert model.num_points3D() == len(reconstruction.points)
+
+    # With colmap/sparse/0 beside it, nerfstudio would assume COLMAP's axes unless told otherwise.
+    outputs = parse(out)
+    assert_matches(outputs, reconstruction, reliable)
+    np.testing.assert_allclose(outputs.dataparser_transform.numpy(), np.eye(4)[:3], atol=1e-7)
+
+
+def test_video_frames_are_extracted_at_fps(scene, tmp_path):
+    video = tmp_path / "walk.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (80, 60))
+    for i in range(30):  # 3 s at 10 fps
+        writer.write(cv2.resize(scene.images[i % len(scene)], (80, 60))[:, :, ::-1])
+    writer.release()
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    (folder / "frame_00099.jpg").write_bytes(b"an earlier extraction")
+
+    frames = extract_video_frames(video, folder, fps=2.0)
+    assert [p.name for p in frames] == [f"frame_{i:05d}.jpg" for i in range(1, len(frames) + 1)]
+    assert 5 <= len(frames) <= 7
+    with Image.open(frames[0]) as first:
+        assert first.size == (80, 60)
+    assert not list(tmp_path.glob(".frames*")), "the staging folder is removed"
+
+
+def run_command(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ace0_nerfstudio.process_data", "ace0", *args],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("case", ["missing data", "no images", "output not empty", "init-from junk"])
+def test_bad_input_is_one_line_error(case, images_dir, tmp_path):
+    out = tmp_path / "out"
+    args = ["--data", str(images_dir), "--output-dir", str(out)]
+    if case == "missing data":
+        args[1] = str(tmp_path / "nowhere")
+    elif case == "no images":
+        args[1] = str(tmp_path)
+        (tmp_path / "notes.txt").write_text("not an image")
+    elif case == "output not empty":
+        out.mkdir()
+        (out / "mine.txt").write_text("a user's file")
+    else:
+        junk = tmp_path / "model"
+        junk.mkdir()
+        (junk / "cameras.bin").write_bytes(os.urandom(64))
+        args += ["--init-from", str(junk)]
+
+    result = run_command(*args)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 2, result.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    expected = {"missing data": "does not exist", "no images": "no images", "output not empty": "not empty",
+                "init-from junk": "COLMAP"}[case]
+    assert expected in lines[0]
+    if case == "output not empty":
+        assert [p.name for p in out.iterdir()] == ["mine.txt"]
+    else:
+        assert not out.exists(), "nothing is written before the inputs are checked"
+
+
+def test_unknown_flag_and_missing_required_flag_are_usage_errors(tmp_path):
+    for args in (["--output-dir", str(tmp_path / "out")], ["--data", str(tmp_path), "--output-dir", "x", "--nope"]):
+        result = run_command(*args)
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
