@@ -29,9 +29,9 @@ class BufferConfig:
     samples_per_image: int = 1024
     """Features kept per image per pass."""
     max_passes: int = 10
-    """At most this many augmented passes over the mapping images."""
+    """Augmented passes over each mapping image."""
     max_entries: int = 8_000_000
-    """Cap on the buffer size (fewer passes for large mapping sets: adaptive sampling)."""
+    """Cap on the buffer size (fewer entries per image for large mapping sets: adaptive sampling)."""
     scale_range: tuple[float, float] = (2 / 3, 3 / 2)
     """Random rescaling of the image (the network then sees other scales)."""
     max_rotation_deg: float = 15.0
@@ -84,56 +84,91 @@ def _jitter(image: np.ndarray, rng: np.random.Generator, amount: float) -> np.nd
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
+def _sample_image(images: EncodedImages, index: int, passes: int, per_image: int,
+                  rng: np.random.Generator, config: BufferConfig) -> tuple[torch.Tensor, np.ndarray]:
+    """`passes` augmented encodings of one image: (features (K, C) fp16, original pixels (K, 2))."""
+    feats, pixels = [], []
+    image, _ = images.image(index)
+    height, width = image.shape[:2]
+    margin = images.encoder.stride / 2
+    for _ in range(passes):
+        affine, size = _augmentation(rng, width, height, config)
+        augmented = _jitter(_warp(image, affine, size), rng, config.photometric)
+        fmap = images.encode(augmented)  # (C, h, w)
+        centres = cell_centers(fmap.shape[1], fmap.shape[2], images.encoder.stride)  # augmented pixels
+        inverse = cv2.invertAffineTransform(affine)
+        original = centres @ inverse[:, :2].T + inverse[:, 2]
+        inside = np.flatnonzero(
+            (original[:, 0] >= margin) & (original[:, 0] <= width - margin)
+            & (original[:, 1] >= margin) & (original[:, 1] <= height - margin)
+        )
+        pick = rng.choice(inside, size=min(per_image, len(inside)), replace=False)
+        feats.append(fmap.flatten(1).T[torch.from_numpy(pick)].to("cpu", torch.float16))
+        pixels.append(original[pick].astype(np.float32))
+    return torch.cat(feats), np.concatenate(pixels)
+
+
+class TrainingBufferCache:
+    """Buffer entries per image, sampled once and reused by every later mapping round.
+
+    An entry does not depend on poses (feature, pixel, image), so re-sampling it each round
+    would only cost encoder time. Each image's entries come from its own random stream
+    (seed, image index): the buffer of a mapping set is the same whatever the order in
+    which images joined, which makes resumed runs identical to uninterrupted ones.
+    """
+
+    def __init__(self, images: EncodedImages, config: BufferConfig = BufferConfig(), seed: int = 0) -> None:
+        self.images = images
+        self.config = config
+        self.seed = seed
+        self._entries: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
+
+    def build(self, mapping_indices: Sequence[int], depth_maps: dict[int, np.ndarray] | None = None) -> TrainingBuffer:
+        """The buffer of a mapping set (indices into the images; entries' image_index is the slot).
+
+        `depth_maps` optionally gives, for some mapping images, an (H, W) depth at the network
+        resolution (NaN or <= 0 where unknown); entries of those images carry the depth prior.
+        """
+        cfg = self.config
+        n = len(mapping_indices)
+        missing = [i for i in mapping_indices if i not in self._entries]
+        with progress_bar() as bar:
+            task = bar.add_task("filling training buffer", total=len(missing), info=f"{cfg.max_passes} passes")
+            for index in missing:
+                rng = np.random.default_rng([self.seed, index])
+                self._entries[index] = _sample_image(self.images, index, cfg.max_passes, cfg.samples_per_image, rng, cfg)
+                bar.advance(task)
+        # Adaptive sampling: keep at most max_entries, the same share of every image.
+        keep = max(1, cfg.max_entries // max(1, n))
+        feats, pixels, owners, depths = [], [], [], []
+        for slot, index in enumerate(mapping_indices):
+            f, p = self._entries[index]
+            f, p = f[:keep], p[:keep]
+            feats.append(f)
+            pixels.append(p)
+            owners.append(np.full(len(p), slot, dtype=np.int64))
+            if depth_maps is not None:
+                depth = np.full(len(p), np.nan, dtype=np.float32)
+                if index in depth_maps:
+                    d = depth_maps[index]
+                    px = np.clip(p.astype(int), 0, [d.shape[1] - 1, d.shape[0] - 1])
+                    depth = d[px[:, 1], px[:, 0]].astype(np.float32)
+                    depth[~(depth > 0)] = np.nan
+                depths.append(depth)
+        return TrainingBuffer(
+            features=torch.cat(feats),
+            pixels=torch.from_numpy(np.concatenate(pixels)),
+            image_index=torch.from_numpy(np.concatenate(owners)),
+            depth=torch.from_numpy(np.concatenate(depths)) if depth_maps is not None else None,
+        )
+
+
 def build_training_buffer(
     images: EncodedImages,
     mapping_indices: Sequence[int],
     config: BufferConfig = BufferConfig(),
-    rng: np.random.Generator | None = None,
+    seed: int = 0,
     depth_maps: dict[int, np.ndarray] | None = None,
 ) -> TrainingBuffer:
-    """Fill a buffer from the mapping images (indices into `images`).
-
-    `depth_maps` optionally gives, for some mapping images, an (H, W) depth at the network
-    resolution (NaN or <= 0 where unknown); entries of those images carry the depth prior.
-    """
-    rng = rng or np.random.default_rng(0)
-    n = len(mapping_indices)
-    passes = int(np.clip(config.max_entries // max(1, n * config.samples_per_image), 1, config.max_passes))
-    per_image = min(config.samples_per_image, config.max_entries // max(1, n * passes))
-    feats, pixels, owners, depths = [], [], [], []
-    with progress_bar() as bar:
-        task = bar.add_task("filling training buffer", total=passes * n, info=f"{passes} passes")
-        for _ in range(passes):
-            for slot, index in enumerate(mapping_indices):
-                image, _ = images.image(index)
-                height, width = image.shape[:2]
-                affine, size = _augmentation(rng, width, height, config)
-                augmented = _jitter(_warp(image, affine, size), rng, config.photometric)
-                fmap = images.encode(augmented)  # (C, h, w)
-                rows, cols = fmap.shape[1:]
-                centres = cell_centers(rows, cols, images.encoder.stride)  # augmented pixels
-                inverse = cv2.invertAffineTransform(affine)
-                original = centres @ inverse[:, :2].T + inverse[:, 2]
-                margin = images.encoder.stride / 2
-                inside = np.flatnonzero(
-                    (original[:, 0] >= margin) & (original[:, 0] <= width - margin)
-                    & (original[:, 1] >= margin) & (original[:, 1] <= height - margin)
-                )
-                pick = rng.choice(inside, size=min(per_image, len(inside)), replace=False)
-                feats.append(fmap.flatten(1).T[torch.from_numpy(pick)].to("cpu", torch.float16))
-                pixels.append(original[pick].astype(np.float32))
-                owners.append(np.full(len(pick), slot, dtype=np.int64))
-                if depth_maps is not None:
-                    depth = np.full(len(pick), np.nan, dtype=np.float32)
-                    if index in depth_maps:
-                        px = np.clip(original[pick].astype(int), 0, [width - 1, height - 1])
-                        depth = depth_maps[index][px[:, 1], px[:, 0]].astype(np.float32)
-                        depth[~(depth > 0)] = np.nan
-                    depths.append(depth)
-                bar.advance(task)
-    return TrainingBuffer(
-        features=torch.cat(feats),
-        pixels=torch.from_numpy(np.concatenate(pixels)),
-        image_index=torch.from_numpy(np.concatenate(owners)),
-        depth=torch.from_numpy(np.concatenate(depths)) if depth_maps is not None else None,
-    )
+    """Fill a buffer once from the mapping images (see `TrainingBufferCache.build`)."""
+    return TrainingBufferCache(images, config, seed).build(mapping_indices, depth_maps)

@@ -6,7 +6,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional, Union
+from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
 import torch
@@ -140,30 +140,62 @@ class Relocalize:
                       f"(encoding excluded); poses: {self.output}")
 
 
+@dataclass
+class Reconstruct:
+    """Pose an unordered folder of images with ACE0 (no pose priors, no network access)."""
+
+    images: Path
+    """Folder of images (jpg, png, bmp, tif), not searched recursively."""
+    output: Path
+    """Folder for transforms.json, poses.txt, scene_model.pt, point_cloud.ply, cameras.ply, reconstruction.png."""
+    preset: Literal["cpu", "paper"] = "cpu"
+    """cpu: 256-wide head, ~5x shorter schedules, 3 seeds; paper: the published settings."""
+    focal: Optional[float] = None
+    """Initial focal length in pixels (default: 70% of the image diagonal), refined unless --fixed-focal."""
+    fixed_focal: bool = False
+    """Keep the focal length fixed."""
+    max_images: Optional[int] = None
+    """Use at most this many images, spread evenly over the sorted names."""
+    depth_prior: Literal["two-view", "constant"] = "two-view"
+    """Seed depth: triangulation with the best-matching partner image, or a constant depth."""
+    device: str = default_device()
+    """Torch device (cuda if available, else cpu)."""
+    seed: int = 0
+    """Random seed: the same seed gives the same result."""
+    init_from: Optional[Path] = None
+    """Start from given poses: a COLMAP sparse model folder or a transforms.json; other images are registered onto it."""
+    refine_only: bool = False
+    """With --init-from: refine the given poses, add no other images."""
+    resume: bool = False
+    """Continue a killed run from its last finished round."""
+    overwrite: bool = False
+    """Allow writing into a non-empty output folder."""
+    skip_corrupt: bool = False
+    """Leave out unreadable images instead of stopping."""
+
+    def main(self) -> None:
+        from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
+
+        if self.refine_only and self.init_from is None:
+            raise Ace0Error("--refine-only needs --init-from with the poses to refine")
+        config = ReconstructionConfig(preset=self.preset, focal=self.focal, fixed_focal=self.fixed_focal,
+                                      max_images=self.max_images, device=check_device(self.device), seed=self.seed,
+                                      depth_prior=self.depth_prior, skip_corrupt=self.skip_corrupt)
+        run_reconstruction(self.images, self.output, config, init_from=self.init_from, refine_only=self.refine_only,
+                           resume=self.resume, overwrite=self.overwrite)
+
+
 Commands = Union[
-    tyro.conf.subcommand(name="map")[Map],
-    tyro.conf.subcommand(name="relocalize")[Relocalize],
+    Annotated[Map, tyro.conf.subcommand(name="map")],
+    Annotated[Relocalize, tyro.conf.subcommand(name="relocalize")],
+    Annotated[Reconstruct, tyro.conf.subcommand(name="reconstruct")],
 ]
-
-
-def _register_reconstruct() -> type:
-    from ace0_core.reconstruct import Reconstruct
-
-    return Union[Commands, tyro.conf.subcommand(name="reconstruct")[Reconstruct]]  # type: ignore[return-value]
 
 
 @exit_on_user_error
 def entrypoint() -> None:
     """Console entry point of `ace0`."""
-    command = tyro.cli(_all_commands())
-    command.main()
-
-
-def _all_commands():
-    try:
-        return _register_reconstruct()
-    except ImportError:
-        return Commands
+    tyro.cli(Commands).main()
 
 
 if __name__ == "__main__":

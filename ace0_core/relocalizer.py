@@ -82,7 +82,7 @@ def map_scene(
         raise Ace0Error(f"{len(missing)} images have no pose (e.g. {missing[0]}): add them to the pose file or remove them")
     images = EncodedImages(collection, make_encoder("xfeat", device), device)
     indices = list(range(len(collection)))
-    buffer = build_training_buffer(images, indices, preset.buffer, np.random.default_rng(seed))
+    buffer = build_training_buffer(images, indices, preset.buffer, seed)
     c2w = np.stack([poses[n] for n in collection.names])
     intrinsics = np.stack([images.intrinsics(i).vector for i in indices])
     head = SceneCoordinateHead(preset.head, mean=torch.tensor(c2w[:, :3, 3].mean(0), dtype=torch.float32))

@@ -1,0 +1,61 @@
+"""The state between ACE0 rounds, saved after each round so a killed run resumes."""
+
+from __future__ import annotations
+
+import io
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ace0_core.head import HeadConfig, SceneCoordinateHead
+from ace0_core.io import atomic_write_bytes
+
+STATE_DIR = "state"
+
+
+@dataclass
+class LoopState:
+    """Everything the next round needs: the head, poses, confidences and the focal scale."""
+
+    round: int
+    """The last finished round (0 = seed)."""
+    head: SceneCoordinateHead
+    poses: np.ndarray
+    """(N, 4, 4) camera-to-world from the last registration (identity if never registered)."""
+    inliers: np.ndarray
+    """(N,) inlier counts of the last registration."""
+    registered: np.ndarray
+    """(N,) bool."""
+    joined_round: np.ndarray
+    """(N,) int, -1 if never registered."""
+    focal_alpha: float = 0.0
+    """The focal refiner's alpha, carried between rounds."""
+    prior_depth: float = 3.0
+    """Depth invalid predictions are pulled to (scene units)."""
+    stats: list[dict] = field(default_factory=list)
+    """Per-round statistics."""
+
+    def save(self, folder: Path) -> Path:
+        """Write `folder/state/round_XXX.pt` atomically."""
+        path = Path(folder) / STATE_DIR / f"round_{self.round:03d}.pt"
+        blob = {k: getattr(self, k) for k in ("round", "poses", "inliers", "registered", "joined_round",
+                                             "focal_alpha", "prior_depth", "stats")}
+        blob["head_config"] = asdict(self.head.config)
+        blob["head"] = self.head.state_dict()
+        buf = io.BytesIO()
+        torch.save(blob, buf)
+        atomic_write_bytes(path, buf.getvalue())
+        return path
+
+    @classmethod
+    def latest(cls, folder: Path) -> "LoopState | None":
+        """The last saved state in `folder`, or None."""
+        files = sorted((Path(folder) / STATE_DIR).glob("round_*.pt"))
+        if not files:
+            return None
+        blob = torch.load(files[-1], map_location="cpu", weights_only=False)
+        head = SceneCoordinateHead(HeadConfig(**blob.pop("head_config")))
+        head.load_state_dict(blob.pop("head"))
+        return cls(head=head, **blob)

@@ -1,0 +1,233 @@
+"""ACE0: pose an unordered image collection by incremental learning of a relocalizer.
+
+The loop of the paper's Fig. 2, stage by stage:
+
+    seed        one image at the identity pose + a depth prior        (seed.py)
+    repeat:
+      map       train the head on the registered images, refining    (buffer.py, mapping.py)
+                their poses and the shared focal length
+      register  relocalize every image with RANSAC-PnP               (registration.py)
+    until all images register or fewer than 1% more join
+    refit       map once more from scratch, then register all         (mapping.py, registration.py)
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ace0_core.buffer import TrainingBufferCache
+from ace0_core.checkpoint import STATE_DIR, LoopState
+from ace0_core.console import CONSOLE
+from ace0_core.encoder import make_encoder
+from ace0_core.errors import Ace0Error
+from ace0_core.features import EncodedImages
+from ace0_core.head import SceneCoordinateHead
+from ace0_core.images import ImageCollection, load_image_collection, with_cameras
+from ace0_core.io import read_poses
+from ace0_core.mapping import MappingResult, train_scene_model
+from ace0_core.outputs import scene_point_cloud, write_reconstruction
+from ace0_core.presets import PRESETS, EnginePreset
+from ace0_core.refiners import FocalRefiner
+from ace0_core.registration import RegistrationResult, register_images
+from ace0_core.relocalizer import SceneModel, mapping_prior_depth
+from ace0_core.result import Reconstruction
+from ace0_core.seed import DEPTH_PRIORS, DepthPrior
+
+
+@dataclass(frozen=True)
+class ReconstructionConfig:
+    """Settings of an ACE0 reconstruction."""
+
+    preset: Literal["cpu", "paper"] = "cpu"
+    """cpu: 256-wide head, ~5x shorter schedules, 3 seeds; paper: the published settings."""
+    focal: Optional[float] = None
+    """Initial focal length in pixels of the original images (default: 70% of the diagonal)."""
+    fixed_focal: bool = False
+    """Keep the focal length fixed instead of refining it."""
+    max_images: Optional[int] = None
+    """Use at most this many images, spread evenly over the sorted names."""
+    device: str = "cpu"
+    """Torch device."""
+    seed: int = 0
+    """Random seed: the same seed gives the same result."""
+    depth_prior: Literal["two-view", "constant"] = "two-view"
+    """Seed depth: two-view triangulation with the best-matching partner, or a constant depth."""
+    num_seeds: Optional[int] = None
+    """Seed images to try (default: 3 for cpu, 5 for paper)."""
+    short_side: int = 480
+    """Images are resized so their shorter side has this many pixels for the network."""
+    max_rounds: int = 50
+    """Safety cap on mapping/registration rounds."""
+    skip_corrupt: bool = False
+    """Leave out unreadable images instead of stopping."""
+
+    @property
+    def engine(self) -> EnginePreset:
+        return PRESETS[self.preset]
+
+
+def _collection(images, config: ReconstructionConfig, init_frames) -> ImageCollection:
+    collection = load_image_collection(images, short_side=config.short_side, focal=config.focal,
+                                       skip_corrupt=config.skip_corrupt)
+    if config.max_images is not None and len(collection) > config.max_images:
+        keep = np.linspace(0, len(collection) - 1, config.max_images).round().astype(int)
+        collection = load_image_collection([collection.paths[i] for i in keep], short_side=config.short_side,
+                                           focal=config.focal)
+    if init_frames:
+        collection = with_cameras(collection, {f.name: f.intrinsics for f in init_frames})
+    return collection
+
+
+def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, description) -> MappingResult:
+    mapping = np.flatnonzero(state.registered)
+    buffer = buffers.build(list(mapping))
+    intrinsics = np.stack([images.intrinsics(int(i)).vector for i in mapping])
+    result = train_scene_model(buffer, state.poses[mapping], intrinsics, mapping_cfg, head=head,
+                               focal_refiner=focal, prior_depth=state.prior_depth, device=config.device,
+                               description=description)
+    state.focal_alpha = float(focal.alpha)
+    return result
+
+
+def _register(head, images, state: LoopState, config, focal_scale: float, round_: int,
+              indices=None) -> RegistrationResult:
+    indices = np.arange(len(images)) if indices is None else np.asarray(indices)
+    reg = register_images(head, images, indices, focal_scale, config.engine.registration,
+                          description=f"round {round_}: registering")
+    state.poses[indices] = reg.poses
+    state.inliers[indices] = reg.inliers
+    state.registered[indices] = reg.registered
+    new = indices[reg.registered & (state.joined_round[indices] < 0)]
+    state.joined_round[new] = round_
+    return reg
+
+
+def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, prior: DepthPrior) -> LoopState:
+    """Try a few seed images; keep the one whose seed model registers the most other images."""
+    n = len(images)
+    num_seeds = config.num_seeds or (3 if config.preset == "cpu" else 5)
+    rng = np.random.default_rng(config.seed)
+    candidates = rng.permutation(n)[: min(num_seeds, n)]
+    mapping_cfg = replace(config.engine.mapping, refine_poses=False, refine_focal=False, seed=config.seed)
+    best: LoopState | None = None
+    for trial, seed in enumerate(candidates):
+        seeded = prior(images, int(seed))
+        if seeded is None:
+            continue
+        state = LoopState(0, SceneCoordinateHead(config.engine.head), np.tile(np.eye(4), (n, 1, 1)),
+                          np.zeros(n, np.int64), np.zeros(n, bool), np.full(n, -1))
+        buffer = TrainingBufferCache(images, config.engine.buffer, config.seed).build(seeded.indices, seeded.depth_maps)
+        intrinsics = np.stack([images.intrinsics(i).vector for i in seeded.indices])
+        result = train_scene_model(buffer, seeded.poses, intrinsics, mapping_cfg,
+                                   head=SceneCoordinateHead(config.engine.head), prior_depth=state.prior_depth,
+                                   device=config.device, description=f"seed {trial + 1}/{len(candidates)}: mapping")
+        state.head = result.head
+        others = rng.permutation([i for i in range(n) if i not in seeded.indices])[:1000]
+        _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int))
+        rate = state.registered[others].mean() if len(others) else 1.0
+        CONSOLE.print(f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others")
+        state.stats.append({"round": 0, "seed": images.names[seed], "registration_rate": float(rate),
+                            "iterations": result.iterations, "seconds": result.seconds})
+        if best is None or state.registered.sum() > best.registered.sum():
+            best = state
+    if best is None or best.registered.sum() < 2:
+        raise Ace0Error("no seed image could be initialised: the images share too little overlap "
+                        "(check they show one scene), or try --depth-prior constant or another --seed")
+    return best
+
+
+def run_reconstruction(images: Path | Sequence[Path], output: Path, config: ReconstructionConfig = ReconstructionConfig(),
+                       *, init_from: Path | None = None, refine_only: bool = False, resume: bool = False,
+                       overwrite: bool = False, depth_prior: DepthPrior | None = None) -> Reconstruction:
+    """Pose the images with ACE0 and write the results into `output` (see `outputs.write_reconstruction`)."""
+    from ace0_core.cli import check_device, prepare_output_folder
+
+    check_device(config.device)
+    init_frames = read_poses(init_from) if init_from is not None else []
+    collection = _collection(images, config, init_frames)
+    output = prepare_output_folder(output, overwrite, resume)
+    encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
+    buffers = TrainingBufferCache(encoded, config.engine.buffer, config.seed)
+    n, engine = len(collection), config.engine
+    start = time.perf_counter()
+
+    state = LoopState.latest(output) if resume else None
+    if state is not None:
+        CONSOLE.print(f"resuming after round {state.round} ({int(state.registered.sum())}/{n} registered)")
+    elif init_frames:
+        state = _state_from_poses(collection, init_frames, config)
+    else:
+        if (output / STATE_DIR).exists():
+            shutil.rmtree(output / STATE_DIR)
+        state = seed_reconstruction(encoded, config, depth_prior or DEPTH_PRIORS[config.depth_prior]())
+        state.save(output)
+    focal = FocalRefiner(state.focal_alpha)
+    refine_focal = not config.fixed_focal
+    frozen = 5000 if config.preset == "paper" else engine.mapping.max_iterations // 5
+    given = replace(engine.mapping, pose_frozen_iterations=frozen) if init_frames else engine.mapping
+
+    # Neural mapping and relocalization, until no more images join.
+    while state.round < config.max_rounds and not (refine_only and state.round >= 1):
+        round_ = state.round + 1
+        before = int(state.registered.sum())
+        cfg = replace(given if round_ == 1 else engine.mapping, refine_focal=refine_focal, seed=config.seed + round_)
+        result = _map(state, encoded, buffers, config, cfg, state.head, focal, f"round {round_}: mapping {before} images")
+        state.head = result.head
+        _register(result.head, encoded, state, config, float(focal()), round_,
+                  np.flatnonzero(state.registered) if refine_only else None)
+        after = int(state.registered.sum())
+        state.round = round_
+        state.stats.append({"round": round_, "mapped": before, "registered": after, "iterations": result.iterations,
+                            "seconds": result.seconds, "focal_scale": float(focal())})
+        state.save(output)
+        CONSOLE.print(f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{float(focal()):.3f}")
+        if after == n or refine_only or after < before * 1.01:
+            break
+
+    # Final refit from scratch with the standard schedule, pose refiner frozen at first.
+    refit_cfg = replace(engine.mapping, pose_frozen_iterations=frozen, refine_focal=refine_focal, seed=config.seed + 1000)
+    head = SceneCoordinateHead(engine.head, mean=torch.tensor(state.poses[state.registered, :3, 3].mean(0), dtype=torch.float32))
+    result = _map(state, encoded, buffers, config, refit_cfg, head, focal, "final refit")
+    head = result.head.round_to_fp16()
+    final = _register(head, encoded, state, config, float(focal()), state.round + 1,
+                      np.flatnonzero(state.registered) if refine_only else None)
+    reliable = np.zeros(n, bool)
+    reliable[final.indices] = final.reliable
+    state.stats.append({"round": "refit", "registered": int(state.registered.sum()), "reliable": int(reliable.sum()),
+                        "iterations": result.iterations, "seconds": result.seconds, "focal_scale": float(focal())})
+    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), state.poses, float(focal()))
+    rec = Reconstruction(
+        names=collection.names, paths=list(collection.paths), poses=state.poses,
+        intrinsics=[collection.intrinsics(i).with_focal_scale(float(focal())) for i in range(n)],
+        confidence=state.inliers.astype(float), registered=state.registered.copy(), reliable=reliable,
+        joined_round=state.joined_round.copy(), points=points, colors=colors, rounds=state.stats,
+    )
+    k = encoded.intrinsics(0).with_focal_scale(float(focal()))
+    SceneModel(head, encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(output)
+    write_reconstruction(rec, output)
+    encoded.cache.close()
+    CONSOLE.print(f"ACE0: {int(rec.registered.sum())}/{n} registered, {int(reliable.sum())} reliable, "
+                  f"focal {rec.intrinsics[0].fx:.1f} px, {time.perf_counter() - start:.0f} s; results in {output}")
+    return rec
+
+
+def _state_from_poses(collection: ImageCollection, frames, config: ReconstructionConfig) -> LoopState:
+    """Round 0 from given poses (a COLMAP model or transforms.json): those images are registered."""
+    by_name = {f.name: f for f in frames}
+    n = len(collection)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    registered = np.array([name in by_name for name in collection.names])
+    if registered.sum() < 2:
+        raise Ace0Error("--init-from poses fewer than 2 of the images: image file names must match the model's")
+    for i in np.flatnonzero(registered):
+        poses[i] = by_name[collection.names[i]].c2w
+    head = SceneCoordinateHead(config.engine.head, mean=torch.tensor(poses[registered, :3, 3].mean(0), dtype=torch.float32))
+    return LoopState(0, head, poses, np.zeros(n, np.int64), registered, np.where(registered, 0, -1),
+                     prior_depth=mapping_prior_depth(poses[registered]))
