@@ -225,7 +225,7 @@ def train_scene_model(
                 cooldown_start = it
                 bar.update(task, total=min(config.max_iterations, it + config.cooldown_iterations))
             if it % 25 == 0:
-                bar.update(task, completed=it + 1, info=f"loss {float(loss):.2f} inliers {share:.0%}")
+                bar.update(task, completed=it + 1, info=f"loss {loss.item():.2f} inliers {share:.0%}")
             if cooldown_start is not None and it - cooldown_start >= config.cooldown_iterations:
                 break
     with torch.no_grad():

@@ -31,7 +31,7 @@ from ace0_core.features import EncodedImages
 from ace0_core.head import SceneCoordinateHead
 from ace0_core.images import ImageCollection, load_image_collection, with_cameras
 from ace0_core.io import read_poses
-from ace0_core.mapping import MappingResult, train_scene_model
+from ace0_core.mapping import MappingResult, scaled_schedule, train_scene_model
 from ace0_core.outputs import scene_point_cloud, write_reconstruction
 from ace0_core.presets import PRESETS, EnginePreset
 from ace0_core.refiners import FocalRefiner
@@ -67,10 +67,17 @@ class ReconstructionConfig:
     """Safety cap on mapping/registration rounds."""
     skip_corrupt: bool = False
     """Leave out unreadable images instead of stopping."""
+    schedule_scale: float = 1.0
+    """Multiply every mapping iteration count (below 1: a quicker, rougher preview)."""
+    buffer_passes: Optional[int] = None
+    """Augmented passes per image in the training buffer (default: the preset's)."""
 
     @property
     def engine(self) -> EnginePreset:
-        return PRESETS[self.preset]
+        preset = PRESETS[self.preset]
+        mapping = scaled_schedule(preset.mapping, self.schedule_scale) if self.schedule_scale != 1.0 else preset.mapping
+        buffer = replace(preset.buffer, max_passes=self.buffer_passes) if self.buffer_passes else preset.buffer
+        return replace(preset, mapping=mapping, buffer=buffer)
 
 
 def _collection(images, config: ReconstructionConfig, init_frames) -> ImageCollection:
@@ -170,7 +177,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
         state.save(output)
     focal = FocalRefiner(state.focal_alpha)
     refine_focal = not config.fixed_focal
-    frozen = 5000 if config.preset == "paper" else engine.mapping.max_iterations // 5
+    frozen = engine.mapping.max_iterations // 5
     given = replace(engine.mapping, pose_frozen_iterations=frozen) if init_frames else engine.mapping
 
     # Neural mapping and relocalization, until no more images join.

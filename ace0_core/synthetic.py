@@ -173,8 +173,10 @@ def _face_texture(rng: np.random.Generator, width: int, height: int, brightness:
     draw = ImageDraw.Draw(canvas)
 
     # Large shapes first so that small ones stay visible on top of them.
-    count = max(8, width * height // 500)
-    radii = np.sort(np.exp(rng.uniform(np.log(2.0), np.log(40.0), count)))[::-1]
+    # Shapes a few pixels to a few dozen across in the rendered views: structure at the scale
+    # of the encoder's 8-pixel cells, not clutter finer than them.
+    count = max(8, width * height // 1500)
+    radii = np.sort(np.exp(rng.uniform(np.log(4.0), np.log(50.0), count)))[::-1]
     for r in radii:
         cx, cy = rng.uniform(-r, width + r), rng.uniform(-r, height + r)
         kind = rng.integers(0, 5)
@@ -200,7 +202,7 @@ def _face_texture(rng: np.random.Generator, width: int, height: int, brightness:
 
     texture = np.asarray(canvas, dtype=np.float32) / 255.0
     # Fine noise over the shapes leaves no flat patch, even inside the largest disc.
-    for cell, amplitude in ((8, 0.1), (3, 0.06)):
+    for cell, amplitude in ((8, 0.08), (3, 0.03)):
         noise = _upsampled_noise(rng, width, height, cell)
         # Half of it shared by the channels, so it shows in grey too.
         texture = texture + amplitude * (noise + noise.mean(axis=2, keepdims=True))

@@ -1,0 +1,97 @@
+"""The scene coordinate engine (supervised ACE) on a synthetic scene with known poses."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from ace0_core.encoder import make_encoder
+from ace0_core.errors import Ace0Error
+from ace0_core.evaluation import evaluate_poses
+from ace0_core.images import load_image_collection, with_cameras
+from ace0_core.mapping import scaled_schedule
+from ace0_core.presets import PRESETS
+from ace0_core.relocalizer import SceneModel, map_scene, relocalize
+from ace0_core.synthetic import make_scene, write_scene_folder
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    scene = make_scene(40, 320, 240, trajectory="orbit", seed=0, arc_deg=180)
+    folder = write_scene_folder(scene, tmp_path_factory.mktemp("engine") / "scene")
+    return scene, folder
+
+
+@pytest.fixture(scope="module")
+def trained(scene_dir):
+    scene, folder = scene_dir
+    paths = sorted((folder / "images").iterdir())
+    cams = {n: scene.intrinsics for n in scene.names}
+    train = with_cameras(load_image_collection(paths[0::2], short_side=240), cams)
+    query = with_cameras(load_image_collection(paths[1::2], short_side=240), cams)
+    preset = replace(PRESETS["cpu"], mapping=scaled_schedule(PRESETS["cpu"].mapping, 0.3),
+                     buffer=replace(PRESETS["cpu"].buffer, max_passes=6))
+    poses = dict(zip(scene.names, scene.c2w))
+    model, result = map_scene(train, poses, preset, seed=0)
+    return scene, train, query, model, result, poses
+
+
+def test_supervised_relocalization_of_held_out_frames(trained):
+    scene, train, query, model, result, poses = trained
+    reg = relocalize(model, query)
+    metrics = evaluate_poses({n: reg.poses[i] for i, n in enumerate(query.names)},
+                             {n: poses[n] for n in query.names})
+    print(metrics.summary())
+    assert reg.registered.mean() >= 0.9
+    assert metrics.share_5deg_5pct >= 0.8
+    assert metrics.median_rotation_deg < 2.0
+
+
+def test_noise_image_gets_low_confidence(trained, tmp_path):
+    from PIL import Image
+
+    scene, train, query, model, *_ = trained
+    rng = np.random.default_rng(0)
+    for name in ("noise_a.png", "noise_b.png"):
+        Image.fromarray(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)).save(tmp_path / name)
+    noise = with_cameras(load_image_collection(tmp_path, short_side=240), {n: scene.intrinsics for n in ("noise_a.png", "noise_b.png")})
+    reg = relocalize(model, noise)
+    good = relocalize(model, query, indices=[0])
+    assert not reg.registered.any()
+    assert reg.inliers.max() < 0.25 * good.inliers[0]
+
+
+def test_save_load_gives_identical_predictions(trained, tmp_path):
+    _, train, _, model, *_ = trained
+    model.save(tmp_path)
+    loaded = SceneModel.load(tmp_path)
+    feats = torch.randn(500, 64)
+    with torch.no_grad():
+        np.testing.assert_array_equal(model.head(feats).numpy(), loaded.head(feats).numpy())
+    assert loaded.focal_per_height == model.focal_per_height and loaded.encoder == "xfeat"
+
+
+def test_unreadable_model_is_a_clear_error(tmp_path):
+    with pytest.raises(Ace0Error, match="no scene model"):
+        SceneModel.load(tmp_path)
+    (tmp_path / "scene_model.pt").write_bytes(b"junk")
+    with pytest.raises(Ace0Error, match="not a readable"):
+        SceneModel.load(tmp_path)
+
+
+def test_images_without_pose_are_refused(scene_dir):
+    scene, folder = scene_dir
+    collection = load_image_collection(folder / "images", short_side=240)
+    with pytest.raises(Ace0Error, match="have no pose"):
+        map_scene(collection, {scene.names[0]: scene.c2w[0]}, PRESETS["cpu"])
+
+
+def test_encoder_is_frozen_and_gives_unit_features():
+    enc = make_encoder()
+    out = enc(torch.rand(1, 3, 64, 96))
+    assert out.shape == (1, 64, 8, 12)
+    torch.testing.assert_close(out.norm(dim=1), torch.ones(1, 8, 12))
+    assert not any(p.requires_grad for p in enc.parameters())
+    enc.train()
+    assert not enc.net.training

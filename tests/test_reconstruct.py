@@ -1,0 +1,126 @@
+"""ACE0 from unposed images on a synthetic scene: accuracy, outputs, resume, bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import ace0_core.reconstruct as reconstruct_module
+from ace0_core.errors import Ace0Error
+from ace0_core.evaluation import evaluate_poses
+from ace0_core.geometry import parse_pose_line
+from ace0_core.io import read_transforms
+from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
+from ace0_core.synthetic import make_scene, write_scene_folder
+
+# Small and short: CI runs this on two CPU cores.
+QUICK = ReconstructionConfig(short_side=240, schedule_scale=0.3, buffer_passes=4, num_seeds=2, max_rounds=6)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    scene = make_scene(24, 320, 240, trajectory="orbit", seed=1, arc_deg=120, shuffle=True)
+    return scene, write_scene_folder(scene, tmp_path_factory.mktemp("recon") / "scene")
+
+
+@pytest.fixture(scope="module")
+def reconstruction(scene, tmp_path_factory):
+    _, folder = scene
+    out = tmp_path_factory.mktemp("recon") / "out"
+    return run_reconstruction(folder / "images", out, QUICK), out
+
+
+def test_poses_match_the_truth_after_similarity_alignment(scene, reconstruction):
+    truth, _ = scene
+    rec, _ = reconstruction
+    est = {n: rec.poses[i] for i, n in enumerate(rec.names) if rec.registered[i]}
+    metrics = evaluate_poses(est, dict(zip(truth.names, truth.c2w)))
+    print(metrics.summary())
+    assert metrics.registration_rate >= 0.9
+    assert metrics.median_rotation_deg < 2.0
+    assert metrics.median_centre_error < 0.02
+
+
+def test_outputs_are_written_and_consistent(reconstruction):
+    rec, out = reconstruction
+    for name in ("transforms.json", "poses.txt", "scene_model.pt", "point_cloud.ply", "cameras.ply",
+                 "reconstruction.png", "stats.json"):
+        assert (out / name).is_file(), name
+    frames = {f.name: f for f in read_transforms(out / "transforms.json")}
+    assert set(frames) == set(rec.names)  # every input image is listed
+    for i, name in enumerate(rec.names):
+        np.testing.assert_allclose(frames[name].c2w, rec.poses[i], atol=1e-9)
+        assert frames[name].extra["round"] == rec.joined_round[i]
+        assert frames[name].confidence == rec.confidence[i]
+    lines = (out / "poses.txt").read_text().splitlines()
+    name, pose, focal, conf = parse_pose_line(lines[0])
+    np.testing.assert_allclose(pose, rec.poses[rec.names.index(name)], atol=1e-6)
+    assert focal == pytest.approx(rec.intrinsics[0].fx, rel=1e-6)
+    assert (out / "point_cloud.ply").read_bytes().startswith(b"ply") and len(rec.points) > 100
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["registered"] == int(rec.registered.sum()) and stats["rounds"][0]["round"] == 0
+
+
+def test_resume_after_a_crash_gives_the_same_poses(scene, tmp_path, monkeypatch):
+    _, folder = scene
+    config = ReconstructionConfig(short_side=240, schedule_scale=0.15, buffer_passes=2, num_seeds=1, max_rounds=2)
+    full = run_reconstruction(folder / "images", tmp_path / "full", config)
+
+    real_register = reconstruct_module._register
+    calls = {"n": 0}
+
+    def crash_in_round_two(*args, **kwargs):
+        if args[5] == 2:  # the round being registered
+            raise KeyboardInterrupt("simulated crash")
+        calls["n"] += 1
+        return real_register(*args, **kwargs)
+
+    monkeypatch.setattr(reconstruct_module, "_register", crash_in_round_two)
+    with pytest.raises(KeyboardInterrupt):
+        run_reconstruction(folder / "images", tmp_path / "crashed", config)
+    monkeypatch.setattr(reconstruct_module, "_register", real_register)
+    assert (tmp_path / "crashed" / "state" / "round_001.pt").is_file()
+    resumed = run_reconstruction(folder / "images", tmp_path / "crashed", config, resume=True)
+    np.testing.assert_allclose(resumed.poses, full.poses, atol=1e-6)
+    np.testing.assert_array_equal(resumed.registered, full.registered)
+
+
+def test_bad_input_gives_one_line_errors(scene, tmp_path):
+    _, folder = scene
+    single = tmp_path / "single"
+    single.mkdir()
+    (single / "a.png").write_bytes((folder / "images" / sorted(p.name for p in (folder / "images").iterdir())[0]).read_bytes())
+    with pytest.raises(Ace0Error, match="at least 2|only 1"):
+        run_reconstruction(single, tmp_path / "o1", QUICK)
+    full = tmp_path / "full"
+    full.mkdir()
+    (full / "keep.txt").write_text("user data")
+    with pytest.raises(Ace0Error, match="not empty"):
+        run_reconstruction(folder / "images", full, QUICK)
+    assert (full / "keep.txt").read_text() == "user data"
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(Ace0Error, match="not a folder|cannot create"):
+        run_reconstruction(folder / "images", blocker / "out", QUICK)
+
+
+def test_no_overlap_is_a_clear_error(tmp_path):
+    rng = np.random.default_rng(0)
+    from PIL import Image
+
+    images = tmp_path / "noise"
+    images.mkdir()
+    for i in range(4):
+        Image.fromarray(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)).save(images / f"{i}.png")
+    with pytest.raises(Ace0Error, match="overlap"):
+        run_reconstruction(images, tmp_path / "out", QUICK)
+
+
+def test_cli_prints_one_line_without_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "ace0_core.cli", "reconstruct", "--images", str(tmp_path / "missing"),
+                           "--output", str(tmp_path / "out")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "does not exist" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
