@@ -59,7 +59,7 @@ class Map:
     output: Path
     """Model folder to write (scene_model.pt)."""
     preset: Literal["cpu", "paper"] = "cpu"
-    """cpu: 256-wide head and a ~5x shorter schedule (minutes on a CPU); paper: the published settings."""
+    """cpu: 256-wide head and a 10x shorter schedule (minutes on a CPU); paper: the published settings."""
     device: str = default_device()
     """Torch device (cuda if available, else cpu)."""
     seed: int = 0
@@ -149,7 +149,7 @@ class Reconstruct:
     output: Path
     """Folder for transforms.json, poses.txt, scene_model.pt, point_cloud.ply, cameras.ply, reconstruction.png."""
     preset: Literal["cpu", "paper"] = "cpu"
-    """cpu: 256-wide head, ~5x shorter schedules, 3 seeds; paper: the published settings."""
+    """cpu: 256-wide head, 10x shorter schedules, 3 seeds; paper: the published settings."""
     focal: Optional[float] = None
     """Initial focal length in pixels (default: 70% of the image diagonal), refined unless --fixed-focal."""
     fixed_focal: bool = False

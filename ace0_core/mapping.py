@@ -79,8 +79,8 @@ class MappingConfig:
 MAPPING_PRESETS = {
     # The paper's schedule.
     "paper": MappingConfig(),
-    # A CPU schedule: same shape, about 5x shorter.
-    "cpu": MappingConfig(warmup_iterations=300, max_iterations=5000, cooldown_iterations=700,
+    # A CPU schedule: same shape, 10x shorter cap (a round is 1200-2500 iterations).
+    "cpu": MappingConfig(warmup_iterations=300, max_iterations=2500, cooldown_iterations=700,
                          min_iterations=500, early_stop_patience=50),
 }
 
@@ -221,7 +221,9 @@ def train_scene_model(
             share = float(((err < config.early_stop_px) & valid).float().mean())
             shares.append(share)
             streak = streak + 1 if share > config.early_stop_share else 0
-            if cooldown_start is None and it >= config.min_iterations and streak >= config.early_stop_patience:
+            converged = it >= config.min_iterations and streak >= config.early_stop_patience
+            # Without early stopping the cool-down still ends the schedule at the cap.
+            if cooldown_start is None and (converged or it >= config.max_iterations - config.cooldown_iterations):
                 cooldown_start = it
                 bar.update(task, total=min(config.max_iterations, it + config.cooldown_iterations))
             if it % 25 == 0:

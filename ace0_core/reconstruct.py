@@ -46,7 +46,7 @@ class ReconstructionConfig:
     """Settings of an ACE0 reconstruction."""
 
     preset: Literal["cpu", "paper"] = "cpu"
-    """cpu: 256-wide head, ~5x shorter schedules, 3 seeds; paper: the published settings."""
+    """cpu: 256-wide head, 10x shorter schedules, 3 seeds; paper: the published settings."""
     focal: Optional[float] = None
     """Initial focal length in pixels of the original images (default: 70% of the diagonal)."""
     fixed_focal: bool = False

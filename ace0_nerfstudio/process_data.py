@@ -94,12 +94,8 @@ class ProcessAce0:
         """Validate every input, reconstruct, then write the dataset and print a summary."""
         start = time.perf_counter()
         is_video, posed_names = self._check_inputs()
-        try:
-            from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
-        except ModuleNotFoundError as err:
-            if err.name != "ace0_core.reconstruct":
-                raise
-            raise Ace0Error("the ACE0 reconstruction (ace0_core.reconstruct) is not installed yet: update ace0-nerfstudio") from err
+        from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
+
         output_dir = self.output_dir
         images: Path | list[Path] = (
             extract_video_frames(self.data, output_dir / VIDEO_FRAMES_FOLDER, self.fps) if is_video else self.data
