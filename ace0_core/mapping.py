@@ -154,7 +154,7 @@ def train_scene_model(
     refine_poses = config.refine_poses and len(poses0) > 1
     k = torch.as_tensor(intrinsics, dtype=torch.float32, device=device)
 
-    opt = torch.optim.AdamW(head.parameters(), lr=config.lr_min, weight_decay=config.weight_decay)
+    opt = torch.optim.AdamW(head.parameters(), lr=config.lr_min, weight_decay=config.weight_decay, foreach=True)
     pose_opt = torch.optim.AdamW(pose_refiner.parameters(), lr=config.pose_lr, weight_decay=config.pose_weight_decay)
     focal_opt = torch.optim.AdamW(focal_refiner.parameters(), lr=config.focal_lr, weight_decay=config.pose_weight_decay)
     autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if config.mixed_precision

@@ -1,9 +1,10 @@
 """Synthetic scenes with exactly known cameras, for the tests of every stage.
 
 The world is a closed, axis-aligned room (world z up, floor at z = 0) with a few axis-aligned
-boxes standing on its floor. Every face carries its own procedural texture: multi-octave colour
-value noise under thousands of random discs, polygons and line segments at several scales, with
-fine noise over everything, so that no patch of an image is flat or a copy of another. Images
+boxes standing on its floor. Every face carries its own texture: a mosaic of randomly cropped,
+flipped and tinted tiles of natural photographs (bundled with scikit-image), with random discs,
+polygons and lines over them and a little fine noise, so that images have the uneven statistics
+of real scenes and no patch is a copy of another. Images
 are rendered by casting one ray per pixel against the boxes' slabs in numpy, so poses,
 intrinsics and per-pixel depth are exact.
 
@@ -164,47 +165,76 @@ def _random_colour(rng: np.random.Generator) -> tuple[int, int, int]:
     return tuple(int(c) for c in rng.integers(24, 256, 3))
 
 
+# Natural photographs bundled with scikit-image (public domain / CC0), loaded at run time:
+# their non-uniform statistics (objects, edges, flat and busy parts) behave like real scenes,
+# where procedural noise looks alike everywhere and lets a regressor hallucinate geometry.
+_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "retina",
+           "immunohistochemistry", "brick", "grass", "gravel", "coins",
+           "camera", "page", "text", "moon", "cell", "colorwheel")
+
+
+@functools.lru_cache(maxsize=1)
+def _photos() -> tuple[np.ndarray, ...]:
+    import skimage.data
+
+    out = []
+    for name in _PHOTOS:
+        image = np.asarray(getattr(skimage.data, name)(), dtype=np.float32)
+        image = image / 255.0 if image.max() > 1.5 else image
+        if image.ndim == 2:
+            image = np.repeat(image[..., None], 3, axis=2)
+        out.append(np.ascontiguousarray(image[..., :3]))
+    return tuple(out)
+
+
 def _face_texture(rng: np.random.Generator, width: int, height: int, brightness: float) -> np.ndarray:
-    """One face's texture (height, width, 3) float32 in [0, 1]: noise, shapes, fine noise."""
-    base = rng.uniform(0.25, 0.75, 3).astype(np.float32)
-    for cell, amplitude in ((96, 0.22), (40, 0.16), (16, 0.12)):
-        base = base + amplitude * _upsampled_noise(rng, width, height, cell)
+    """One face's texture (height, width, 3) float32 in [0, 1]: photo mosaic, shapes, fine noise."""
+    photos = _photos()
+    base = np.empty((height, width, 3), np.float32)
+    # Tiles of different photos, each a random crop, flip and tint: unique everywhere.
+    tile = int(rng.integers(160, 260))
+    for y0 in range(0, height, tile):
+        for x0 in range(0, width, tile):
+            h, w = min(tile, height - y0), min(tile, width - x0)
+            photo = photos[int(rng.integers(len(photos)))]
+            ph, pw = photo.shape[:2]
+            side = int(rng.integers(min(ph, pw) // 3, min(ph, pw) + 1))
+            py, px = int(rng.integers(0, ph - side + 1)), int(rng.integers(0, pw - side + 1))
+            crop = photo[py : py + side, px : px + side]
+            if rng.random() < 0.5:
+                crop = crop[:, ::-1]
+            crop = np.asarray(Image.fromarray((crop * 255).astype(np.uint8)).resize((tile, tile), Image.Resampling.BILINEAR),
+                              dtype=np.float32) / 255.0
+            tint = rng.uniform(0.6, 1.2, 3).astype(np.float32)
+            base[y0 : y0 + h, x0 : x0 + w] = np.clip(crop[:h, :w] * tint, 0, 1)
     canvas = Image.fromarray(np.clip(base * 255.0, 0, 255).astype(np.uint8))
     draw = ImageDraw.Draw(canvas)
 
-    # Large shapes first so that small ones stay visible on top of them.
-    # Shapes a few pixels to a few dozen across in the rendered views: structure at the scale
-    # of the encoder's 8-pixel cells, not clutter finer than them.
-    count = max(8, width * height // 1500)
-    radii = np.sort(np.exp(rng.uniform(np.log(4.0), np.log(50.0), count)))[::-1]
+    # A few shapes across tile borders, so no straight seams dominate.
+    count = max(4, width * height // 6000)
+    radii = np.sort(np.exp(rng.uniform(np.log(4.0), np.log(40.0), count)))[::-1]
     for r in radii:
         cx, cy = rng.uniform(-r, width + r), rng.uniform(-r, height + r)
-        kind = rng.integers(0, 5)
+        kind = rng.integers(0, 3)
         if kind == 0:
             rx, ry = r, r * rng.uniform(0.4, 1.0)
             draw.ellipse([cx - rx, cy - ry, cx + rx, cy + ry], fill=_random_colour(rng))
         elif kind == 1:
-            draw.ellipse([cx - r, cy - r, cx + r, cy + r], outline=_random_colour(rng),
-                         width=int(rng.integers(1, 4)))
-        elif kind == 2:
             corners = int(rng.integers(3, 6))
             angles = np.sort(rng.uniform(0.0, 2 * np.pi, corners))
             lengths = r * rng.uniform(0.5, 1.0, corners)
             draw.polygon([(cx + l * np.cos(a), cy + l * np.sin(a)) for a, l in zip(angles, lengths)],
                          fill=_random_colour(rng))
-        elif kind == 3:
+        else:
             a = rng.uniform(0.0, np.pi)
             dx, dy = 1.5 * r * np.cos(a), 1.5 * r * np.sin(a)
             draw.line([(cx - dx, cy - dy), (cx + dx, cy + dy)], fill=_random_colour(rng),
                       width=int(rng.integers(1, 5)))
-        else:
-            draw.rectangle([cx - r, cy - 0.6 * r, cx + r, cy + 0.6 * r], fill=_random_colour(rng))
 
     texture = np.asarray(canvas, dtype=np.float32) / 255.0
-    # Fine noise over the shapes leaves no flat patch, even inside the largest disc.
-    for cell, amplitude in ((8, 0.08), (3, 0.03)):
+    # Fine noise leaves no perfectly flat patch (the photos have some).
+    for cell, amplitude in ((8, 0.06), (3, 0.03)):
         noise = _upsampled_noise(rng, width, height, cell)
-        # Half of it shared by the channels, so it shows in grey too.
         texture = texture + amplitude * (noise + noise.mean(axis=2, keepdims=True))
     return np.clip(texture * brightness, 0.0, 1.0)
 
