@@ -39,12 +39,18 @@ class RegistrationConfig:
     """An image with more inliers is registered (joins mapping), for 4800 cells."""
     reliable_inliers: float = 1000
     """An image with more inliers has a reliable pose (used for NeRF training), for 4800 cells."""
-    scale_thresholds_with_cells: bool = True
-    """Scale both thresholds by (image cells / 4800), so portrait or small images are not penalised."""
+    scale_thresholds_with_resolution: bool = True
+    """Scale both thresholds by sqrt(image cells / 4800), i.e. with the image side.
+
+    Linear scaling with the cell count was too permissive for small images: on 320x240
+    synthetic views (1200 cells, threshold 125) a two-image seed model "registered" unseen
+    views 65-84 degrees off with 100-150 inliers, while correct poses had 260-1000. Scaling
+    with the side keeps the paper's numbers at 640x480 and asks small images for a larger
+    inlier share (250 of 1200), large ones for a smaller share (576 of fox's 6360 cells)."""
 
     def thresholds(self, num_cells: int) -> tuple[float, float]:
         """(register, reliable) inlier thresholds for an image with `num_cells` feature cells."""
-        factor = num_cells / REFERENCE_CELLS if self.scale_thresholds_with_cells else 1.0
+        factor = (num_cells / REFERENCE_CELLS) ** 0.5 if self.scale_thresholds_with_resolution else 1.0
         return self.register_inliers * factor, self.reliable_inliers * factor
 
 
