@@ -235,7 +235,7 @@ def train_scene_model(
     return MappingResult(
         head=head.eval(),
         poses=final,
-        focal_scale=float(focal_refiner()),
+        focal_scale=focal_refiner().item(),
         iterations=it + 1,
         seconds=time.perf_counter() - start,
         inlier_share=float(np.mean(shares[-100:])) if shares else 0.0,

@@ -99,7 +99,7 @@ def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, de
     result = train_scene_model(buffer, state.poses[mapping], intrinsics, mapping_cfg, head=head,
                                focal_refiner=focal, prior_depth=state.prior_depth, device=config.device,
                                description=description)
-    state.focal_alpha = float(focal.alpha)
+    state.focal_alpha = focal.alpha.item()
     return result
 
 
@@ -187,14 +187,14 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
         cfg = replace(given if round_ == 1 else engine.mapping, refine_focal=refine_focal, seed=config.seed + round_)
         result = _map(state, encoded, buffers, config, cfg, state.head, focal, f"round {round_}: mapping {before} images")
         state.head = result.head
-        _register(result.head, encoded, state, config, float(focal()), round_,
+        _register(result.head, encoded, state, config, focal().item(), round_,
                   np.flatnonzero(state.registered) if refine_only else None)
         after = int(state.registered.sum())
         state.round = round_
         state.stats.append({"round": round_, "mapped": before, "registered": after, "iterations": result.iterations,
-                            "seconds": result.seconds, "focal_scale": float(focal())})
+                            "seconds": result.seconds, "focal_scale": focal().item()})
         state.save(output)
-        CONSOLE.print(f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{float(focal()):.3f}")
+        CONSOLE.print(f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}")
         if after == n or refine_only or after < before * 1.01:
             break
 
@@ -203,20 +203,20 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     head = SceneCoordinateHead(engine.head, mean=torch.tensor(state.poses[state.registered, :3, 3].mean(0), dtype=torch.float32))
     result = _map(state, encoded, buffers, config, refit_cfg, head, focal, "final refit")
     head = result.head.round_to_fp16()
-    final = _register(head, encoded, state, config, float(focal()), state.round + 1,
+    final = _register(head, encoded, state, config, focal().item(), state.round + 1,
                       np.flatnonzero(state.registered) if refine_only else None)
     reliable = np.zeros(n, bool)
     reliable[final.indices] = final.reliable
     state.stats.append({"round": "refit", "registered": int(state.registered.sum()), "reliable": int(reliable.sum()),
-                        "iterations": result.iterations, "seconds": result.seconds, "focal_scale": float(focal())})
-    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), state.poses, float(focal()))
+                        "iterations": result.iterations, "seconds": result.seconds, "focal_scale": focal().item()})
+    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), state.poses, focal().item())
     rec = Reconstruction(
         names=collection.names, paths=list(collection.paths), poses=state.poses,
-        intrinsics=[collection.intrinsics(i).with_focal_scale(float(focal())) for i in range(n)],
+        intrinsics=[collection.intrinsics(i).with_focal_scale(focal().item()) for i in range(n)],
         confidence=state.inliers.astype(float), registered=state.registered.copy(), reliable=reliable,
         joined_round=state.joined_round.copy(), points=points, colors=colors, rounds=state.stats,
     )
-    k = encoded.intrinsics(0).with_focal_scale(float(focal()))
+    k = encoded.intrinsics(0).with_focal_scale(focal().item())
     SceneModel(head, encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(output)
     write_reconstruction(rec, output)
     encoded.cache.close()

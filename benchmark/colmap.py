@@ -1,0 +1,94 @@
+"""COLMAP through pycolmap: SIFT, exhaustive matching, incremental mapping, one SIMPLE_PINHOLE camera.
+
+`colmap` runs pycolmap's defaults. `colmap-fast` stands for the paper's faster COLMAP variant
+and uses COLMAP's own "low quality" settings (`OptionManager::ModifyForLowQuality`) for the
+steps we run: SIFT on images of at most 1000 px with at most 2048 features, and a mapper
+with half the bundle adjustment iterations (local 12, global 25), global bundle adjustment
+1.2x less often and at most 2 global refinements. Matching is exhaustive in both.
+
+Only the largest model counts. A pose's confidence is the number of 3D points its image
+observes; every registered image is reliable.
+"""
+
+from __future__ import annotations
+
+import shutil
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import pycolmap
+
+from ace0_core.io import read_colmap_model
+
+from benchmark.methods import MethodResult
+from benchmark.scenes import Scene
+
+SEED = 0
+"""COLMAP's random seed, so that a rerun gives the same model."""
+
+
+@dataclass
+class ColmapMethod:
+    """pycolmap's incremental SfM; `fast` selects the quicker settings of the module docstring."""
+
+    name: str
+    fast: bool = False
+
+    def settings(self) -> dict:
+        return {"fast": self.fast, "pycolmap": pycolmap.__version__}
+
+    def run(self, scene: Scene, workdir: Path) -> MethodResult:
+        colmap_dir = workdir / "colmap"
+        shutil.rmtree(colmap_dir, ignore_errors=True)  # an interrupted run cannot be continued
+        sparse = colmap_dir / "sparse"
+        sparse.mkdir(parents=True)
+        database = colmap_dir / "database.db"
+        image_dir = scene.folder / "images"
+
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "SIMPLE_PINHOLE"
+        extraction = pycolmap.FeatureExtractionOptions()
+        mapping = pycolmap.IncrementalPipelineOptions()
+        mapping.random_seed = SEED
+        if self.fast:
+            extraction.max_image_size = 1000
+            extraction.sift.max_num_features = 2048
+            mapping.ba_local_max_num_iterations = 12
+            mapping.ba_global_max_num_iterations = 25
+            mapping.ba_global_frames_ratio *= 1.2
+            mapping.ba_global_points_ratio *= 1.2
+            mapping.ba_global_max_refinements = 2
+
+        with _quiet_colmap():
+            pycolmap.extract_features(database, image_dir, image_names=scene.names, camera_mode=pycolmap.CameraMode.SINGLE,
+                                      reader_options=reader, extraction_options=extraction)
+            pycolmap.match_exhaustive(database)
+            models = pycolmap.incremental_mapping(database, image_dir, sparse, options=mapping)
+
+        details = {"models": len(models), "model_sizes": sorted((m.num_reg_images() for m in models.values()), reverse=True)}
+        if not models:
+            return MethodResult(self.name, scene.names, {}, {}, {}, details=details)
+        index, model = max(models.items(), key=lambda item: item[1].num_reg_images())
+        frames = read_colmap_model(sparse / str(index))
+        observed = {model.image(i).name: model.image(i).num_points3D for i in model.reg_image_ids()}
+        return MethodResult(
+            self.name, scene.names,
+            poses={f.name: f.c2w for f in frames},
+            intrinsics={f.name: f.intrinsics for f in frames},
+            reliable={f.name: True for f in frames},
+            confidence={f.name: float(observed[f.file_path]) for f in frames},
+            details={**details, "model": str(sparse / str(index)), "points3D": model.num_points3D()},
+        )
+
+
+@contextmanager
+def _quiet_colmap() -> Iterator[None]:
+    """Only COLMAP's errors reach the terminal, which the progress display shares."""
+    before = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = int(pycolmap.logging.ERROR)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = before

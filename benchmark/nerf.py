@@ -1,0 +1,387 @@
+"""View synthesis: Nerfacto trained on a method's poses, test views rendered at its own poses.
+
+The protocol (ACE0_SPEC.md, "The benchmark protocol"):
+- Training frames: the scene's training images that the method posed reliably.
+- Test frames: every test image, at the method's pose; one it did not pose gets the identity
+  pose of the method's world (and so renders poorly).
+- Train and test frames share one pose normalisation: nerfstudio's own (`auto_orient_and_center_poses`
+  with "up" and "poses", then the largest camera coordinate scaled to 1), computed here from the
+  frames the method posed, so that identity poses of unposed views do not shift it, and written
+  into one transforms.json with the split as `train_filenames` / `val_filenames` / `test_filenames`;
+  the dataparser then applies no normalisation of its own.
+- Images are resized once per scene so that their longest side is at most `max_side` pixels.
+- nerfstudio's Nerfacto model and Trainer, with camera optimisation off: it would move the
+  training cameras but not the test cameras, so test views would be rendered in a world
+  that no longer matches the training views, and it would hide the very pose errors measured.
+- Metrics per test view are Nerfacto's own (`get_image_metrics_and_images`): PSNR, SSIM and
+  torchmetrics' standard AlexNet LPIPS. LPIPS needs torchvision's ImageNet AlexNet weights;
+  where they are neither in the torch hub cache nor downloadable, LPIPS is reported as
+  unavailable with the reason, and no other weights are ever used.
+
+A run writes `metrics.json` last, holding a fingerprint of the method's result, the preset
+and the split, so a rerun with the same inputs skips it.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import io
+import json
+import math
+import os
+import time
+import warnings
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
+
+import cv2
+import numpy as np
+import torch
+from PIL import Image
+
+from ace0_core.geometry import Intrinsics, c2w_to_nerfstudio
+from ace0_core.images import read_image
+from ace0_core.io import PosedFrame, atomic_write_bytes, atomic_write_text, write_transforms
+
+from benchmark.methods import RESULT_FILE, MethodResult
+from benchmark.scenes import Scene
+
+METRICS_FILE = "metrics.json"
+TRANSFORMS_FILE = "transforms.json"
+
+
+@dataclass(frozen=True)
+class NerfPreset:
+    """How long and how big a Nerfacto to train."""
+
+    name: str
+    """The preset's name, part of the output folder's name."""
+    iterations: int
+    """Training iterations."""
+    rays_per_batch: int
+    """Training rays per iteration."""
+    max_side: int
+    """Images are resized so that their longest side is at most this many pixels."""
+    device: str
+    """nerfstudio's machine.device_type: cuda or cpu."""
+    model: dict = field(default_factory=dict)
+    """Overrides of NerfactoModelConfig fields (beyond camera optimisation off)."""
+    eval_rays_per_chunk: int = 1 << 15
+    """Rays rendered at once for a test view."""
+    threads: int | None = None
+    """torch's CPU threads while the NeRF trains and renders (None: torch's default)."""
+
+
+PRESETS: dict[str, NerfPreset | None] = {
+    "none": None,
+    "paper": NerfPreset("paper", iterations=30000, rays_per_batch=4096, max_side=640, device="cuda"),
+    # Nerfacto with a quarter of its samples per ray (64/32 proposal, 24 NeRF) and an 8-level
+    # 2^15 hash grid up to 512, at 1024 rays per batch and 320 px, on one thread: 2.5 it/s on
+    # the 2-core dev machine (fox), so 3000 iterations take 20 min and fox's 7 test renders 2 min.
+    # One thread: two gained 10% on idle cores (0.43 -> 0.39 s/it) but, with other jobs on
+    # the cores, spun: 0.54 -> 4.1 s/it at load 7.
+    "cpu-quick": NerfPreset(
+        "cpu-quick", iterations=3000, rays_per_batch=1024, max_side=320, device="cpu",
+        model={"num_proposal_samples_per_ray": (64, 32), "num_nerf_samples_per_ray": 24,
+               "num_levels": 8, "max_res": 512, "log2_hashmap_size": 15},
+        eval_rays_per_chunk=1 << 12, threads=1,
+    ),
+}
+"""`--nerf-preset` name -> preset; "none" skips view synthesis."""
+
+
+# --- the training data ------------------------------------------------------------------------
+
+def resized_images(scene: Scene, max_side: int, folder: Path) -> dict[str, Path]:
+    """Copies of the scene's images with the longest side at most `max_side` px, in `folder`.
+
+    PNG (lossless), written once per scene and resolution and shared by all methods.
+    """
+    paths = {}
+    for path in scene.images:
+        target = folder / png_name(path.name)
+        if not target.is_file():
+            image = read_image(path)
+            height, width = image.shape[:2]
+            new_width, new_height = resized_size(width, height, max_side)
+            if (new_width, new_height) != (width, height):
+                image = cv2.resize(image, (new_width, new_height), interpolation=cv2.INTER_AREA)
+            buffer = io.BytesIO()
+            Image.fromarray(image).save(buffer, format="PNG")
+            atomic_write_bytes(target, buffer.getvalue())
+        paths[path.name] = target
+    return paths
+
+
+def png_name(name: str) -> str:
+    """The file name under which an image is kept as PNG ("a.jpg" -> "a.jpg.png", "b.png" stays)."""
+    return name if name.lower().endswith(".png") else f"{name}.png"
+
+
+def resized_size(width: int, height: int, max_side: int) -> tuple[int, int]:
+    """(width, height) scaled so that the longer side is at most `max_side`, aspect kept."""
+    scale = min(1.0, max_side / max(width, height))
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
+def normalisation(c2w: np.ndarray) -> tuple[np.ndarray, float]:
+    """nerfstudio's default pose normalisation of camera-to-world poses (N, 4, 4), OpenCV axes.
+
+    Returns (T (4, 4), s): a pose P becomes T @ P with its centre then multiplied by s.
+    The rotation and centring are `auto_orient_and_center_poses(method="up", center_method="poses")`
+    and s makes the largest absolute camera coordinate 1, as `NerfstudioDataParser` does.
+    """
+    from nerfstudio.cameras.camera_utils import auto_orient_and_center_poses
+
+    poses = torch.from_numpy(c2w_to_nerfstudio(c2w)).float()  # nerfstudio computes in float32
+    oriented, transform = auto_orient_and_center_poses(poses, method="up", center_method="poses")
+    extent = float(torch.max(torch.abs(oriented[:, :3, 3])))
+    matrix = np.eye(4)
+    matrix[:3] = transform.numpy()
+    return matrix, 1.0 / extent if extent > 0 else 1.0
+
+
+def nerf_frames(scene: Scene, result: MethodResult, images: dict[str, Path], folder: Path) -> tuple[list[PosedFrame], list[str], list[str]]:
+    """The frames of the NeRF's transforms.json in `folder` -> (frames, train names, test names).
+
+    Training frames are the scene's training images that the method posed reliably; test
+    frames are all test images, with the identity pose where the method gave none. Poses
+    are normalised (see `normalisation`), intrinsics scaled to the resized images.
+    """
+    train = [name for name in scene.train if result.reliable.get(name, False)]
+    test = list(scene.test)
+    posed = [name for name in train + test if name in result.poses]
+    transform, scale = normalisation(np.stack([result.poses[name] for name in posed]))
+    # One focal for unposed views: the method's, relative to the image width.
+    focal_per_width = float(np.median([k.fx / k.width for k in result.intrinsics.values()]))
+
+    frames = []
+    for name in train + test:
+        with Image.open(images[name]) as image:
+            width, height = image.size
+        if name in result.poses:
+            intrinsics = result.intrinsics[name].resized(width, height)
+            c2w = transform @ result.poses[name]
+        else:
+            intrinsics = Intrinsics.centered(focal_per_width * width, width, height)
+            c2w = transform.copy()  # the identity pose, moved like every other pose
+        c2w[:3, 3] *= scale
+        frames.append(PosedFrame(name, os.path.relpath(images[name], folder), c2w, intrinsics,
+                                 extra={"posed": name in result.poses}))
+    return frames, train, test
+
+
+def trainer_config(preset: NerfPreset, transforms: Path, folder: Path):
+    """nerfstudio's nerfacto TrainerConfig for `preset`, on `transforms`, writing into `folder`."""
+    from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
+    from nerfstudio.configs.method_configs import method_configs
+    from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManagerConfig
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+    from benchmark.nerfacto import BenchmarkNerfactoModel
+
+    config = copy.deepcopy(method_configs["nerfacto"])
+    config.output_dir, config.experiment_name, config.timestamp = folder, "nerfstudio", "run"
+    config.max_num_iterations = preset.iterations
+    config.steps_per_save = preset.iterations
+    # No evaluation while training: the test views are rendered once, at the end.
+    config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 0
+    config.vis = "tensorboard"
+    config.machine.device_type = preset.device
+    config.logging.local_writer.enable = False
+    config.logging.profiler = "none"
+    # The in-process data manager: no worker processes to compete for a few CPU cores.
+    config.pipeline.datamanager = VanillaDataManagerConfig(
+        dataparser=NerfstudioDataParserConfig(data=transforms, downscale_factor=1, orientation_method="none",
+                                              center_method="none", auto_scale_poses=False, load_3D_points=False),
+        train_num_rays_per_batch=preset.rays_per_batch, eval_num_rays_per_batch=preset.rays_per_batch,
+    )
+    model = config.pipeline.model
+    model._target = BenchmarkNerfactoModel
+    model.camera_optimizer = CameraOptimizerConfig(mode="off")
+    model.eval_num_rays_per_chunk = preset.eval_rays_per_chunk
+    for key, value in preset.model.items():
+        setattr(model, key, value)
+    return config
+
+
+# --- training and evaluation ------------------------------------------------------------------
+
+ProgressCallback = Callable[[str, int, int], None]
+"""Called with (phase, done, total) as a NeRF trains ("train") and renders ("render")."""
+
+
+def run_view_synthesis(scene: Scene, result_folder: Path, preset: NerfPreset, folder: Path, images_folder: Path,
+                       progress: ProgressCallback | None = None) -> tuple[dict, bool]:
+    """Train Nerfacto on the poses in `result_folder/result.json` and score the test views.
+
+    Reuses `folder/metrics.json` when it was made from the same result, preset and split.
+    Returns (metrics, cached); metrics has "skipped" with a reason when there is nothing to train on.
+    """
+    result_text = (result_folder / RESULT_FILE).read_text(encoding="utf-8")
+    settings = {key: value for key, value in asdict(preset).items() if key != "threads"}  # speed only
+    fingerprint = hashlib.sha256(json.dumps([result_text, settings, scene.train, scene.test]).encode()).hexdigest()
+    marker = folder / METRICS_FILE
+    if marker.is_file():
+        data = json.loads(marker.read_text(encoding="utf-8"))
+        if data.get("fingerprint") == fingerprint:
+            return data["metrics"], True
+
+    result = MethodResult.from_json(json.loads(result_text))
+    if not any(result.reliable.get(name, False) for name in scene.train):
+        metrics = {"preset": preset.name, "skipped": "the method posed no training image reliably"}
+    else:
+        metrics = train_and_evaluate(scene, result, preset, folder, images_folder, progress)
+    atomic_write_text(marker, json.dumps({"fingerprint": fingerprint, "metrics": metrics}, indent=1, allow_nan=False) + "\n")
+    return metrics, False
+
+
+def train_and_evaluate(scene: Scene, result: MethodResult, preset: NerfPreset, folder: Path, images_folder: Path,
+                       progress: ProgressCallback | None = None) -> dict:
+    """Write the NeRF's transforms.json into `folder`, train Nerfacto, render and score the test views."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with _nerfstudio_output_to(folder / "nerfstudio.log"), _torch_threads(preset.threads):
+        from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
+
+        from benchmark.nerfacto import UnavailableLPIPS
+
+        images = resized_images(scene, preset.max_side, images_folder)
+        frames, train, test = nerf_frames(scene, result, images, folder)
+        transforms = folder / TRANSFORMS_FILE
+        files = {frame.name: frame.file_path for frame in frames}
+        write_transforms(transforms, frames, {"train_filenames": [files[n] for n in train],
+                                              "val_filenames": [files[n] for n in test],
+                                              "test_filenames": [files[n] for n in test]})
+
+        config = trainer_config(preset, transforms, folder)
+        config.save_config()
+        with _nerfstudio_writers():
+            trainer = config.setup(local_rank=0, world_size=1)
+            trainer.setup()
+            if progress is not None:
+                trainer.callbacks.append(TrainingCallback(
+                    [TrainingCallbackLocation.AFTER_TRAIN_ITERATION], lambda step: progress("train", step + 1, preset.iterations),
+                    update_every_num_iters=max(1, preset.iterations // 200)))
+            start = time.perf_counter()
+            trainer.train()
+            train_seconds = time.perf_counter() - start
+
+        start = time.perf_counter()
+        per_view = render_test_views(trainer.pipeline, {Path(files[n]).name: n for n in test}, folder / "renders", progress)
+        for name, view in per_view.items():
+            view["posed"] = name in result.poses
+        eval_seconds = time.perf_counter() - start
+        lpips_model = trainer.pipeline.model.lpips
+
+    def mean(key: str) -> float:
+        return float(np.mean([view[key] for view in per_view.values()]))
+
+    unavailable = isinstance(lpips_model, UnavailableLPIPS)
+    return {
+        "preset": preset.name,
+        "psnr": mean("psnr"),
+        "ssim": mean("ssim"),
+        "lpips": None if unavailable else mean("lpips"),
+        **({"lpips_unavailable": lpips_model.reason} if unavailable else {}),
+        "num_train": len(train),
+        "num_train_unreliable": sum(1 for n in scene.train if n in result.poses and not result.reliable[n]),
+        "num_train_unposed": sum(1 for n in scene.train if n not in result.poses),
+        "num_test": len(test),
+        "num_test_unposed": sum(1 for n in test if n not in result.poses),
+        "iterations": preset.iterations,
+        "rays_per_batch": preset.rays_per_batch,
+        "max_side": preset.max_side,
+        "device": preset.device,
+        "threads": torch.get_num_threads() if preset.threads is None else preset.threads,
+        "train_seconds": train_seconds,
+        "eval_seconds": eval_seconds,
+        "iterations_per_second": preset.iterations / train_seconds,
+        "per_view": per_view,
+    }
+
+
+@torch.no_grad()
+def render_test_views(pipeline, name_of_file: dict[str, str], renders: Path,
+                      progress: ProgressCallback | None = None) -> dict[str, dict]:
+    """Render every view of the pipeline's eval set, score it with the model's own metrics and
+    save ground truth | rendering side by side into `renders`.
+
+    name_of_file maps the file names nerfstudio loads to the scene's image names.
+    Returns image name -> {"psnr", "ssim", "lpips" (None when unavailable)}.
+    """
+    renders.mkdir(parents=True, exist_ok=True)
+    pipeline.eval()
+    datamanager = pipeline.datamanager
+    files = [Path(path).name for path in datamanager.eval_dataset.image_filenames]
+    per_view = {}
+    for camera, batch in datamanager.fixed_indices_eval_dataloader:
+        outputs = pipeline.model.get_outputs_for_camera(camera=camera)
+        scores, images = pipeline.model.get_image_metrics_and_images(outputs, batch)
+        name = name_of_file[files[int(batch["image_idx"])]]
+        _save_image(images["img"], renders / png_name(name))
+        per_view[name] = {"psnr": float(scores["psnr"]), "ssim": float(scores["ssim"]), "lpips": _finite(scores["lpips"])}
+        if progress is not None:
+            progress("render", len(per_view), len(files))
+    return per_view
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None
+
+
+def _save_image(image: torch.Tensor, path: Path) -> None:
+    """An (H, W, 3) float image in [0, 1] as a PNG, atomically."""
+    pixels = (image.detach().clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, format="PNG")
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+@contextmanager
+def _torch_threads(threads: int | None) -> Iterator[None]:
+    """torch's intra-op thread count set to `threads` (None: unchanged) while the block runs."""
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@contextmanager
+def _nerfstudio_writers() -> Iterator[None]:
+    """Close and forget the event writers a Trainer registers in nerfstudio's module-level
+    lists, so that the next NeRF of this process does not also write into this one's logs."""
+    from nerfstudio.utils import profiler, writer
+
+    try:
+        yield
+    finally:
+        for event_writer in writer.EVENT_WRITERS:
+            if hasattr(event_writer, "tb_writer"):
+                event_writer.tb_writer.close()
+        writer.EVENT_WRITERS.clear()
+        writer.EVENT_STORAGE.clear()
+        profiler.PROFILER.clear()
+
+
+@contextmanager
+def _nerfstudio_output_to(log_path: Path) -> Iterator[None]:
+    """Send nerfstudio's console output and Python warnings to a log file while a NeRF trains,
+    so that they do not tear the benchmark's progress display."""
+    from nerfstudio.utils.rich_utils import CONSOLE as NERFSTUDIO_CONSOLE
+
+    with open(log_path, "a", encoding="utf-8") as log, warnings.catch_warnings():
+        warnings.simplefilter("default")
+        warnings.showwarning = lambda message, category, filename, lineno, file=None, line=None: log.write(
+            warnings.formatwarning(message, category, filename, lineno, line))
+        before = NERFSTUDIO_CONSOLE.file
+        NERFSTUDIO_CONSOLE.file = log
+        try:
+            yield
+        finally:
+            NERFSTUDIO_CONSOLE.file = before

@@ -1,0 +1,254 @@
+"""The benchmark's report: results.json, results.md and plots (matplotlib, Agg backend).
+
+`results` is the dictionary `benchmark.cli.run_benchmark` builds:
+{"benchmark": {...settings...}, "scenes": {scene: {..., "methods": {method: entry}}}}, where an
+entry has "status" ("ok" or "failed"), "error", "seconds", "num_posed", "num_reliable",
+"poses" (`PoseMetrics.to_dict()` or None without a reference) and "nerf" (the metrics of
+`benchmark.nerf.run_view_synthesis` or None without view synthesis).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
+import numpy as np  # noqa: E402
+
+from ace0_core.evaluation import PoseMetrics  # noqa: E402
+from ace0_core.geometry import camera_centers  # noqa: E402
+from ace0_core.io import atomic_write_bytes, atomic_write_text  # noqa: E402
+
+RESULTS_JSON = "results.json"
+RESULTS_MD = "results.md"
+PLOTS = "plots"
+
+BAR_METRICS = {
+    "psnr": ("PSNR (dB)", lambda e: (e.get("nerf") or {}).get("psnr")),
+    "ssim": ("SSIM", lambda e: (e.get("nerf") or {}).get("ssim")),
+    "lpips": ("LPIPS (lower is better)", lambda e: (e.get("nerf") or {}).get("lpips")),
+    "registration_rate": ("registered (%)", lambda e: _percent((e.get("poses") or {}).get("registration_rate"))),
+    "share_5deg_5pct": ("within 5 deg / 5% (%)", lambda e: _percent((e.get("poses") or {}).get("share_5deg_5pct"))),
+    "share_2deg_2pct": ("within 2 deg / 2% (%)", lambda e: _percent((e.get("poses") or {}).get("share_2deg_2pct"))),
+    "share_5cm_5deg": ("within 5 cm / 5 deg (%)", lambda e: _percent((e.get("poses") or {}).get("share_5cm_5deg"))),
+    "median_rotation_deg": ("median rotation error (deg)", lambda e: (e.get("poses") or {}).get("median_rotation_deg")),
+    "median_centre_error": ("median centre error (% of scene size)", lambda e: _percent((e.get("poses") or {}).get("median_centre_error"))),
+    "seconds": ("method wall time (s)", lambda e: e.get("seconds")),
+}
+"""Bar chart name -> (axis label, value of a method entry or None)."""
+
+
+def _percent(value: float | None) -> float | None:
+    return None if value is None else 100.0 * value
+
+
+def write_report(results: dict, output: Path) -> None:
+    """results.json, results.md and the bar charts into `output` (trajectories are drawn as
+    the methods finish, by `plot_trajectory`)."""
+    atomic_write_text(output / RESULTS_JSON, json.dumps(results, indent=1, allow_nan=False) + "\n")
+    atomic_write_text(output / RESULTS_MD, results_markdown(results))
+    for name in BAR_METRICS:
+        plot_bars(results, name, output / PLOTS / f"{name}.png")
+
+
+# --- markdown -----------------------------------------------------------------------------------
+
+def _fmt(value: float | None, digits: int = 2, suffix: str = "") -> str:
+    return "–" if value is None or not math.isfinite(value) else f"{value:.{digits}f}{suffix}"
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "–"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(row) + " |" for row in rows)]
+
+
+def _entries(results: dict):
+    """(scene name, scene, method name, entry) for every method of every scene, in run order."""
+    for scene_name, scene in results["scenes"].items():
+        for method, entry in scene["methods"].items():
+            yield scene_name, scene, method, entry
+
+
+def _summary_cell(entry: dict, num_images: int) -> str:
+    if entry["status"] != "ok":
+        return "failed"
+    parts = []
+    nerf = entry.get("nerf")
+    if nerf and "psnr" in nerf:
+        parts.append(f"**{nerf['psnr']:.2f} dB** / {nerf['ssim']:.3f} / {_fmt(nerf['lpips'], 3)}")
+    poses = entry.get("poses")
+    if poses:
+        parts.append(f"5°/5% {100 * poses['share_5deg_5pct']:.0f}%")
+    parts.append(f"{entry['num_posed']}/{num_images} reg.")
+    parts.append(_duration(entry["seconds"]))
+    return " · ".join(parts)
+
+
+def results_markdown(results: dict) -> str:
+    """The report: a summary like the paper's (scenes x methods), then pose accuracy, view synthesis and failures."""
+    settings = results["benchmark"]
+    methods = settings["methods"]
+    lines = ["# ACE0 benchmark", "",
+             f"Methods: {', '.join(methods)}. View synthesis: {settings['nerf']}.", ""]
+
+    lines += ["## Summary", "",
+              "Nerfacto's PSNR / SSIM / LPIPS on the test views (where view synthesis ran), the share of poses within "
+              "5°/5% of the reference (where there is one), registered images and the method's wall time.", ""]
+    lines += _table(["Scene", *methods], [
+        [name, *(_summary_cell(scene["methods"][m], scene["num_images"]) if m in scene["methods"] else "–" for m in methods)]
+        for name, scene in results["scenes"].items()])
+
+    lines += ["", "## Scenes", ""]
+    lines += _table(["Scene", "Images", "Train / test", "Split", "Reference", "Metric"], [
+        [name, str(s["num_images"]), f"{s['split']['train']} / {s['split']['test']}", s["split"]["source"],
+         s["reference_source"] or ("yes" if s["reference"] else "none"), "yes" if s["metric"] else "no"]
+        for name, s in results["scenes"].items()])
+
+    pose_rows = [
+        [name, method, f"{p['num_registered']}/{p['num_reference']} ({100 * p['registration_rate']:.0f}%)",
+         _fmt(p["median_rotation_deg"]), _fmt(None if p["median_centre_error"] is None else 100 * p["median_centre_error"], 2, "%"),
+         _fmt(p["median_centre_error_abs"], 3), _fmt(100 * p["share_5deg_5pct"], 1, "%"), _fmt(100 * p["share_2deg_2pct"], 1, "%"),
+         "–" if p["share_5cm_5deg"] is None else _fmt(100 * p["share_5cm_5deg"], 1, "%"), _duration(entry["seconds"])]
+        for name, _, method, entry in _entries(results) if (p := entry.get("poses"))]
+    if pose_rows:
+        lines += ["", "## Pose accuracy", "",
+                  "Against reference.json after a robust similarity alignment; every reference frame counts, an unposed one "
+                  "as a failure. Centre errors in % of the scene size (median camera distance to the centroid) and in "
+                  "reference units; 5 cm / 5° only for metric references.", ""]
+        lines += _table(["Scene", "Method", "Registered", "Rot. (°)", "Centre", "Centre (abs)", "5°/5%", "2°/2%",
+                         "5cm/5°", "Time"], pose_rows)
+
+    nerf_rows = []
+    for name, _, method, entry in _entries(results):
+        nerf = entry.get("nerf")
+        if not nerf:
+            continue
+        if "psnr" not in nerf:
+            why = f"skipped: {nerf['skipped']}" if "skipped" in nerf else "failed"
+            nerf_rows.append([name, method, *["–"] * 5, why])
+            continue
+        nerf_rows.append([name, method, _fmt(nerf["psnr"]), _fmt(nerf["ssim"], 3), _fmt(nerf["lpips"], 3),
+                          f"{nerf['num_train']}", f"{nerf['num_test']} ({nerf['num_test_unposed']} unposed)",
+                          f"{_duration(nerf['train_seconds'] + nerf['eval_seconds'])}, {nerf['iterations_per_second']:.2f} it/s"])
+    if nerf_rows:
+        lines += ["", f"## View synthesis ({settings['nerf']})", "",
+                  "Nerfacto trained on the reliably posed training images, test views rendered at the method's own "
+                  "poses (identity where it gave none).", ""]
+        lines += _table(["Scene", "Method", "PSNR ↑", "SSIM ↑", "LPIPS ↓", "Train", "Test", "NeRF time"], nerf_rows)
+        reasons = sorted({n["lpips_unavailable"] for *_, e in _entries(results) if (n := e.get("nerf")) and "lpips_unavailable" in n})
+        lines += [""] + [f"LPIPS unavailable: {reason}" for reason in reasons]
+
+    failures = [f"- {name} / {method}: {entry['error']}" for name, _, method, entry in _entries(results)
+                if entry["status"] != "ok"]
+    failures += [f"- {name} / {method} view synthesis: {nerf['error']}" for name, _, method, entry in _entries(results)
+                 if (nerf := entry.get("nerf")) and "error" in nerf]
+    if failures:
+        lines += ["", "## Failures", "", *failures]
+    return "\n".join(lines) + "\n"
+
+
+# --- plots --------------------------------------------------------------------------------------
+
+def plot_bars(results: dict, metric: str, path: Path) -> bool:
+    """A grouped bar chart of one metric (scenes x methods); False if no method has it, and
+    then a chart of an earlier run at `path` is removed rather than left to mislead."""
+    label, value_of = BAR_METRICS[metric]
+    methods = results["benchmark"]["methods"]
+    scenes = list(results["scenes"])
+    values = np.array([[_value(value_of, results["scenes"][s]["methods"].get(m)) for m in methods] for s in scenes], dtype=float)
+    if not np.isfinite(values).any():
+        path.unlink(missing_ok=True)
+        return False
+    width = 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(max(4.0, 2.0 + 0.6 * len(scenes) * len(methods)), 3.6))
+    x = np.arange(len(scenes))
+    for j, method in enumerate(methods):
+        ax.bar(x + (j - (len(methods) - 1) / 2) * width, np.nan_to_num(values[:, j]), width, label=method)
+    ax.set_xticks(x, scenes, rotation=20, ha="right")
+    ax.set_ylabel(label)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    _save(fig, path)
+    return True
+
+
+def _value(value_of, entry: dict | None) -> float:
+    if entry is None or entry["status"] != "ok":
+        return math.nan
+    value = value_of(entry)
+    return math.nan if value is None else float(value)
+
+
+def top_view_axes(c2w: np.ndarray) -> np.ndarray:
+    """Two world axes (2, 3) that look down on cameras (N, 4, 4): orthogonal to their mean up
+    direction (-y of OpenCV cameras), the first along the centres' largest horizontal spread."""
+    up = -c2w[:, :3, 1].mean(axis=0)
+    up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-9 else np.array([0.0, 0.0, 1.0])
+    spread = camera_centers(c2w) - camera_centers(c2w).mean(axis=0)
+    spread -= np.outer(spread @ up, up)
+    first = np.linalg.eigh(spread.T @ spread)[1][:, -1]
+    first -= up * (first @ up)
+    if np.linalg.norm(first) < 1e-6:  # no horizontal spread: any horizontal axis will do
+        first = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    first /= np.linalg.norm(first)
+    return np.stack([first, np.cross(up, first)])
+
+
+def plot_trajectory(title: str, estimate: dict[str, np.ndarray], reference: dict[str, np.ndarray],
+                    metrics: PoseMetrics | None, path: Path) -> None:
+    """Top view of the camera centres: reference (black) and the estimate aligned onto it by
+    the similarity of `metrics` (coloured), with a red line from each estimate to its reference.
+
+    Without a reference or an alignment (`metrics` None), the estimate is drawn alone in its own world.
+    """
+    fig, ax = plt.subplots(figsize=(5.5, 5.0))
+    if reference and metrics is not None:
+        names = sorted(reference)
+        ref = np.stack([reference[n] for n in names])
+        axes = top_view_axes(ref)
+        ref_xy = camera_centers(ref) @ axes.T
+        ax.plot(ref_xy[:, 0], ref_xy[:, 1], "-", color="0.75", lw=0.8, zorder=1)
+        ax.scatter(ref_xy[:, 0], ref_xy[:, 1], s=10, c="k", label="reference", zorder=2)
+        posed = sorted(estimate)
+        if posed:
+            est_xy = camera_centers(metrics.similarity.apply_to_poses(np.stack([estimate[n] for n in posed]))) @ axes.T
+            for name, xy in zip(posed, est_xy):
+                if name in reference:
+                    r = ref_xy[names.index(name)]
+                    ax.plot([xy[0], r[0]], [xy[1], r[1]], "-", color="tab:red", lw=0.8, zorder=3)
+            ax.scatter(est_xy[:, 0], est_xy[:, 1], s=12, c="tab:blue", label="estimate (aligned)", zorder=4)
+        subtitle = (f"registered {metrics.num_registered}/{metrics.num_reference}, 5°/5% {100 * metrics.share_5deg_5pct:.0f}%, "
+                    f"median {metrics.median_rotation_deg:.3g}° / {100 * metrics.median_centre_error:.3g}%")
+    else:
+        est = np.stack([estimate[n] for n in sorted(estimate)]) if estimate else np.zeros((0, 4, 4))
+        if len(est):
+            xy = camera_centers(est) @ top_view_axes(est).T
+            ax.scatter(xy[:, 0], xy[:, 1], s=12, c="tab:blue", label="estimate")
+        subtitle = f"{len(est)} posed, " + ("too few to align to the reference" if reference else "no reference")
+    ax.set_title(f"{title}\n{subtitle}", fontsize=9)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize=8, loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def _save(fig, path: Path) -> None:
+    """Save a figure atomically, so a reader never sees half a PNG."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=120)
+    plt.close(fig)
+    atomic_write_bytes(path, buffer.getvalue())

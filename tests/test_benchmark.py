@@ -1,0 +1,361 @@
+"""The benchmark on a tiny synthetic scene with exactly known poses.
+
+Checks the split, the identity pose of unposed test views, the pose normalisation against
+nerfstudio's own dataparser, pose metrics of the reference method (exact) and of a method
+with a known perturbation, COLMAP on the scene, the report and the cache, the one-line
+errors, and a Nerfacto smoke run of a few iterations at 48 px on the CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from ace0_core.errors import Ace0Error
+from ace0_core.evaluation import Similarity
+from ace0_core.geometry import c2w_to_nerfstudio, make_pose, quaternion_to_rotation
+from ace0_core.io import PosedFrame, write_transforms
+from ace0_core.synthetic import make_scene, write_scene_folder
+
+from benchmark import cli, methods
+from benchmark.accuracy import pose_accuracy
+from benchmark.methods import MethodResult, ReferenceMethod, run_method
+from benchmark.nerf import PRESETS, nerf_frames, normalisation, resized_images, run_view_synthesis
+from benchmark.scenes import is_metric_source, load_scene, subsample_evenly
+
+NUM_IMAGES = 17  # test images at sorted indices 0, 8, 16
+
+
+@pytest.fixture(scope="module")
+def scene_folder(tmp_path_factory) -> Path:
+    """17 views of 160 x 120 on a 120 degree arc, exact poses in reference.json."""
+    scene = make_scene(NUM_IMAGES, 160, 120, trajectory="orbit", seed=3, arc_deg=120.0)
+    return write_scene_folder(scene, tmp_path_factory.mktemp("scenes") / "synthetic")
+
+
+@pytest.fixture(scope="module")
+def scene(scene_folder):
+    return load_scene(scene_folder)
+
+
+def names(indices) -> list[str]:
+    return [f"frame_{i:03d}.png" for i in indices]
+
+
+def rotation_z(degrees: float) -> np.ndarray:
+    half = math.radians(degrees) / 2
+    return quaternion_to_rotation(np.array([math.cos(half), 0.0, 0.0, math.sin(half)]))
+
+
+@dataclass
+class PerturbedMethod:
+    """The reference seen through a known similarity, 2 frames turned by 10 degrees, 1 frame unposed."""
+
+    name: str = "perturbed"
+    calls = []  # one entry per run, shared by every instance (the CLI builds a new one per run)
+
+    SIMILARITY = Similarity(2.5, rotation_z(40.0), np.array([1.0, -2.0, 0.5]))
+    TURNED = names([5, 10])
+    UNPOSED = names([3])
+
+    def settings(self) -> dict:
+        return {"version": 1}
+
+    def run(self, scene, workdir: Path) -> MethodResult:
+        self.calls.append(scene.name)
+        reference = ReferenceMethod().run(scene, workdir)
+        poses = {}
+        for name, c2w in reference.poses.items():
+            if name in self.UNPOSED:
+                continue
+            if name in self.TURNED:
+                c2w = make_pose(c2w[:3, :3] @ rotation_z(10.0), c2w[:3, 3])
+            poses[name] = self.SIMILARITY.apply_to_poses(c2w)
+        return MethodResult(self.name, scene.names, poses, {n: reference.intrinsics[n] for n in poses},
+                            {n: True for n in poses}, {n: 100.0 for n in poses})
+
+
+# --- scenes and split -----------------------------------------------------------------------------
+
+def test_split_is_every_8th_image_by_name(scene):
+    assert scene.test == names([0, 8, 16])
+    assert scene.train == names([i for i in range(NUM_IMAGES) if i % 8])
+    assert scene.split_source == "every 8th"
+    assert len(scene.reference) == NUM_IMAGES and not scene.metric
+
+
+def test_split_file_and_metric_flag(scene_folder, tmp_path):
+    folder = tmp_path / "own_split"
+    (folder / "images").mkdir(parents=True)
+    for path in sorted((scene_folder / "images").iterdir())[:6]:
+        (folder / "images" / path.name).write_bytes(path.read_bytes())
+    reference = json.loads((scene_folder / "reference.json").read_text())
+    reference["metric"] = True
+    (folder / "reference.json").write_text(json.dumps(reference))
+    (folder / "split.json").write_text(json.dumps({"test": names([1, 4])}))
+    own = load_scene(folder)
+    assert own.test == names([1, 4]) and own.train == names([0, 2, 3, 5]) and own.split_source == "split.json"
+    assert own.metric and len(own.reference) == 6  # frames without an image are dropped
+
+    (folder / "split.json").write_text(json.dumps({"test": ["missing.png"]}))
+    with pytest.raises(Ace0Error, match="not in images/"):
+        load_scene(folder)
+
+
+def test_metric_sources():
+    assert is_metric_source("KITTI odometry ground truth") and is_metric_source("TUM RGB-D motion capture")
+    assert not is_metric_source("pycolmap 4.2.1 exhaustive SIMPLE_PINHOLE") and not is_metric_source(None)
+
+
+def test_large_test_sets_are_subsampled_evenly():
+    many = [f"{i:05d}" for i in range(5000)]
+    picked = subsample_evenly(many, 2000)
+    assert len(picked) == 2000 == len(set(picked)) and picked[0] == many[0] and picked[-1] == many[-1]
+    gaps = np.diff([int(n) for n in picked])
+    assert set(gaps) <= {2, 3}
+    assert picked == subsample_evenly(many, 2000)
+    assert subsample_evenly(many[:10], 2000) == many[:10]
+
+
+# --- NeRF data --------------------------------------------------------------------------------
+
+def test_unposed_test_views_get_the_identity_pose(scene, tmp_path):
+    reference = ReferenceMethod().run(scene, tmp_path)
+    dropped = set(names([8, 3]))  # a test and a training image the method did not pose
+    result = MethodResult("partial", scene.names, {n: p for n, p in reference.poses.items() if n not in dropped},
+                          {n: k for n, k in reference.intrinsics.items() if n not in dropped},
+                          {n: n != "frame_004.png" for n in reference.poses if n not in dropped})
+    images = resized_images(scene, 48, tmp_path / "images-48")
+    frames, train, test = nerf_frames(scene, result, images, tmp_path / "nerf")
+
+    assert test == scene.test
+    assert train == [n for n in scene.train if n not in {"frame_003.png", "frame_004.png"}]  # unposed, unreliable
+    assert [f.name for f in frames] == train + test
+    by_name = {f.name: f for f in frames}
+    posed = [n for n in train + test if n in result.poses]
+    transform, scale = normalisation(np.stack([result.poses[n] for n in posed]))
+
+    def normalised(c2w: np.ndarray) -> np.ndarray:
+        out = transform @ c2w
+        out[:3, 3] *= scale
+        return out
+
+    np.testing.assert_allclose(by_name["frame_008.png"].c2w, normalised(np.eye(4)), atol=1e-6)
+    assert by_name["frame_008.png"].extra == {"posed": False}
+    for name in posed:
+        np.testing.assert_allclose(by_name[name].c2w, normalised(result.poses[name]), atol=1e-6)
+    k = by_name["frame_000.png"].intrinsics
+    assert (k.width, k.height) == (48, 36) and k.fx == pytest.approx(reference.intrinsics["frame_000.png"].fx * 0.3)
+    assert by_name["frame_008.png"].intrinsics.fx == pytest.approx(k.fx)
+    with Image.open(images["frame_000.png"]) as image:
+        assert image.size == (48, 36)
+
+
+def test_normalisation_is_nerfstudios(scene, tmp_path):
+    """With every frame posed, our normalisation equals what NerfstudioDataParser does itself."""
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+    reference = ReferenceMethod().run(scene, tmp_path)
+    frames, _, _ = nerf_frames(scene, reference, resized_images(scene, 48, tmp_path / "images"), tmp_path)
+    raw = [PosedFrame(f.name, f.file_path, reference.poses[f.name], f.intrinsics) for f in frames]
+    write_transforms(tmp_path / "transforms.json", raw)
+    parser = NerfstudioDataParserConfig(data=tmp_path / "transforms.json", downscale_factor=1, eval_mode="all").setup()
+    outputs = parser.get_dataparser_outputs("train")
+    ours = {f.name: c2w_to_nerfstudio(f.c2w)[:3] for f in frames}
+    for path, c2w in zip(outputs.image_filenames, outputs.cameras.camera_to_worlds.numpy()):
+        np.testing.assert_allclose(c2w, ours[Path(path).name], atol=1e-5)
+
+
+# --- pose accuracy ----------------------------------------------------------------------------
+
+def test_reference_method_is_exact(scene, tmp_path):
+    result, cached = run_method(ReferenceMethod(), scene, tmp_path / "reference")
+    assert not cached and len(result.poses) == NUM_IMAGES
+    metrics, failure = pose_accuracy(result.poses, scene.reference_poses, metric=True)
+    assert failure is None
+    assert metrics.registration_rate == 1.0
+    assert metrics.share_5deg_5pct == metrics.share_2deg_2pct == metrics.share_5cm_5deg == 1.0
+    assert metrics.median_rotation_deg < 1e-4 and metrics.median_centre_error < 1e-9
+
+
+def test_perturbed_method_shows_its_perturbation(scene, tmp_path):
+    result, _ = run_method(PerturbedMethod(), scene, tmp_path / "perturbed")
+    metrics, failure = pose_accuracy(result.poses, scene.reference_poses, metric=False)
+    assert failure is None
+    assert metrics.num_registered == NUM_IMAGES - 1
+    assert metrics.share_5deg_5pct == metrics.share_2deg_2pct == pytest.approx((NUM_IMAGES - 3) / NUM_IMAGES)
+    assert metrics.share_5cm_5deg is None
+    for name in PerturbedMethod.TURNED:
+        rotation, centre, _ = metrics.per_frame[name]
+        assert rotation == pytest.approx(10.0, abs=1e-4) and centre < 1e-9
+    assert metrics.per_frame["frame_003.png"][0] == math.inf
+    assert metrics.median_rotation_deg < 1e-4
+    assert metrics.similarity.scale == pytest.approx(1 / PerturbedMethod.SIMILARITY.scale)
+
+
+def test_too_few_posed_frames_count_as_all_failed(scene):
+    one = {"frame_000.png": scene.reference_poses["frame_000.png"]}
+    metrics, failure = pose_accuracy(one, scene.reference_poses, metric=True)
+    assert "alignment needs 2" in failure
+    assert metrics.num_registered == 1 and metrics.registration_rate == pytest.approx(1 / NUM_IMAGES)
+    assert metrics.share_5deg_5pct == metrics.share_5cm_5deg == 0.0 and metrics.median_rotation_deg == math.inf
+    assert metrics.to_dict()["median_rotation_deg"] is None
+
+
+def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_path, monkeypatch):
+    """The ace0 plug-in against a stand-in engine: only registered images are posed."""
+    import ace0_core.reconstruct as reconstruct
+    from ace0_core.result import Reconstruction
+
+    calls = []
+    truth = scene.reference_poses
+
+    def run_reconstruction(images, output, config, *, resume=False, **kwargs):
+        calls.append((list(images), output, config, resume))
+        n = len(images)
+        registered = np.array([i != 2 for i in range(n)])
+        return Reconstruction(names=[p.name for p in images], paths=list(images), poses=np.stack([
+            truth[p.name] if registered[i] else np.eye(4) for i, p in enumerate(images)]),
+            intrinsics=[f.intrinsics for f in scene.reference], confidence=np.arange(n, dtype=float) * 100,
+            registered=registered, reliable=registered & (np.arange(n) > 4), joined_round=np.zeros(n, int))
+
+    monkeypatch.setattr(reconstruct, "run_reconstruction", run_reconstruction)
+    result, _ = run_method(methods.METHODS["ace0"]("cpu"), scene, tmp_path / "ace0")
+    ((images, output, config, resume),) = calls
+    assert images == scene.images and output == tmp_path / "ace0" / "reconstruction" and resume
+    assert config == reconstruct.ReconstructionConfig(device="cpu")
+    assert sorted(result.poses) == [n for n in scene.names if n != "frame_002.png"]
+    assert [n for n, ok in result.reliable.items() if ok] == names(range(5, NUM_IMAGES))
+    assert result.confidence["frame_003.png"] == 300.0 and result.details["reliable"] == NUM_IMAGES - 5
+
+
+def test_colmap_poses_the_scene(scene, tmp_path):
+    result, _ = run_method(methods.METHODS["colmap-fast"]("cpu"), scene, tmp_path / "colmap-fast")
+    assert len(result.poses) >= NUM_IMAGES - 2 and all(result.reliable.values())
+    assert result.details["models"] >= 1 and result.details["model_sizes"][0] == len(result.poses)
+    assert min(result.confidence.values()) > 0  # observed 3D points per image
+    assert {k.fx for k in result.intrinsics.values()} == {next(iter(result.intrinsics.values())).fx}  # one camera
+    metrics, _ = pose_accuracy(result.poses, scene.reference_poses, metric=False)
+    assert metrics.share_5deg_5pct >= (NUM_IMAGES - 2) / NUM_IMAGES
+
+
+# --- the command ------------------------------------------------------------------------------
+
+def test_benchmark_writes_the_report_and_skips_finished_work(scene_folder, tmp_path, monkeypatch):
+    monkeypatch.setitem(methods.METHODS, "perturbed", lambda device: PerturbedMethod())
+    PerturbedMethod.calls.clear()
+    config = cli.BenchmarkConfig(scenes=(scene_folder,), output=tmp_path / "out", methods=("reference", "perturbed"))
+    results = cli.run_benchmark(config)
+    entries = results["scenes"]["synthetic"]["methods"]
+    assert set(entries) == {"reference", "perturbed"} and PerturbedMethod.calls == ["synthetic"]
+    assert entries["reference"]["poses"]["share_5deg_5pct"] == 1.0
+    assert entries["perturbed"]["poses"]["num_registered"] == NUM_IMAGES - 1
+    assert entries["perturbed"]["nerf"] is None and not entries["perturbed"]["cached"]
+
+    out = tmp_path / "out"
+    assert json.loads((out / "results.json").read_text()) == results
+    markdown = (out / "results.md").read_text()
+    assert "| synthetic | perturbed | 16/17 (94%) |" in markdown and "## Summary" in markdown
+    for plot in ("trajectory_synthetic_reference", "trajectory_synthetic_perturbed", "share_5deg_5pct", "registration_rate"):
+        with Image.open(out / "plots" / f"{plot}.png") as image:
+            assert image.size[0] > 100
+    assert not (out / "plots" / "psnr.png").exists()  # no view synthesis, no PSNR chart
+
+    rerun = cli.run_benchmark(config)
+    assert PerturbedMethod.calls == ["synthetic"]  # not run again
+    again = rerun["scenes"]["synthetic"]["methods"]["perturbed"]
+    assert again["cached"] and again["poses"] == entries["perturbed"]["poses"]
+
+
+def test_scene_without_reference_is_posed_but_not_scored(scene_folder, tmp_path):
+    folder = tmp_path / "unposed_scene"
+    (folder / "images").mkdir(parents=True)
+    for path in sorted((scene_folder / "images").iterdir())[:8]:
+        (folder / "images" / path.name).write_bytes(path.read_bytes())
+    results = cli.run_benchmark(cli.BenchmarkConfig(scenes=(folder,), output=tmp_path / "out",
+                                                    methods=("colmap-fast", "reference")))
+    scene_entry = results["scenes"]["unposed_scene"]
+    assert not scene_entry["reference"]
+    colmap, reference = scene_entry["methods"]["colmap-fast"], scene_entry["methods"]["reference"]
+    assert colmap["status"] == "ok" and colmap["poses"] is None and colmap["num_posed"] >= 6
+    assert reference["status"] == "failed" and "no reference.json" in reference["error"]
+    markdown = (tmp_path / "out" / "results.md").read_text()
+    assert "## Pose accuracy" not in markdown and "- unposed_scene / reference: Ace0Error" in markdown
+    with Image.open(tmp_path / "out" / "plots" / "trajectory_unposed_scene_colmap-fast.png") as image:
+        assert image.size[0] > 100
+
+
+def test_bad_input_is_a_one_line_error(scene_folder, tmp_path, monkeypatch, capsys):
+    (tmp_path / "no_images").mkdir()
+    cases = {
+        ("--scenes", str(tmp_path / "no_images")): "has no images/ folder",
+        ("--scenes", str(tmp_path / "missing")): "is not a folder",
+        ("--scenes", str(scene_folder), "--methods", "ace0", "nope"): "unknown method 'nope'",
+        ("--scenes", str(scene_folder), "--nerf-preset", "cpu-quick", "--nerf-iterations", "0"): "not positive",
+    }
+    if not torch.cuda.is_available():
+        cases[("--scenes", str(scene_folder), "--nerf-preset", "paper")] = "none is available"
+    for args, message in cases.items():
+        monkeypatch.setattr(sys, "argv", ["ace0-benchmark", *args, "--output", str(tmp_path / "out")])
+        with pytest.raises(SystemExit) as exit_info:
+            cli.entrypoint()
+        assert exit_info.value.code == 2
+        error = capsys.readouterr().err.strip()
+        assert error.startswith("error: ") and message in error and "\n" not in error
+
+
+# --- Nerfacto ---------------------------------------------------------------------------------
+
+SMOKE = replace(PRESETS["cpu-quick"], name="smoke", iterations=8, rays_per_batch=256, max_side=48)
+
+
+@pytest.mark.slow
+def test_nerfacto_smoke_run(scene, tmp_path):
+    """Nerfacto trains for a few iterations, renders every test view (one unposed) and scores
+    them: finite PSNR and SSIM, LPIPS a number or unavailable with the reason; a rerun is cached."""
+    import torchmetrics.image.lpip as lpip
+
+    original = lpip.LearnedPerceptualImagePatchSimilarity
+    result_folder = tmp_path / "partial"
+
+    @dataclass
+    class Partial:
+        name: str = "partial"
+
+        def settings(self) -> dict:
+            return {}
+
+        def run(self, scene, workdir):
+            full = ReferenceMethod().run(scene, workdir)
+            kept = [n for n in full.poses if n != "frame_016.png"]
+            return MethodResult(self.name, scene.names, {n: full.poses[n] for n in kept},
+                                {n: full.intrinsics[n] for n in kept}, {n: True for n in kept})
+
+    run_method(Partial(), scene, result_folder)
+    calls = []
+    metrics, cached = run_view_synthesis(scene, result_folder, SMOKE, result_folder / "nerf", tmp_path / "images",
+                                         lambda phase, done, total: calls.append((phase, done, total)))
+    assert not cached
+    assert math.isfinite(metrics["psnr"]) and math.isfinite(metrics["ssim"])
+    if metrics["lpips"] is None:
+        assert "AlexNet" in metrics["lpips_unavailable"]
+    else:
+        assert 0.0 <= metrics["lpips"] <= 1.0 and "lpips_unavailable" not in metrics
+    assert metrics["num_train"] == NUM_IMAGES - 3 and metrics["num_test"] == 3 and metrics["num_test_unposed"] == 1
+    assert set(metrics["per_view"]) == set(scene.test) and not metrics["per_view"]["frame_016.png"]["posed"]
+    for name in scene.test:
+        with Image.open(result_folder / "nerf" / "renders" / name) as image:
+            assert image.size == (96, 36)  # ground truth | rendering
+    assert ("train", SMOKE.iterations, SMOKE.iterations) in calls and ("render", 3, 3) in calls
+    assert lpip.LearnedPerceptualImagePatchSimilarity is original  # the LPIPS patch is undone
+
+    again, cached = run_view_synthesis(scene, result_folder, SMOKE, result_folder / "nerf", tmp_path / "images")
+    assert cached and again == metrics
