@@ -56,7 +56,7 @@ class ReconstructionConfig:
     device: str = "cpu"
     """Torch device."""
     seed: int = 0
-    """Random seed: the same seed gives the same result."""
+    """Random seed (seed images, buffer sampling, initialisation); runs are not yet bit-reproducible."""
     depth_prior: Literal["two-view", "constant"] = "two-view"
     """Seed depth: two-view triangulation with the best-matching partner, or a constant depth."""
     num_seeds: Optional[int] = None
@@ -90,6 +90,13 @@ def _collection(images, config: ReconstructionConfig, init_frames) -> ImageColle
     if init_frames:
         collection = with_cameras(collection, {f.name: f.intrinsics for f in init_frames})
     return collection
+
+
+def _new_head(config: ReconstructionConfig, seed: int, mean: np.ndarray | None = None) -> SceneCoordinateHead:
+    """A freshly initialised head, the same for the same seed whatever ran before (for --resume)."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return SceneCoordinateHead(config.engine.head, mean=None if mean is None else torch.tensor(mean, dtype=torch.float32))
 
 
 def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, description) -> MappingResult:
@@ -128,17 +135,18 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
         seeded = prior(images, int(seed))
         if seeded is None:
             continue
-        state = LoopState(0, SceneCoordinateHead(config.engine.head), np.tile(np.eye(4), (n, 1, 1)),
+        state = LoopState(0, _new_head(config, config.seed + trial), np.tile(np.eye(4), (n, 1, 1)),
                           np.zeros(n, np.int64), np.zeros(n, bool), np.full(n, -1))
         buffer = TrainingBufferCache(images, config.engine.buffer, config.seed).build(seeded.indices, seeded.depth_maps)
         intrinsics = np.stack([images.intrinsics(i).vector for i in seeded.indices])
         result = train_scene_model(buffer, seeded.poses, intrinsics, mapping_cfg,
-                                   head=SceneCoordinateHead(config.engine.head), prior_depth=state.prior_depth,
+                                   head=state.head, prior_depth=state.prior_depth,
                                    device=config.device, description=f"seed {trial + 1}/{len(candidates)}: mapping")
         state.head = result.head
         others = rng.permutation([i for i in range(n) if i not in seeded.indices])[:1000]
         _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int))
         rate = state.registered[others].mean() if len(others) else 1.0
+        state.registered &= rate > 0  # a seed model that registers no other image is no seed
         CONSOLE.print(f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others")
         state.stats.append({"round": 0, "seed": images.names[seed], "registration_rate": float(rate),
                             "iterations": result.iterations, "seconds": result.seconds})
@@ -200,13 +208,17 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
 
     # Final refit from scratch with the standard schedule, pose refiner frozen at first.
     refit_cfg = replace(engine.mapping, pose_frozen_iterations=frozen, refine_focal=refine_focal, seed=config.seed + 1000)
-    head = SceneCoordinateHead(engine.head, mean=torch.tensor(state.poses[state.registered, :3, 3].mean(0), dtype=torch.float32))
+    head = _new_head(config, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0))
     result = _map(state, encoded, buffers, config, refit_cfg, head, focal, "final refit")
     head = result.head.round_to_fp16()
     final = _register(head, encoded, state, config, focal().item(), state.round + 1,
                       np.flatnonzero(state.registered) if refine_only else None)
     reliable = np.zeros(n, bool)
     reliable[final.indices] = final.reliable
+    if reliable.sum() < 2:
+        raise Ace0Error(f"no reliable poses ({int(state.registered.sum())} of {n} images registered, none with "
+                        f"enough inliers): the images share too little overlap; check they show one scene, "
+                        f"or try another --seed or --depth-prior")
     state.stats.append({"round": "refit", "registered": int(state.registered.sum()), "reliable": int(reliable.sum()),
                         "iterations": result.iterations, "seconds": result.seconds, "focal_scale": focal().item()})
     points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), state.poses, focal().item())
@@ -235,6 +247,6 @@ def _state_from_poses(collection: ImageCollection, frames, config: Reconstructio
         raise Ace0Error("--init-from poses fewer than 2 of the images: image file names must match the model's")
     for i in np.flatnonzero(registered):
         poses[i] = by_name[collection.names[i]].c2w
-    head = SceneCoordinateHead(config.engine.head, mean=torch.tensor(poses[registered, :3, 3].mean(0), dtype=torch.float32))
+    head = _new_head(config, config.seed, poses[registered, :3, 3].mean(0))
     return LoopState(0, head, poses, np.zeros(n, np.int64), registered, np.where(registered, 0, -1),
                      prior_depth=mapping_prior_depth(poses[registered]))
