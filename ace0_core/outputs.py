@@ -14,7 +14,7 @@ from ace0_core.encoder import cell_centers
 from ace0_core.features import EncodedImages
 from ace0_core.geometry import format_pose_line, invert_pose
 from ace0_core.head import SceneCoordinateHead
-from ace0_core.io import PosedFrame, atomic_write_bytes, atomic_write_text, read_transforms, write_transforms
+from ace0_core.io import PosedFrame, atomic_write_bytes, atomic_write_text, write_transforms
 from ace0_core.result import (CAMERAS_FILE, PLOT_FILE, POINT_CLOUD_FILE, POSES_FILE, STATS_FILE, TRANSFORMS_FILE,
                               Reconstruction)
 
@@ -149,8 +149,3 @@ def write_reconstruction(rec: Reconstruction, folder: Path) -> None:
     stats = {"registered": int(rec.registered.sum()), "reliable": int(rec.reliable.sum()), "images": len(rec),
              "focal": [k.fx for k in rec.intrinsics][:1], "rounds": rec.rounds}
     atomic_write_text(folder / STATS_FILE, json.dumps(stats, indent=2) + "\n")
-
-
-def read_reconstruction_frames(folder: Path) -> list[PosedFrame]:
-    """The frames of a reconstruction folder's transforms.json (with registered/reliable/round)."""
-    return read_transforms(Path(folder) / TRANSFORMS_FILE)

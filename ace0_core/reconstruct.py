@@ -13,6 +13,7 @@ The loop of the paper's Fig. 2, stage by stage:
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import time
 from dataclasses import dataclass, replace
@@ -85,8 +86,9 @@ def _collection(images, config: ReconstructionConfig, init_frames) -> ImageColle
                                        skip_corrupt=config.skip_corrupt)
     if config.max_images is not None and len(collection) > config.max_images:
         keep = np.linspace(0, len(collection) - 1, config.max_images).round().astype(int)
-        collection = load_image_collection([collection.paths[i] for i in keep], short_side=config.short_side,
-                                           focal=config.focal)
+        # A subset of the scanned collection: no second decode of every image.
+        collection = dataclasses.replace(collection, paths=tuple(collection.paths[i] for i in keep),
+                                         sizes=tuple(collection.sizes[i] for i in keep))
     if init_frames:
         collection = with_cameras(collection, {f.name: f.intrinsics for f in init_frames})
     return collection
