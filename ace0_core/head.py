@@ -56,6 +56,13 @@ class _ResidualBlock(nn.Module):
         return F.relu(x + self.fc2(F.relu(self.fc1(x))))
 
 
+def seeded_head(config: HeadConfig, seed: int, mean=None) -> "SceneCoordinateHead":
+    """A freshly initialised head that depends only on `seed` (not on what ran before)."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        return SceneCoordinateHead(config, mean=None if mean is None else torch.as_tensor(mean, dtype=torch.float32))
+
+
 class SceneCoordinateHead(nn.Module):
     """Features (N, C) -> scene coordinates (N, 3) in world units."""
 
@@ -76,7 +83,11 @@ class SceneCoordinateHead(nn.Module):
         x = F.relu(self.input(features))  # (N, W)
         for block in self.blocks:
             x = block(x)
-        out = self.out(F.relu(self.out_hidden(x))).float()  # (N, 4)
+        hidden = F.relu(self.out_hidden(x))
+        # The output layer runs in fp32 even under autocast: bf16 keeps 8 significant bits,
+        # which would quantise a coordinate 2 units from the mean to 1.5 cm steps.
+        with torch.autocast(hidden.device.type, enabled=False):
+            out = self.out(hidden.float())  # (N, 4)
         h = F.softplus(out[:, 3:]).clamp(self.config.h_min, self.config.h_max)  # (N, 1)
         return out[:, :3] / h + self.mean
 

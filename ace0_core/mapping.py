@@ -79,8 +79,12 @@ class MappingConfig:
 MAPPING_PRESETS = {
     # The paper's schedule.
     "paper": MappingConfig(),
-    # A CPU schedule: same shape, 10x shorter cap (a round is 1200-2500 iterations).
-    "cpu": MappingConfig(warmup_iterations=300, max_iterations=2500, cooldown_iterations=700,
+    # A CPU schedule: same shape, 10x shorter cap (a round is 1200-2500 iterations), with a
+    # higher peak learning rate. With 3e-3, supervised mapping of a synthetic orbit (20 views,
+    # 320x240, 750 iterations) left predicted depths 33% short of the truth (triangulation
+    # through the network is slow) and registered held-out views with 65-75% within 5deg/5%
+    # over three seeds; with 1e-2, 90-100% (median rotation 1.2 -> 0.75 deg).
+    "cpu": MappingConfig(lr_max=1e-2, warmup_iterations=300, max_iterations=2500, cooldown_iterations=700,
                          min_iterations=500, early_stop_patience=50),
 }
 

@@ -29,7 +29,7 @@ from ace0_core.console import CONSOLE
 from ace0_core.encoder import make_encoder
 from ace0_core.errors import Ace0Error
 from ace0_core.features import EncodedImages
-from ace0_core.head import SceneCoordinateHead
+from ace0_core.head import SceneCoordinateHead, seeded_head
 from ace0_core.images import ImageCollection, load_image_collection, with_cameras
 from ace0_core.io import read_poses
 from ace0_core.mapping import MappingResult, scaled_schedule, train_scene_model
@@ -96,9 +96,7 @@ def _collection(images, config: ReconstructionConfig, init_frames) -> ImageColle
 
 def _new_head(config: ReconstructionConfig, seed: int, mean: np.ndarray | None = None) -> SceneCoordinateHead:
     """A freshly initialised head, the same for the same seed whatever ran before (for --resume)."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        return SceneCoordinateHead(config.engine.head, mean=None if mean is None else torch.tensor(mean, dtype=torch.float32))
+    return seeded_head(config.engine.head, seed, mean)
 
 
 def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, description) -> MappingResult:

@@ -13,7 +13,7 @@ from ace0_core.buffer import build_training_buffer
 from ace0_core.encoder import make_encoder
 from ace0_core.errors import Ace0Error
 from ace0_core.features import EncodedImages
-from ace0_core.head import SceneCoordinateHead
+from ace0_core.head import SceneCoordinateHead, seeded_head
 from ace0_core.images import ImageCollection
 from ace0_core.mapping import MappingResult, train_scene_model
 from ace0_core.presets import EnginePreset
@@ -85,7 +85,7 @@ def map_scene(
     buffer = build_training_buffer(images, indices, preset.buffer, seed)
     c2w = np.stack([poses[n] for n in collection.names])
     intrinsics = np.stack([images.intrinsics(i).vector for i in indices])
-    head = SceneCoordinateHead(preset.head, mean=torch.tensor(c2w[:, :3, 3].mean(0), dtype=torch.float32))
+    head = seeded_head(preset.head, seed, c2w[:, :3, 3].mean(0))
     config = replace(preset.mapping, refine_poses=False, refine_focal=False, seed=seed)
     result = train_scene_model(buffer, c2w, intrinsics, config, head=head,
                                prior_depth=mapping_prior_depth(c2w), device=device)
