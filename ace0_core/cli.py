@@ -160,7 +160,7 @@ class Reconstruct:
     device: str = default_device()
     """Torch device (cuda if available, else cpu)."""
     seed: int = 0
-    """Random seed (seed images, buffer sampling, initialisation); runs are not yet bit-reproducible."""
+    """Random seed (seed images, buffer sampling, initialisation); the same seed on the same machine gives the same result."""
     init_from: Optional[Path] = None
     """Start from given poses: a COLMAP sparse model folder or a transforms.json; other images are registered onto it."""
     refine_only: bool = False

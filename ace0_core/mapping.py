@@ -104,6 +104,18 @@ class MappingResult:
     """Share of reprojection errors below `early_stop_px` over the last batches."""
 
 
+@contextlib.contextmanager
+def deterministic_algorithms():
+    """Same seed, same result: CPU index backward (the pose refiner's gather of each entry's
+    pose) accumulates in thread order otherwise, and two runs of one ACE0 round differed."""
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before)
+
+
 def _lr_at(it: int, cfg: MappingConfig, cooldown_start: int | None) -> float:
     if cooldown_start is not None:
         done = min(1.0, (it - cooldown_start) / max(1, cfg.cooldown_iterations))
@@ -174,7 +186,7 @@ def train_scene_model(
     shares: list[float] = []
     start = time.perf_counter()
     it = 0
-    with progress_bar() as bar:
+    with progress_bar() as bar, deterministic_algorithms():
         task = bar.add_task(description, total=config.max_iterations, info="")
         for it in range(config.max_iterations):
             if cursor + config.batch_size > n:

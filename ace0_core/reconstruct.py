@@ -57,7 +57,7 @@ class ReconstructionConfig:
     device: str = "cpu"
     """Torch device."""
     seed: int = 0
-    """Random seed (seed images, buffer sampling, initialisation); runs are not yet bit-reproducible."""
+    """Random seed (seed images, buffer sampling, initialisation); the same seed on the same machine gives the same result."""
     depth_prior: Literal["two-view", "constant"] = "two-view"
     """Seed depth: two-view triangulation with the best-matching partner, or a constant depth."""
     num_seeds: Optional[int] = None

@@ -23,6 +23,7 @@ from ace0_core.head import SceneCoordinateHead
 
 # The paper's inlier thresholds are counts for 640x480 images at 1/8: 80 x 60 = 4800 cells.
 REFERENCE_CELLS = 4800
+REFERENCE_SHORT_SIDE = 480
 
 
 @dataclass(frozen=True)
@@ -30,7 +31,7 @@ class RegistrationConfig:
     """RANSAC-PnP settings and the confidence thresholds."""
 
     inlier_threshold_px: float = 10.0
-    """Reprojection error below which a correspondence is an inlier."""
+    """Reprojection error below which a correspondence is an inlier, for a 480 px short side."""
     min_hypotheses: int = 32
     """Minimal-sample hypotheses RANSAC draws at least."""
     max_hypotheses: int = 1000
@@ -46,7 +47,16 @@ class RegistrationConfig:
     synthetic views (1200 cells, threshold 125) a two-image seed model "registered" unseen
     views 65-84 degrees off with 100-150 inliers, while correct poses had 260-1000. Scaling
     with the side keeps the paper's numbers at 640x480 and asks small images for a larger
-    inlier share (250 of 1200), large ones for a smaller share (576 of fox's 6360 cells)."""
+    inlier share (250 of 1200), large ones for a smaller share (576 of fox's 6360 cells).
+    The pixel threshold scales with the image's short side / 480, so that it keeps its angular
+    meaning: at 10 px on 320x240 views, an ACE0 seed model registered frames 5-25 deg off with
+    290-490 inliers (threshold 250), and the loop ended at a median error of 7.8 deg; at 5 px
+    those frames fell below the threshold and the loop ended at 3.1 deg."""
+
+    def pixel_threshold(self, width: int, height: int) -> float:
+        """The inlier threshold in pixels for a `width` x `height` image."""
+        factor = min(width, height) / REFERENCE_SHORT_SIDE if self.scale_thresholds_with_resolution else 1.0
+        return self.inlier_threshold_px * factor
 
     def thresholds(self, num_cells: int) -> tuple[float, float]:
         """(register, reliable) inlier thresholds for an image with `num_cells` feature cells."""
@@ -82,7 +92,7 @@ def solve_pose(pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics,
         return np.eye(4), 0
     camera = {"model": "PINHOLE", "width": intrinsics.width, "height": intrinsics.height,
               "params": [intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy]}
-    ransac = {"max_reproj_error": config.inlier_threshold_px, "min_iterations": config.min_hypotheses,
+    ransac = {"max_reproj_error": config.pixel_threshold(intrinsics.width, intrinsics.height), "min_iterations": config.min_hypotheses,
               "max_iterations": config.max_hypotheses}
     try:
         pose, info = poselib.estimate_absolute_pose(

@@ -123,10 +123,11 @@ class TwoViewPrior(DepthPrior):
     name = "two-view"
 
     def __init__(self, max_candidates: int = 12, min_inliers: int = 60, min_angle_deg: float = 1.0,
-                 splat_radius: int = 6, num_keypoints: int = 2048) -> None:
+                 good_angle_deg: float = 5.0, splat_radius: int = 6, num_keypoints: int = 2048) -> None:
         self.max_candidates = max_candidates
         self.min_inliers = min_inliers
         self.min_angle_deg = min_angle_deg
+        self.good_angle_deg = good_angle_deg
         self.splat_radius = splat_radius
         self.num_keypoints = num_keypoints
         self._keypoints: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
@@ -194,7 +195,10 @@ class TwoViewPrior(DepthPrior):
         if not pairs:
             CONSOLE.print(f"  seed {images.names[seed]}: no partner with a usable relative pose")
             return None
-        best = max(pairs, key=lambda p: p["inliers"])
+        # The partner with the most inliers is often the nearest frame, whose short baseline
+        # triangulates a distorted seed geometry; below `good_angle_deg` of median triangulation
+        # angle a pair's inliers count proportionally less.
+        best = max(pairs, key=lambda p: p["inliers"] * min(1.0, p["angle"] / self.good_angle_deg))
         scale = SEED_MEDIAN_DEPTH / float(np.median(best["z1"]))
         w2c2 = best["w2c2"].copy()
         w2c2[:3, 3] *= scale

@@ -67,10 +67,7 @@ def test_outputs_are_written_and_consistent(reconstruction):
     assert stats["registered"] == int(rec.registered.sum()) and stats["rounds"][0]["round"] == 0
 
 
-def test_resume_after_a_crash_continues_from_the_last_round(scene, tmp_path, monkeypatch):
-    # The issue asks for the same final poses as an uninterrupted run. That does NOT hold yet:
-    # two identical runs already differ after the seed round (a nondeterminism not yet found),
-    # so this checks what resume does: it continues from the saved round, never re-seeds.
+def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, monkeypatch):
     _, folder = scene
     config = ReconstructionConfig(short_side=240, schedule_scale=0.15, buffer_passes=2, num_seeds=1, max_rounds=2)
     real_register = reconstruct_module._register
@@ -97,7 +94,11 @@ def test_resume_after_a_crash_continues_from_the_last_round(scene, tmp_path, mon
     # Images registered before the crash keep the round they joined.
     joined = saved.joined_round >= 0
     np.testing.assert_array_equal(resumed.joined_round[joined], saved.joined_round[joined])
-    assert resumed.registered.sum() >= saved.registered.sum() - 2
+    monkeypatch.undo()
+    straight = run_reconstruction(folder / "images", tmp_path / "straight", config)
+    np.testing.assert_array_equal(resumed.registered, straight.registered)
+    np.testing.assert_allclose(resumed.poses, straight.poses, atol=1e-6)
+    assert resumed.intrinsics[0].fx == pytest.approx(straight.intrinsics[0].fx, abs=1e-6)
 
 
 def test_bad_input_gives_one_line_errors(scene, tmp_path):
