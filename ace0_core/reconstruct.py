@@ -13,6 +13,7 @@ The loop of the paper's Fig. 2, stage by stage:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import shutil
 import time
@@ -70,6 +71,11 @@ class ReconstructionConfig:
     """Leave out unreadable images instead of stopping."""
     schedule_scale: float = 1.0
     """Multiply every mapping iteration count (below 1: a quicker, rougher preview)."""
+    refit_from_scratch: Optional[bool] = None
+    """Final refit with a new head (the paper) or with the last round's head trained further.
+    Default: from scratch for paper, warm for cpu. With the cpu preset's 10x shorter schedule a
+    new head ends less converged than the warm-started one: on fox the median rotation error
+    was 2.09 deg after the last round and 2.73 deg after a refit from scratch."""
     buffer_passes: Optional[int] = None
     """Augmented passes per image in the training buffer (default: the preset's)."""
 
@@ -206,10 +212,12 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
         if after == n or refine_only or after < before * 1.01:
             break
 
-    # Final refit from scratch with the standard schedule, pose refiner frozen at first.
+    # Final refit with the standard schedule, pose refiner frozen at first.
     refit_cfg = replace(engine.mapping, pose_frozen_iterations=frozen, refine_focal=refine_focal, seed=config.seed + 1000)
-    head = _new_head(config, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0))
-    result = _map(state, encoded, buffers, config, refit_cfg, head, focal, "final refit")
+    scratch = config.refit_from_scratch if config.refit_from_scratch is not None else config.preset == "paper"
+    head = (_new_head(config, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
+            else copy.deepcopy(state.head))
+    result = _map(state, encoded, buffers, config, refit_cfg, head, focal, "final refit" + ("" if scratch else " (warm)"))
     head = result.head.round_to_fp16()
     final = _register(head, encoded, state, config, focal().item(), state.round + 1,
                       np.flatnonzero(state.registered) if refine_only else None)
