@@ -60,7 +60,7 @@ def seeded_head(config: HeadConfig, seed: int, mean=None) -> "SceneCoordinateHea
     """A freshly initialised head that depends only on `seed` (not on what ran before)."""
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        return SceneCoordinateHead(config, mean=None if mean is None else torch.as_tensor(mean, dtype=torch.float32))
+        return SceneCoordinateHead(config, mean=mean)
 
 
 class SceneCoordinateHead(nn.Module):

@@ -161,9 +161,9 @@ def train_scene_model(
     generator = torch.Generator().manual_seed(config.seed)
     poses0 = torch.as_tensor(initial_poses, dtype=torch.float32, device=device)
     if head is None:
-        from ace0_core.head import HeadConfig
+        from ace0_core.head import HeadConfig, seeded_head
 
-        head = SceneCoordinateHead(HeadConfig(in_dim=buffer.features.shape[1]), mean=poses0[:, :3, 3].mean(0).cpu())
+        head = seeded_head(HeadConfig(in_dim=buffer.features.shape[1]), config.seed, poses0[:, :3, 3].mean(0).cpu())
     head = head.to(device).train()
     focal_refiner = (focal_refiner or FocalRefiner()).to(device)
     pose_refiner = PoseRefiner(poses0).to(device)

@@ -18,9 +18,13 @@ class EnginePreset:
     mapping: MappingConfig
     buffer: BufferConfig = BufferConfig()
     registration: RegistrationConfig = RegistrationConfig()
+    refit_from_scratch: bool = True
+    """ACE0's final refit with a new head (the paper) or with the last round's head trained further."""
 
 
 PRESETS = {
-    "cpu": EnginePreset(head=HEAD_PRESETS["cpu"], mapping=MAPPING_PRESETS["cpu"]),
+    # Warm refit: at the 10x shorter schedule a new head ends less converged than the last
+    # round's (fox: median rotation 2.09 deg after the last round, 2.73 after a refit from scratch).
+    "cpu": EnginePreset(head=HEAD_PRESETS["cpu"], mapping=MAPPING_PRESETS["cpu"], refit_from_scratch=False),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),
 }

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Literal, Optional, Sequence
 
 import numpy as np
-import torch
 
 from ace0_core.buffer import TrainingBufferCache
 from ace0_core.checkpoint import STATE_DIR, LoopState
@@ -30,7 +29,7 @@ from ace0_core.console import CONSOLE
 from ace0_core.encoder import make_encoder
 from ace0_core.errors import Ace0Error
 from ace0_core.features import EncodedImages
-from ace0_core.head import SceneCoordinateHead, seeded_head
+from ace0_core.head import seeded_head
 from ace0_core.images import ImageCollection, load_image_collection, with_cameras
 from ace0_core.io import read_poses
 from ace0_core.mapping import MappingResult, scaled_schedule, train_scene_model
@@ -72,10 +71,7 @@ class ReconstructionConfig:
     schedule_scale: float = 1.0
     """Multiply every mapping iteration count (below 1: a quicker, rougher preview)."""
     refit_from_scratch: Optional[bool] = None
-    """Final refit with a new head (the paper) or with the last round's head trained further.
-    Default: from scratch for paper, warm for cpu. With the cpu preset's 10x shorter schedule a
-    new head ends less converged than the warm-started one: on fox the median rotation error
-    was 2.09 deg after the last round and 2.73 deg after a refit from scratch."""
+    """Final refit with a new head or with the last round's head trained further (default: the preset's)."""
     buffer_passes: Optional[int] = None
     """Augmented passes per image in the training buffer (default: the preset's)."""
 
@@ -98,11 +94,6 @@ def _collection(images, config: ReconstructionConfig, init_frames) -> ImageColle
     if init_frames:
         collection = with_cameras(collection, {f.name: f.intrinsics for f in init_frames})
     return collection
-
-
-def _new_head(config: ReconstructionConfig, seed: int, mean: np.ndarray | None = None) -> SceneCoordinateHead:
-    """A freshly initialised head, the same for the same seed whatever ran before (for --resume)."""
-    return seeded_head(config.engine.head, seed, mean)
 
 
 def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, description) -> MappingResult:
@@ -141,7 +132,7 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
         seeded = prior(images, int(seed))
         if seeded is None:
             continue
-        state = LoopState(0, _new_head(config, config.seed + trial), np.tile(np.eye(4), (n, 1, 1)),
+        state = LoopState(0, seeded_head(config.engine.head, config.seed + trial), np.tile(np.eye(4), (n, 1, 1)),
                           np.zeros(n, np.int64), np.zeros(n, bool), np.full(n, -1))
         buffer = TrainingBufferCache(images, config.engine.buffer, config.seed).build(seeded.indices, seeded.depth_maps)
         intrinsics = np.stack([images.intrinsics(i).vector for i in seeded.indices])
@@ -214,8 +205,8 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
 
     # Final refit with the standard schedule, pose refiner frozen at first.
     refit_cfg = replace(engine.mapping, pose_frozen_iterations=frozen, refine_focal=refine_focal, seed=config.seed + 1000)
-    scratch = config.refit_from_scratch if config.refit_from_scratch is not None else config.preset == "paper"
-    head = (_new_head(config, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
+    scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
+    head = (seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
             else copy.deepcopy(state.head))
     result = _map(state, encoded, buffers, config, refit_cfg, head, focal, "final refit" + ("" if scratch else " (warm)"))
     head = result.head.round_to_fp16()
@@ -255,6 +246,6 @@ def _state_from_poses(collection: ImageCollection, frames, config: Reconstructio
         raise Ace0Error("--init-from poses fewer than 2 of the images: image file names must match the model's")
     for i in np.flatnonzero(registered):
         poses[i] = by_name[collection.names[i]].c2w
-    head = _new_head(config, config.seed, poses[registered, :3, 3].mean(0))
+    head = seeded_head(config.engine.head, config.seed, poses[registered, :3, 3].mean(0))
     return LoopState(0, head, poses, np.zeros(n, np.int64), registered, np.where(registered, 0, -1),
                      prior_depth=mapping_prior_depth(poses[registered]))
