@@ -36,12 +36,18 @@ class LoopState:
     """Depth invalid predictions are pulled to (scene units)."""
     stats: list[dict] = field(default_factory=list)
     """Per-round statistics."""
+    anchored: np.ndarray | None = None
+    """(N,) bool: images whose poses came from --init-from and stay as given (None: none)."""
+
+    def __post_init__(self):
+        if self.anchored is None:
+            self.anchored = np.zeros(len(self.poses), bool)
 
     def save(self, folder: Path) -> Path:
         """Write `folder/state/round_XXX.pt` atomically."""
         path = Path(folder) / STATE_DIR / f"round_{self.round:03d}.pt"
         blob = {k: getattr(self, k) for k in ("round", "poses", "inliers", "registered", "joined_round",
-                                             "focal_alpha", "prior_depth", "stats")}
+                                             "focal_alpha", "prior_depth", "stats", "anchored")}
         blob["head_config"] = asdict(self.head.config)
         blob["head"] = self.head.state_dict()
         buf = io.BytesIO()

@@ -162,9 +162,9 @@ class Reconstruct:
     seed: int = 0
     """Random seed (seed images, buffer sampling, initialisation); the same seed on the same machine gives the same result."""
     init_from: Optional[Path] = None
-    """Start from given poses: a COLMAP sparse model folder or a transforms.json; other images are registered onto it."""
+    """Start from given poses: a COLMAP sparse model folder or a transforms.json. Its poses and intrinsics are kept as given (the map's anchors); the other images are registered onto it."""
     refine_only: bool = False
-    """With --init-from: refine the given poses, add no other images."""
+    """With --init-from: refine the given poses and focal (re-registering them) instead of keeping them; add no other images."""
     resume: bool = False
     """Continue a killed run from its last finished round."""
     overwrite: bool = False

@@ -148,6 +148,7 @@ def train_scene_model(
     prior_depth: float = 10.0,
     device: str | torch.device = "cpu",
     description: str = "mapping",
+    fixed_poses: np.ndarray | None = None,
 ) -> MappingResult:
     """Train a head on `buffer` with the mapping images' poses as pseudo ground truth.
 
@@ -155,6 +156,7 @@ def train_scene_model(
     intrinsics: (N, 4) fx, fy, cx, cy at the buffer's resolution, before the focal scale.
     head: warm start (trained further in place); None starts a new one centred on the cameras.
     focal_refiner: carried over between rounds (trained in place when refine_focal).
+    fixed_poses: (N,) bool, mapping images whose poses the pose refiner leaves as given.
     """
     device = torch.device(device)
     torch.manual_seed(config.seed)
@@ -167,7 +169,12 @@ def train_scene_model(
     head = head.to(device).train()
     focal_refiner = (focal_refiner or FocalRefiner()).to(device)
     pose_refiner = PoseRefiner(poses0).to(device)
-    refine_poses = config.refine_poses and len(poses0) > 1
+    fixed = None if fixed_poses is None else torch.as_tensor(np.asarray(fixed_poses, bool), device=device)
+    refine_poses = config.refine_poses and len(poses0) > 1 and not (fixed is not None and bool(fixed.all()))
+
+    def refined_poses() -> torch.Tensor:
+        poses = pose_refiner()
+        return poses if fixed is None else torch.where(fixed[:, None, None], poses0, poses)
     k = torch.as_tensor(intrinsics, dtype=torch.float32, device=device)
 
     opt = torch.optim.AdamW(head.parameters(), lr=config.lr_min, weight_decay=config.weight_decay, foreach=True)
@@ -199,7 +206,7 @@ def train_scene_model(
                 group["lr"] = lr
 
             pose_active = refine_poses and it >= config.pose_frozen_iterations
-            poses = pose_refiner() if pose_active else poses0
+            poses = refined_poses() if pose_active else poses0
             scale = focal_refiner() if config.refine_focal else torch.ones((), device=device)
             owner = owner_all[idx]
             with autocast:
@@ -247,7 +254,7 @@ def train_scene_model(
             if cooldown_start is not None and it - cooldown_start >= config.cooldown_iterations:
                 break
     with torch.no_grad():
-        final = (pose_refiner() if refine_poses else poses0).double().cpu().numpy()
+        final = (refined_poses() if refine_poses else poses0).double().cpu().numpy()
     return MappingResult(
         head=head.eval(),
         poses=final,

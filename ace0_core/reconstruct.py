@@ -102,7 +102,7 @@ def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, de
     intrinsics = np.stack([images.intrinsics(int(i)).vector for i in mapping])
     result = train_scene_model(buffer, state.poses[mapping], intrinsics, mapping_cfg, head=head,
                                focal_refiner=focal, prior_depth=state.prior_depth, device=config.device,
-                               description=description)
+                               description=description, fixed_poses=state.anchored[mapping])
     state.focal_alpha = focal.alpha.item()
     return result
 
@@ -112,9 +112,11 @@ def _register(head, images, state: LoopState, config, focal_scale: float, round_
     indices = np.arange(len(images)) if indices is None else np.asarray(indices)
     reg = register_images(head, images, indices, focal_scale, config.engine.registration,
                           description=f"round {round_}: registering")
-    state.poses[indices] = reg.poses
+    # Anchored images (given poses) keep them; their inlier count still says how well they fit.
+    free = ~state.anchored[indices]
+    state.poses[indices[free]] = reg.poses[free]
     state.inliers[indices] = reg.inliers
-    state.registered[indices] = reg.registered
+    state.registered[indices] = reg.registered | ~free
     new = indices[reg.registered & (state.joined_round[indices] < 0)]
     state.joined_round[new] = round_
     return reg
@@ -174,14 +176,15 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     if state is not None:
         CONSOLE.print(f"resuming after round {state.round} ({int(state.registered.sum())}/{n} registered)")
     elif init_frames:
-        state = _state_from_poses(collection, init_frames, config)
+        state = _state_from_poses(collection, init_frames, config, refine_only)
     else:
         if (output / STATE_DIR).exists():
             shutil.rmtree(output / STATE_DIR)
         state = seed_reconstruction(encoded, config, depth_prior or DEPTH_PRIORS[config.depth_prior]())
         state.save(output)
     focal = FocalRefiner(state.focal_alpha)
-    refine_focal = not config.fixed_focal
+    # Given poses and intrinsics stay as given unless they are what the user asked to refine.
+    refine_focal = not config.fixed_focal and not (init_frames and not refine_only)
     frozen = engine.mapping.max_iterations // 5
     given = replace(engine.mapping, pose_frozen_iterations=frozen) if init_frames else engine.mapping
 
@@ -212,8 +215,8 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     head = result.head.round_to_fp16()
     final = _register(head, encoded, state, config, focal().item(), state.round + 1,
                       np.flatnonzero(state.registered) if refine_only else None)
-    reliable = np.zeros(n, bool)
-    reliable[final.indices] = final.reliable
+    reliable = state.anchored.copy()
+    reliable[final.indices] |= final.reliable
     if reliable.sum() < 2:
         raise Ace0Error(f"no reliable poses ({int(state.registered.sum())} of {n} images registered, none with "
                         f"enough inliers): the images share too little overlap; check they show one scene, "
@@ -236,7 +239,8 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     return rec
 
 
-def _state_from_poses(collection: ImageCollection, frames, config: ReconstructionConfig) -> LoopState:
+def _state_from_poses(collection: ImageCollection, frames, config: ReconstructionConfig,
+                      refine_only: bool) -> LoopState:
     """Round 0 from given poses (a COLMAP model or transforms.json): those images are registered."""
     by_name = {f.name: f for f in frames}
     n = len(collection)
@@ -247,5 +251,7 @@ def _state_from_poses(collection: ImageCollection, frames, config: Reconstructio
     for i in np.flatnonzero(registered):
         poses[i] = by_name[collection.names[i]].c2w
     head = seeded_head(config.engine.head, config.seed, poses[registered, :3, 3].mean(0))
+    # With --refine-only every pose is refined and re-registered; otherwise the given ones are anchors.
+    anchored = registered.copy() if not refine_only else np.zeros(n, bool)
     return LoopState(0, head, poses, np.zeros(n, np.int64), registered, np.where(registered, 0, -1),
-                     prior_depth=mapping_prior_depth(poses[registered]))
+                     prior_depth=mapping_prior_depth(poses[registered]), anchored=anchored)

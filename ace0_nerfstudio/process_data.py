@@ -80,9 +80,9 @@ class ProcessAce0:
     keep_unreliable: bool = False
     """Also train on registered frames below the reliable confidence (left out by default)."""
     init_from: Optional[Path] = None
-    """Initial poses and focal: a COLMAP sparse model folder (e.g. sparse/0) or a transforms.json; images it lacks are registered onto it."""
+    """Given poses and intrinsics: a COLMAP sparse model folder (e.g. sparse/0) or a transforms.json. They are kept as given (the map's anchors) and the images it lacks are registered onto them."""
     refine_only: bool = False
-    """With --init-from: only refine its poses, adding no other images."""
+    """With --init-from: refine its poses and focal instead of keeping them, adding no other images."""
     colmap_export: bool = False
     """Also write the result as a COLMAP sparse model in OUTPUT_DIR/colmap/sparse/0."""
     skip_corrupt: bool = False

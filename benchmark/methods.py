@@ -9,6 +9,7 @@ writes lives beside it in that folder.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
@@ -138,15 +139,54 @@ class Ace0Method:
         output = workdir / "reconstruction"
         resumed = (output / STATE_DIR).is_dir()
         rec = run_reconstruction(scene.images, output, ReconstructionConfig(device=self.device), resume=True)
-        posed = [i for i in range(len(rec)) if rec.registered[i]]
-        return MethodResult(
-            self.name, list(rec.names),
-            poses={rec.names[i]: rec.poses[i] for i in posed},
-            intrinsics={rec.names[i]: rec.intrinsics[i] for i in posed},
-            reliable={rec.names[i]: bool(rec.reliable[i]) for i in posed},
-            confidence={rec.names[i]: float(rec.confidence[i]) for i in posed},
-            details={"reliable": int(rec.reliable.sum()), "resumed": resumed, "rounds": len(rec.rounds)},
-        )
+        return _reconstruction_result(self.name, rec, {"resumed": resumed})
+
+
+@dataclass
+class SparseColmapAce0Method:
+    """The paper's "Sparse COLMAP + ACE0": COLMAP on every `every`-th image (by sorted name), then
+    ACE0 `--init-from` that model with all images (the model's poses and focal kept as anchors)."""
+
+    device: str
+    """Torch device of the engine."""
+    every: int = 3
+    """COLMAP sees every this-many-th image."""
+    name: str = "sparse-colmap-ace0"
+
+    def settings(self) -> dict:
+        return {"device": self.device, "every": self.every}
+
+    def run(self, scene: Scene, workdir: Path) -> MethodResult:
+        from ace0_core.checkpoint import STATE_DIR
+        from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
+
+        subset = dataclasses.replace(scene, images=scene.images[:: self.every])
+        start = time.perf_counter()
+        sparse = _colmap("colmap", fast=False).run(subset, workdir / "sparse_colmap")
+        colmap_s = time.perf_counter() - start
+        if len(sparse.poses) < 2:
+            raise Ace0Error(f"scene {scene.name}: COLMAP posed {len(sparse.poses)} of its {len(subset.images)} "
+                            f"images (every {self.every}th), too few to start ACE0 from")
+        output = workdir / "reconstruction"
+        resumed = (output / STATE_DIR).is_dir()
+        rec = run_reconstruction(scene.images, output, ReconstructionConfig(device=self.device),
+                                 init_from=Path(sparse.details["model"]), resume=True)
+        return _reconstruction_result(self.name, rec, {
+            "resumed": resumed, "colmap_images": len(subset.images), "colmap_posed": len(sparse.poses),
+            "colmap_seconds": colmap_s})
+
+
+def _reconstruction_result(name: str, rec, details: dict) -> MethodResult:
+    """An ACE0 `Reconstruction` as a method result."""
+    posed = [i for i in range(len(rec)) if rec.registered[i]]
+    return MethodResult(
+        name, list(rec.names),
+        poses={rec.names[i]: rec.poses[i] for i in posed},
+        intrinsics={rec.names[i]: rec.intrinsics[i] for i in posed},
+        reliable={rec.names[i]: bool(rec.reliable[i]) for i in posed},
+        confidence={rec.names[i]: float(rec.confidence[i]) for i in posed},
+        details={"reliable": int(rec.reliable.sum()), "rounds": len(rec.rounds), **details},
+    )
 
 
 def _colmap(name: str, fast: bool) -> Method:
@@ -157,6 +197,7 @@ def _colmap(name: str, fast: bool) -> Method:
 
 METHODS: dict[str, Callable[[str], Method]] = {
     "ace0": lambda device: Ace0Method(device),
+    "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
     "colmap": lambda device: _colmap("colmap", fast=False),
     "colmap-fast": lambda device: _colmap("colmap-fast", fast=True),
     "reference": lambda device: ReferenceMethod(),

@@ -237,6 +237,35 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     assert result.confidence["frame_003.png"] == 300.0 and result.details["reliable"] == NUM_IMAGES - 5
 
 
+def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, tmp_path, monkeypatch):
+    """COLMAP runs on the subset only; ACE0 (a stand-in here) gets all images and that model."""
+    import ace0_core.reconstruct as reconstruct
+    from ace0_core.io import read_poses
+    from ace0_core.result import Reconstruction
+
+    calls = []
+    truth = scene.reference_poses
+
+    def run_reconstruction(images, output, config, *, init_from=None, resume=False, **kwargs):
+        calls.append((list(images), init_from, read_poses(init_from)))
+        n = len(images)
+        return Reconstruction(names=[p.name for p in images], paths=list(images),
+                              poses=np.stack([truth[p.name] for p in images]),
+                              intrinsics=[f.intrinsics for f in scene.reference], confidence=np.full(n, 2000.0),
+                              registered=np.ones(n, bool), reliable=np.ones(n, bool), joined_round=np.zeros(n, int))
+
+    monkeypatch.setattr(reconstruct, "run_reconstruction", run_reconstruction)
+    result, _ = run_method(methods.METHODS["sparse-colmap-ace0"]("cpu"), scene, tmp_path / "sparse")
+    ((images, init_from, given),) = calls
+    assert images == scene.images
+    assert {f.name for f in given} <= set(scene.names[::3]) and len(given) >= 2
+    metrics, _ = pose_accuracy({f.name: f.c2w for f in given}, {f.name: truth[f.name] for f in given}, metric=False)
+    assert metrics.median_rotation_deg < 1.0  # COLMAP's own poses go in, unchanged
+    assert sorted(result.poses) == scene.names
+    assert result.details["colmap_images"] == len(scene.names[::3]) == 6
+    assert result.details["colmap_posed"] == len(given)
+
+
 def test_colmap_poses_the_scene(scene, tmp_path):
     result, _ = run_method(methods.METHODS["colmap-fast"]("cpu"), scene, tmp_path / "colmap-fast")
     assert len(result.poses) >= NUM_IMAGES - 2 and all(result.reliable.values())
