@@ -151,6 +151,8 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
                             "iterations": result.iterations, "seconds": result.seconds})
         if best is None or state.registered.sum() > best.registered.sum():
             best = state
+        if best.registered.sum() == n:
+            break  # every image registers: no other seed can do better (ties keep the first)
     if best is None or best.registered.sum() < 2:
         raise Ace0Error("no seed image could be initialised: the images share too little overlap "
                         "(check they show one scene), or try --depth-prior constant or another --seed")
