@@ -20,11 +20,14 @@ class EnginePreset:
     registration: RegistrationConfig = RegistrationConfig()
     refit_from_scratch: bool = True
     """ACE0's final refit with a new head (the paper) or with the last round's head trained further."""
+    num_seeds: int = 5
+    """Seed images ACE0 tries (the paper: 5)."""
 
 
 PRESETS = {
     # Warm refit: at the 10x shorter schedule a new head ends less converged than the last
     # round's (fox: median rotation 2.09 deg after the last round, 2.73 after a refit from scratch).
-    "cpu": EnginePreset(head=HEAD_PRESETS["cpu"], mapping=MAPPING_PRESETS["cpu"], refit_from_scratch=False),
+    "cpu": EnginePreset(head=HEAD_PRESETS["cpu"], mapping=MAPPING_PRESETS["cpu"], refit_from_scratch=False,
+                        num_seeds=3),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),
 }

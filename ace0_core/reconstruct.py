@@ -61,7 +61,7 @@ class ReconstructionConfig:
     depth_prior: Literal["two-view", "constant"] = "two-view"
     """Seed depth: two-view triangulation with the best-matching partner, or a constant depth."""
     num_seeds: Optional[int] = None
-    """Seed images to try (default: 3 for cpu, 5 for paper)."""
+    """Seed images to try (default: the preset's, 3 for cpu, 5 for paper)."""
     short_side: int = 480
     """Images are resized so their shorter side has this many pixels for the network."""
     max_rounds: int = 50
@@ -125,7 +125,7 @@ def _register(head, images, state: LoopState, config, focal_scale: float, round_
 def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, prior: DepthPrior) -> LoopState:
     """Try a few seed images; keep the one whose seed model registers the most other images."""
     n = len(images)
-    num_seeds = config.num_seeds or (3 if config.preset == "cpu" else 5)
+    num_seeds = config.num_seeds or config.engine.num_seeds
     rng = np.random.default_rng(config.seed)
     candidates = rng.permutation(n)[: min(num_seeds, n)]
     mapping_cfg = replace(config.engine.mapping, refine_poses=False, refine_focal=False, seed=config.seed)
