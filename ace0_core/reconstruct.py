@@ -29,6 +29,7 @@ from ace0_core.console import CONSOLE
 from ace0_core.encoder import make_encoder
 from ace0_core.errors import Ace0Error
 from ace0_core.features import EncodedImages
+from ace0_core.geometry import Intrinsics
 from ace0_core.head import seeded_head
 from ace0_core.images import ImageCollection, load_image_collection, with_cameras
 from ace0_core.io import read_poses
@@ -92,8 +93,26 @@ def _collection(images, config: ReconstructionConfig, init_frames) -> ImageColle
         collection = dataclasses.replace(collection, paths=tuple(collection.paths[i] for i in keep),
                                          sizes=tuple(collection.sizes[i] for i in keep))
     if init_frames:
-        collection = with_cameras(collection, {f.name: f.intrinsics for f in init_frames})
+        collection = with_cameras(collection, _init_cameras(collection, init_frames, config.focal))
     return collection
+
+
+def _init_cameras(collection: ImageCollection, frames, focal: float | None) -> dict:
+    """Cameras from --init-from: each given image keeps its own; an image the model lacks gets the
+    model's camera of the same aspect ratio, resized (else the median focal scaled to its longer
+    side), unless --focal says otherwise."""
+    cameras = {f.name: f.intrinsics for f in frames}
+    given = list(cameras.values())
+    for name, (width, height) in zip(collection.names, collection.sizes):
+        if name in cameras or focal is not None:
+            continue
+        same_shape = [k for k in given if abs(k.width / k.height - width / height) < 0.01 * width / height]
+        if same_shape:
+            cameras[name] = same_shape[0].resized(width, height)
+        else:
+            per_side = float(np.median([k.fx / max(k.width, k.height) for k in given]))
+            cameras[name] = Intrinsics.centered(per_side * max(width, height), width, height)
+    return cameras
 
 
 def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, description) -> MappingResult:

@@ -140,6 +140,24 @@ def test_cli_prints_one_line_without_traceback(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1
 
 
+def test_images_the_init_model_lacks_get_its_camera(scene):
+    # Not the default 70%-of-diagonal guess: a new frame must be registered with the model's focal.
+    from ace0_core.geometry import Intrinsics
+    from ace0_core.io import PosedFrame
+    from ace0_core.reconstruct import _collection
+
+    truth, folder = scene
+    model_camera = Intrinsics.centered(1.3 * truth.intrinsics.fx, truth.intrinsics.width, truth.intrinsics.height)
+    frames = [PosedFrame(n, f"images/{n}", truth.c2w[i], model_camera.resized(160, 120))  # at half resolution
+              for i, n in enumerate(truth.names[:5])]
+    collection = _collection(folder / "images", ReconstructionConfig(), frames)
+    for i in (0, 10, 20):
+        k = collection.intrinsics(i)
+        assert k.width == truth.intrinsics.width and k.fx == pytest.approx(model_camera.fx)
+    k = _collection(folder / "images", ReconstructionConfig(focal=123.0), frames).intrinsics(10)
+    assert k.fx == pytest.approx(123.0)  # --focal still wins for the new frames
+
+
 def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, tmp_path):
     # "Sparse COLMAP + ACE0": a model with the exact poses of every other frame along the path;
     # the frames it lacks are registered onto it and the loop continues.
