@@ -175,15 +175,13 @@ def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, t
     est = {n: rec.poses[rec.names.index(n)] for n in new if rec.registered[rec.names.index(n)]}
     metrics = evaluate_poses(est, {n: truth.c2w[truth.names.index(n)] for n in new})
     print(metrics.summary())
-    # The target (all frames within 5 deg / 5%) is NOT met at CI's scale: every round
-    # re-registers all frames against a head trained for a few hundred iterations, whose depths
-    # are biased short, so even the given exact poses drift (measured: new frames 12/12
-    # registered, median 1.9 deg, 42% within 5 deg / 5%). This asserts what holds.
+    # The given poses are the map's anchors; the new frames are registered against a head trained
+    # on them. Measured at this scale: 12/12 registered, median 0.55 deg, 75% within 5 deg / 5%
+    # (centre errors of 2-4%: the short schedule's head is the limit, not the loop).
     assert metrics.registration_rate >= 0.9
-    assert metrics.median_rotation_deg < 4.0
-    # The result stays in the model's world frame (no re-seeding, no new gauge).
+    assert metrics.median_rotation_deg < 1.5
+    assert metrics.share_5deg_5pct >= 0.5
+    # The given frames keep their poses exactly: the result is in the model's world frame.
     given = [rec.names.index(n) for n in known]
-    centres = np.array([truth.c2w[truth.names.index(rec.names[i])][:3, 3] for i in given])
-    drift = np.median(np.linalg.norm(rec.poses[given, :3, 3] - centres, axis=1))
-    print(f"given frames moved by {drift:.3f} m (median)")
-    assert drift < 0.3
+    exact = np.array([truth.c2w[truth.names.index(rec.names[i])] for i in given])
+    assert np.abs(rec.poses[given] - exact).max() < 1e-6 and rec.reliable[given].all()
