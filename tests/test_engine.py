@@ -10,7 +10,6 @@ from ace0_core.encoder import make_encoder
 from ace0_core.errors import Ace0Error
 from ace0_core.evaluation import evaluate_poses
 from ace0_core.images import load_image_collection, with_cameras
-from ace0_core.mapping import scaled_schedule
 from ace0_core.presets import PRESETS
 from ace0_core.relocalizer import SceneModel, map_scene, relocalize
 from ace0_core.synthetic import make_scene, write_scene_folder
@@ -18,7 +17,9 @@ from ace0_core.synthetic import make_scene, write_scene_folder
 
 @pytest.fixture(scope="module")
 def scene_dir(tmp_path_factory):
-    scene = make_scene(40, 320, 240, trajectory="orbit", seed=0, arc_deg=180)
+    # 640 x 480: the spec's network resolution (4800 feature cells per image). At 320 x 240 the
+    # same mapping registers the held-out views with centre errors of 2-3% (30% within 2deg/2%).
+    scene = make_scene(40, 640, 480, trajectory="orbit", seed=0, arc_deg=180)
     folder = write_scene_folder(scene, tmp_path_factory.mktemp("engine") / "scene")
     return scene, folder
 
@@ -28,10 +29,10 @@ def trained(scene_dir):
     scene, folder = scene_dir
     paths = sorted((folder / "images").iterdir())
     cams = {n: scene.intrinsics for n in scene.names}
-    train = with_cameras(load_image_collection(paths[0::2], short_side=240), cams)
-    query = with_cameras(load_image_collection(paths[1::2], short_side=240), cams)
-    preset = replace(PRESETS["cpu"], mapping=scaled_schedule(PRESETS["cpu"].mapping, 0.3),
-                     buffer=replace(PRESETS["cpu"].buffer, max_passes=6))
+    train = with_cameras(load_image_collection(paths[0::2]), cams)
+    query = with_cameras(load_image_collection(paths[1::2]), cams)
+    # The cpu preset's own schedule (2500 iterations), 6 buffer passes instead of 10.
+    preset = replace(PRESETS["cpu"], buffer=replace(PRESETS["cpu"].buffer, max_passes=6))
     poses = dict(zip(scene.names, scene.c2w))
     model, result = map_scene(train, poses, preset, seed=0)
     return scene, train, query, model, result, poses
@@ -43,9 +44,11 @@ def test_supervised_relocalization_of_held_out_frames(trained):
     metrics = evaluate_poses({n: reg.poses[i] for i, n in enumerate(query.names)},
                              {n: poses[n] for n in query.names})
     print(metrics.summary())
+    # Measured (seed 0, 1 and 2 threads): 20/20 registered, median 0.13-0.14 deg, centre 0.51-0.52%,
+    # 95-100% within 2deg/2%.
     assert reg.registered.mean() >= 0.9
-    assert metrics.share_5deg_5pct >= 0.8
-    assert metrics.median_rotation_deg < 2.0
+    assert metrics.share_2deg_2pct >= 0.9
+    assert metrics.median_rotation_deg < 1.0
 
 
 def test_noise_image_gets_low_confidence(trained, tmp_path):
@@ -54,8 +57,8 @@ def test_noise_image_gets_low_confidence(trained, tmp_path):
     scene, train, query, model, *_ = trained
     rng = np.random.default_rng(0)
     for name in ("noise_a.png", "noise_b.png"):
-        Image.fromarray(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)).save(tmp_path / name)
-    noise = with_cameras(load_image_collection(tmp_path, short_side=240), {n: scene.intrinsics for n in ("noise_a.png", "noise_b.png")})
+        Image.fromarray(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)).save(tmp_path / name)
+    noise = with_cameras(load_image_collection(tmp_path), {n: scene.intrinsics for n in ("noise_a.png", "noise_b.png")})
     reg = relocalize(model, noise)
     good = relocalize(model, query, indices=[0])
     assert not reg.registered.any()
@@ -82,7 +85,7 @@ def test_unreadable_model_is_a_clear_error(tmp_path):
 
 def test_images_without_pose_are_refused(scene_dir):
     scene, folder = scene_dir
-    collection = load_image_collection(folder / "images", short_side=240)
+    collection = load_image_collection(folder / "images")
     with pytest.raises(Ace0Error, match="have no pose"):
         map_scene(collection, {scene.names[0]: scene.c2w[0]}, PRESETS["cpu"])
 
