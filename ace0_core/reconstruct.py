@@ -204,8 +204,8 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
         state = seed_reconstruction(encoded, config, depth_prior or DEPTH_PRIORS[config.depth_prior]())
         state.save(output)
     focal = FocalRefiner(state.focal_alpha)
-    # Given poses and intrinsics stay as given unless they are what the user asked to refine.
-    refine_focal = not config.fixed_focal and not (init_frames and not refine_only)
+    # Anchored (given) poses come with their intrinsics: both stay as given.
+    refine_focal = not config.fixed_focal and not state.anchored.any()
     frozen = engine.mapping.max_iterations // 5
     given = replace(engine.mapping, pose_frozen_iterations=frozen) if init_frames else engine.mapping
 
