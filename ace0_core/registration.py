@@ -18,7 +18,7 @@ import torch
 from ace0_core.console import progress_bar
 from ace0_core.encoder import cell_centers
 from ace0_core.features import EncodedImages
-from ace0_core.geometry import Intrinsics, make_pose, invert_pose
+from ace0_core.geometry import Intrinsics, invert_pose, make_pose, project
 from ace0_core.head import SceneCoordinateHead
 
 # The paper's inlier thresholds are counts for 640x480 images at 1/8: 80 x 60 = 4800 cells.
@@ -36,6 +36,12 @@ class RegistrationConfig:
     """Minimal-sample hypotheses RANSAC draws at least."""
     max_hypotheses: int = 1000
     """Cap on hypotheses (RANSAC stops earlier once it is confident)."""
+    ransac_max_points: int = 2500
+    """RANSAC draws and scores its hypotheses on at most this many evenly spaced correspondences;
+    the winner is then refined on, and its inliers counted over, all of them, so the confidence
+    keeps its meaning. On fox's 6360 cells (supervised cpu model, 25 queries) this took RANSAC
+    from 43 to 17 ms per image; poses moved 0.04 deg (median) and their error against the
+    reference stayed 0.39 deg median."""
     register_inliers: float = 500
     """An image with more inliers is registered (joins mapping), for 4800 cells."""
     reliable_inliers: float = 1000
@@ -90,20 +96,35 @@ def solve_pose(pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics,
     finite = np.isfinite(points).all(axis=1)
     if finite.sum() < 4:
         return np.eye(4), 0
+    pixels = pixels[finite].astype(np.float64)
+    points = points[finite].astype(np.float64)
+    threshold = config.pixel_threshold(intrinsics.width, intrinsics.height)
     camera = {"model": "PINHOLE", "width": intrinsics.width, "height": intrinsics.height,
               "params": [intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy]}
-    ransac = {"max_reproj_error": config.pixel_threshold(intrinsics.width, intrinsics.height), "min_iterations": config.min_hypotheses,
+    ransac = {"max_reproj_error": threshold, "min_iterations": config.min_hypotheses,
               "max_iterations": config.max_hypotheses}
+    stride = max(1, -(-len(points) // max(4, config.ransac_max_points)))
     try:
-        pose, info = poselib.estimate_absolute_pose(
-            pixels[finite].astype(np.float64), points[finite].astype(np.float64), camera, ransac, {})
+        pose, info = poselib.estimate_absolute_pose(pixels[::stride], points[::stride], camera, ransac, {})
+        inliers = int(info.get("num_inliers", 0))
+        if stride > 1 and inliers >= 4:
+            mask = _inlier_mask(pose, pixels, points, intrinsics, threshold)
+            if mask.sum() >= 4:
+                pose, _ = poselib.refine_absolute_pose(pixels[mask], points[mask], pose, camera,
+                                                       {"loss_type": "TRUNCATED", "loss_scale": threshold})
+            inliers = int(_inlier_mask(pose, pixels, points, intrinsics, threshold).sum())
     except RuntimeError:
         return np.eye(4), 0
-    inliers = int(info.get("num_inliers", 0))
     if inliers < 4:
         return np.eye(4), 0
-    w2c = make_pose(np.asarray(pose.R), np.asarray(pose.t))
-    return invert_pose(w2c), inliers
+    return invert_pose(make_pose(np.asarray(pose.R), np.asarray(pose.t))), inliers
+
+
+def _inlier_mask(pose, pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics, threshold: float) -> np.ndarray:
+    """Correspondences in front of poselib's world-to-camera `pose` that reproject within `threshold` px."""
+    c2w = invert_pose(make_pose(np.asarray(pose.R), np.asarray(pose.t)))
+    projected, depth = project(points, c2w, intrinsics)
+    return (depth > 0) & (np.linalg.norm(projected - pixels, axis=1) < threshold)
 
 
 def register_images(

@@ -98,3 +98,30 @@ def test_encoder_is_frozen_and_gives_unit_features():
     assert not any(p.requires_grad for p in enc.parameters())
     enc.train()
     assert not enc.net.training
+
+
+@pytest.mark.parametrize("max_points", [100_000, 1000])
+def test_ransac_on_a_subset_counts_inliers_over_all_correspondences(max_points):
+    from ace0_core.geometry import Intrinsics, make_pose, project, rotation_angle_deg
+    from ace0_core.registration import RegistrationConfig, solve_pose
+
+    rng = np.random.default_rng(3)
+    k = Intrinsics.centered(500.0, 640, 480)
+    angle = np.radians(20.0)
+    rot = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    c2w = make_pose(rot, np.array([0.3, -0.2, 0.5]))
+    pixels = np.stack(np.meshgrid(np.arange(4, 640, 8), np.arange(4, 480, 8)), -1).reshape(-1, 2).astype(float)
+    depth = rng.uniform(2.0, 6.0, len(pixels))
+    rays = np.c_[(pixels - [k.cx, k.cy]) / k.fx, np.ones(len(pixels))] * depth[:, None]
+    points = rays @ c2w[:3, :3].T + c2w[:3, 3]
+    outliers = rng.random(len(points)) < 0.4
+    points[outliers] += rng.normal(0.0, 1.0, (outliers.sum(), 3))
+    projected, _ = project(points, c2w, k)
+    true_inliers = int((np.linalg.norm(projected - pixels, axis=1) < 10.0).sum())
+
+    pose, inliers = solve_pose(pixels, points, k, RegistrationConfig(ransac_max_points=max_points))
+
+    assert rotation_angle_deg(pose[:3, :3], rot) < 0.05
+    assert np.linalg.norm(pose[:3, 3] - c2w[:3, 3]) < 1e-2
+    assert abs(inliers - true_inliers) <= 0.01 * true_inliers
+    assert inliers > 0.55 * len(pixels)  # counted over all 4800 cells, not the 1000 RANSAC saw
