@@ -128,9 +128,11 @@ class Ace0Method:
     device: str
     """Torch device of the engine."""
     name: str = "ace0"
+    depth_prior: str = "two-view"
+    """The seed's depth prior (`ace0 reconstruct --depth-prior`)."""
 
     def settings(self) -> dict:
-        return {"device": self.device}
+        return {"device": self.device, "depth_prior": self.depth_prior}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
         from ace0_core.checkpoint import STATE_DIR
@@ -138,7 +140,8 @@ class Ace0Method:
 
         output = workdir / "reconstruction"
         resumed = (output / STATE_DIR).is_dir()
-        rec = run_reconstruction(scene.images, output, ReconstructionConfig(device=self.device), resume=True)
+        config = ReconstructionConfig(device=self.device, depth_prior=self.depth_prior)
+        rec = run_reconstruction(scene.images, output, config, resume=True)
         return _reconstruction_result(self.name, rec, {"resumed": resumed})
 
 
@@ -197,6 +200,7 @@ def _colmap(name: str, fast: bool) -> Method:
 
 METHODS: dict[str, Callable[[str], Method]] = {
     "ace0": lambda device: Ace0Method(device),
+    "ace0-constant-depth": lambda device: Ace0Method(device, "ace0-constant-depth", "constant"),
     "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
     "colmap": lambda device: _colmap("colmap", fast=False),
     "colmap-fast": lambda device: _colmap("colmap-fast", fast=True),

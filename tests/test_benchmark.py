@@ -236,6 +236,10 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     assert [n for n, ok in result.reliable.items() if ok] == names(range(5, NUM_IMAGES))
     assert result.confidence["frame_003.png"] == 300.0 and result.details["reliable"] == NUM_IMAGES - 5
 
+    constant, _ = run_method(methods.METHODS["ace0-constant-depth"]("cpu"), scene, tmp_path / "constant")
+    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", depth_prior="constant")
+    assert constant.method == "ace0-constant-depth" and sorted(constant.poses) == sorted(result.poses)
+
 
 def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, tmp_path, monkeypatch):
     """COLMAP runs on the subset only; ACE0 (a stand-in here) gets all images and that model."""
