@@ -262,10 +262,14 @@ class PoseMetrics:
     def summary(self) -> str:
         """One line for a log or a table caption."""
         metric = "" if self.share_5cm_5deg is None else f", 5cm/5deg {100 * self.share_5cm_5deg:.1f}%"
+        if np.isfinite(self.median_centre_error):
+            medians = (f"median rot {self.median_rotation_deg:.3g} deg, centre {100 * self.median_centre_error:.3g}%"
+                       f" ({self.median_centre_error_abs:.3g} units)")
+        else:  # unposed frames count as infinitely wrong
+            medians = "median errors undefined (half the frames or more unposed)"
         return (
             f"registered {self.num_registered}/{self.num_reference} ({100 * self.registration_rate:.1f}%)"
-            f" | median rot {self.median_rotation_deg:.3g} deg, centre {100 * self.median_centre_error:.3g}%"
-            f" ({self.median_centre_error_abs:.3g} units)"
+            f" | {medians}"
             f" | 5deg/5% {100 * self.share_5deg_5pct:.1f}%, 2deg/2% {100 * self.share_2deg_2pct:.1f}%{metric}"
             f" | AUC@5 {self.auc_5:.3f}, AUC@10 {self.auc_10:.3f}"
         )

@@ -262,4 +262,4 @@ def test_to_dict_is_json_and_summary_is_one_line():
     assert data["similarity"]["scale"] == pytest.approx(1.0)
 
     line = metrics.summary()
-    assert "\n" not in line and "4/10" in line and "inf" in line
+    assert "\n" not in line and "4/10" in line and "inf" not in line and "undefined" in line
