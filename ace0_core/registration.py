@@ -117,13 +117,17 @@ def solve_pose(pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics,
         return np.eye(4), 0
     if inliers < 4:
         return np.eye(4), 0
-    return invert_pose(make_pose(np.asarray(pose.R), np.asarray(pose.t))), inliers
+    return _camera_to_world(pose), inliers
+
+
+def _camera_to_world(pose) -> np.ndarray:
+    """poselib's world-to-camera pose as an engine camera-to-world (4, 4)."""
+    return invert_pose(make_pose(np.asarray(pose.R), np.asarray(pose.t)))
 
 
 def _inlier_mask(pose, pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics, threshold: float) -> np.ndarray:
     """Correspondences in front of poselib's world-to-camera `pose` that reproject within `threshold` px."""
-    c2w = invert_pose(make_pose(np.asarray(pose.R), np.asarray(pose.t)))
-    projected, depth = project(points, c2w, intrinsics)
+    projected, depth = project(points, _camera_to_world(pose), intrinsics)
     return (depth > 0) & (np.linalg.norm(projected - pixels, axis=1) < threshold)
 
 
