@@ -38,6 +38,10 @@ class LoopState:
     """Per-round statistics."""
     anchored: np.ndarray | None = None
     """(N,) bool: images whose poses came from --init-from and stay as given (None: none)."""
+    loop_done: bool = False
+    """The mapping/registration loop has ended (what is left is the final refit)."""
+    focal_per_diagonal: float | None = None
+    """Self-calibrated initial focal over the image diagonal (None: --focal or the default guess)."""
 
     def __post_init__(self):
         if self.anchored is None:
@@ -47,7 +51,8 @@ class LoopState:
         """Write `folder/state/round_XXX.pt` atomically."""
         path = Path(folder) / STATE_DIR / f"round_{self.round:03d}.pt"
         blob = {k: getattr(self, k) for k in ("round", "poses", "inliers", "registered", "joined_round",
-                                             "focal_alpha", "prior_depth", "stats", "anchored")}
+                                             "focal_alpha", "prior_depth", "stats", "anchored",
+                                             "focal_per_diagonal", "loop_done")}
         blob["head_config"] = asdict(self.head.config)
         blob["head"] = self.head.state_dict()
         buf = io.BytesIO()

@@ -150,9 +150,11 @@ class Reconstruct:
     preset: Literal["cpu", "paper"] = "cpu"
     """cpu: 256-wide head, 10x shorter schedules, 3 seeds; paper: the published settings."""
     focal: Optional[float] = None
-    """Initial focal length in pixels (default: 70% of the image diagonal), refined unless --fixed-focal."""
+    """Initial focal length in pixels, refined unless --fixed-focal. Default: estimated from image pairs (self-calibration), or 70% of the image diagonal where the pairs disagree."""
     fixed_focal: bool = False
     """Keep the focal length fixed."""
+    self_calibrate: bool = True
+    """Without --focal, estimate the initial focal from image pairs before the seed (--no-self-calibrate: start from 70% of the diagonal)."""
     max_images: Optional[int] = None
     """Use at most this many images, spread evenly over the sorted names."""
     depth_prior: Literal["two-view", "constant"] = "two-view"
@@ -179,7 +181,8 @@ class Reconstruct:
             raise Ace0Error("--refine-only needs --init-from with the poses to refine")
         config = ReconstructionConfig(preset=self.preset, focal=self.focal, fixed_focal=self.fixed_focal,
                                       max_images=self.max_images, device=check_device(self.device), seed=self.seed,
-                                      depth_prior=self.depth_prior, skip_corrupt=self.skip_corrupt)
+                                      depth_prior=self.depth_prior, skip_corrupt=self.skip_corrupt,
+                                      self_calibrate=self.self_calibrate)
         run_reconstruction(self.images, self.output, config, init_from=self.init_from, refine_only=self.refine_only,
                            resume=self.resume, overwrite=self.overwrite)
 

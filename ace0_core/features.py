@@ -92,6 +92,13 @@ class EncodedImages:
         self.cache = cache if cache is not None else FeatureCache()
         self._intrinsics: dict[int, Intrinsics] = {}
 
+    def with_source(self, source: ImageSource) -> "EncodedImages":
+        """The same images with other intrinsics (e.g. a calibrated focal): shares the encoder and the
+        feature cache, which do not depend on the intrinsics. `source` must list the same images."""
+        if list(source.names) != self.names:
+            raise ValueError("with_source needs the same images in the same order")
+        return EncodedImages(source, self.encoder, self.device, self.cache)
+
     @property
     def names(self) -> list[str]:
         return list(self.source.names)

@@ -24,6 +24,7 @@ from typing import Literal, Optional, Sequence
 import numpy as np
 
 from ace0_core.buffer import TrainingBufferCache
+from ace0_core.calibration import self_calibrate
 from ace0_core.checkpoint import STATE_DIR, LoopState
 from ace0_core.console import CONSOLE
 from ace0_core.encoder import make_encoder
@@ -40,7 +41,8 @@ from ace0_core.refiners import FocalRefiner
 from ace0_core.registration import RegistrationResult, register_images
 from ace0_core.relocalizer import SceneModel, mapping_prior_depth
 from ace0_core.result import Reconstruction
-from ace0_core.seed import DEPTH_PRIORS, DepthPrior
+from ace0_core.matching import KeypointMatcher
+from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
 
 
 @dataclass(frozen=True)
@@ -50,7 +52,9 @@ class ReconstructionConfig:
     preset: Literal["cpu", "paper"] = "cpu"
     """cpu: 256-wide head, 10x shorter schedules, 3 seeds; paper: the published settings."""
     focal: Optional[float] = None
-    """Initial focal length in pixels of the original images (default: 70% of the diagonal)."""
+    """Initial focal length in pixels of the original images (default: self-calibrated, else 70% of the diagonal)."""
+    self_calibrate: bool = True
+    """Without --focal: estimate the initial focal from image pairs (shared-focal relative poses) before the seed."""
     fixed_focal: bool = False
     """Keep the focal length fixed instead of refining it."""
     max_images: Optional[int] = None
@@ -71,6 +75,9 @@ class ReconstructionConfig:
     """Leave out unreadable images instead of stopping."""
     schedule_scale: float = 1.0
     """Multiply every mapping iteration count (below 1: a quicker, rougher preview)."""
+    refit_scale: float = 1.0
+    """Multiply the final refit's iteration counts (on top of schedule_scale): a longer joint
+    refinement of all poses and the map."""
     refit_from_scratch: Optional[bool] = None
     """Final refit with a new head or with the last round's head trained further (default: the preset's)."""
     buffer_passes: Optional[int] = None
@@ -95,6 +102,18 @@ def _collection(images, config: ReconstructionConfig, init_frames) -> ImageColle
     if init_frames:
         collection = with_cameras(collection, _init_cameras(collection, init_frames, config.focal))
     return collection
+
+
+def _calibrated(collection: ImageCollection, encoded: EncodedImages,
+                focal_per_diagonal: float | None) -> tuple[ImageCollection, EncodedImages]:
+    """The collection (and its encoded view, sharing the feature cache) with each image's initial
+    focal set to `focal_per_diagonal` times its diagonal; unchanged if None."""
+    if focal_per_diagonal is None:
+        return collection, encoded
+    collection = with_cameras(collection, {
+        name: Intrinsics.centered(focal_per_diagonal * float(np.hypot(w, h)), w, h)
+        for name, (w, h) in zip(collection.names, collection.sizes)})
+    return collection, encoded.with_source(collection)
 
 
 def _init_cameras(collection: ImageCollection, frames, focal: float | None) -> dict:
@@ -189,20 +208,32 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     collection = _collection(images, config, init_frames)
     output = prepare_output_folder(output, overwrite, resume)
     encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
-    buffers = TrainingBufferCache(encoded, config.engine.buffer, config.seed)
+    matcher = KeypointMatcher()
     n, engine = len(collection), config.engine
     start = time.perf_counter()
 
     state = LoopState.latest(output) if resume else None
     if state is not None:
         CONSOLE.print(f"resuming after round {state.round} ({int(state.registered.sum())}/{n} registered)")
+        collection, encoded = _calibrated(collection, encoded, state.focal_per_diagonal)
     elif init_frames:
         state = _state_from_poses(collection, init_frames, config, refine_only)
     else:
         if (output / STATE_DIR).exists():
             shutil.rmtree(output / STATE_DIR)
-        state = seed_reconstruction(encoded, config, depth_prior or DEPTH_PRIORS[config.depth_prior]())
+        ratio = None
+        if config.self_calibrate and config.focal is None:
+            estimate = self_calibrate(encoded, matcher)
+            k = encoded.intrinsics(0)
+            CONSOLE.print(estimate.describe(float(np.hypot(k.width, k.height)), k.fx))
+            ratio = estimate.focal_per_diagonal
+        collection, encoded = _calibrated(collection, encoded, ratio)
+        prior = depth_prior or (TwoViewPrior(matcher=matcher) if config.depth_prior == "two-view"
+                                else DEPTH_PRIORS[config.depth_prior]())
+        state = seed_reconstruction(encoded, config, prior)
+        state.focal_per_diagonal = ratio
         state.save(output)
+    buffers = TrainingBufferCache(encoded, config.engine.buffer, config.seed)
     focal = FocalRefiner(state.focal_alpha)
     # Anchored (given) poses come with their intrinsics: both stay as given.
     refine_focal = not config.fixed_focal and not state.anchored.any()
@@ -210,7 +241,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     given = replace(engine.mapping, pose_frozen_iterations=frozen) if init_frames else engine.mapping
 
     # Neural mapping and relocalization, until no more images join.
-    while state.round < config.max_rounds and not (refine_only and state.round >= 1):
+    while not state.loop_done and state.round < config.max_rounds and not (refine_only and state.round >= 1):
         round_ = state.round + 1
         before = int(state.registered.sum())
         cfg = replace(given if round_ == 1 else engine.mapping, refine_focal=refine_focal, seed=config.seed + round_)
@@ -222,13 +253,14 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
         state.round = round_
         state.stats.append({"round": round_, "mapped": before, "registered": after, "iterations": result.iterations,
                             "seconds": result.seconds, "focal_scale": focal().item()})
+        # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
+        state.loop_done = after == n or refine_only or after < before * 1.01
         state.save(output)
         CONSOLE.print(f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}")
-        if after == n or refine_only or after < before * 1.01:
-            break
 
     # Final refit with the standard schedule, pose refiner frozen at first.
-    refit_cfg = replace(engine.mapping, pose_frozen_iterations=frozen, refine_focal=refine_focal, seed=config.seed + 1000)
+    refit_mapping = scaled_schedule(engine.mapping, config.refit_scale) if config.refit_scale != 1.0 else engine.mapping
+    refit_cfg = replace(refit_mapping, pose_frozen_iterations=refit_mapping.max_iterations // 5, refine_focal=refine_focal, seed=config.seed + 1000)
     scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
     head = (seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
             else copy.deepcopy(state.head))

@@ -62,7 +62,7 @@ class ProcessAce0:
     preset: Optional[Literal["cpu", "paper"]] = None
     """Training budget: "paper" follows the ACE0 paper (for a GPU), "cpu" is shorter; default: paper on cuda, else cpu."""
     focal: Optional[float] = None
-    """Initial focal length in pixels of the original images; default: 70% of the image diagonal."""
+    """Initial focal length in pixels of the original images; default: estimated from image pairs, or 70% of the image diagonal where they disagree."""
     fixed_focal: bool = False
     """Keep the focal length as given (or the default) instead of refining it."""
     max_num_images: Optional[int] = None

@@ -101,6 +101,27 @@ def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, mo
     assert resumed.intrinsics[0].fx == pytest.approx(straight.intrinsics[0].fx, abs=1e-6)
 
 
+def test_a_run_killed_in_the_final_refit_resumes_with_the_refit(scene, tmp_path, monkeypatch):
+    _, folder = scene
+    config = ReconstructionConfig(short_side=240, schedule_scale=0.1, buffer_passes=2, num_seeds=1, max_rounds=8)
+    real_map = reconstruct_module._map
+
+    def crash_in_refit(*args, **kwargs):
+        if args[-1].startswith("final refit"):
+            raise KeyboardInterrupt("simulated crash")
+        return real_map(*args, **kwargs)
+
+    monkeypatch.setattr(reconstruct_module, "_map", crash_in_refit)
+    with pytest.raises(KeyboardInterrupt):
+        run_reconstruction(folder / "images", tmp_path / "out", config)
+    monkeypatch.undo()
+    saved = LoopState.latest(tmp_path / "out")
+    assert saved.loop_done
+    resumed = run_reconstruction(folder / "images", tmp_path / "out", config, resume=True)
+    # No mapping round is added after the loop ended: the stats are the saved ones plus the refit.
+    assert [r["round"] for r in resumed.rounds] == [r["round"] for r in saved.stats] + ["refit"]
+
+
 def test_bad_input_gives_one_line_errors(scene, tmp_path):
     _, folder = scene
     single = tmp_path / "single"

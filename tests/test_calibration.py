@@ -1,0 +1,67 @@
+"""Focal self-calibration from image pairs (ace0_core.calibration)."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from ace0_core.calibration import CalibrationConfig, pair_focal, self_calibrate
+from ace0_core.encoder import make_encoder
+from ace0_core.features import EncodedImages
+from ace0_core.geometry import Intrinsics, default_focal, project
+from ace0_core.images import load_image_collection
+from ace0_core.matching import KeypointMatcher
+from ace0_core.synthetic import look_at, make_scene, write_scene_folder
+
+
+def _two_views(focal: float, rng: np.random.Generator, noise_px: float = 0.3, outliers: float = 0.3):
+    """Matches of random points seen by two cameras sharing one focal, some of them outliers."""
+    k = Intrinsics.centered(focal, 640, 480)
+    points = rng.uniform([-2, 4, -2], [2, 8, 2], (600, 3))
+    cams = look_at(np.array([[0.0, 0, 0], [1.2, 0.5, 0.3]]), np.array([[0, 6.0, 0], [-0.3, 6.0, 0.2]]))
+    (x1, _), (x2, _) = (project(points, c, k) for c in cams)
+    x1 = x1 + rng.normal(0, noise_px, x1.shape)
+    x2 = x2 + rng.normal(0, noise_px, x2.shape)
+    bad = rng.random(len(x2)) < outliers
+    x2[bad] = rng.uniform([0, 0], [640, 480], (int(bad.sum()), 2))
+    return x1, x2, k
+
+
+@pytest.mark.parametrize("focal", [300.0, 520.0, 900.0])
+def test_pair_focal_recovers_the_shared_focal_despite_outliers(focal):
+    x1, x2, k = _two_views(focal, np.random.default_rng(int(focal)))
+    estimate = pair_focal(x1, x2, np.array([k.cx, k.cy]), CalibrationConfig())
+    assert estimate == pytest.approx(focal, rel=0.03)
+
+
+def test_pair_focal_needs_enough_matches():
+    x1, x2, k = _two_views(500.0, np.random.default_rng(0))
+    assert pair_focal(x1[:50], x2[:50], np.array([k.cx, k.cy]), CalibrationConfig()) is None
+
+
+def test_self_calibration_finds_a_focal_far_from_the_default_guess(tmp_path):
+    # The default guess (70% of the diagonal, 280 px) is 27% longer than the true 220 px.
+    true_focal = 220.0
+    scene = make_scene(16, 320, 240, trajectory="orbit", seed=3, focal=true_focal, arc_deg=100, shuffle=True)
+    folder = write_scene_folder(scene, tmp_path / "scene")
+    collection = load_image_collection(folder / "images", short_side=240)
+    images = EncodedImages(collection, make_encoder("xfeat", "cpu"), "cpu")
+    estimate = self_calibrate(images, KeypointMatcher())
+    print(estimate.describe(400.0, default_focal(320, 240)))
+    assert estimate.num_pairs >= 10
+    assert estimate.focal_per_diagonal is not None
+    assert estimate.focal_per_diagonal * 400.0 == pytest.approx(true_focal, rel=0.05)
+    assert abs(estimate.focal_per_diagonal * 400.0 - true_focal) < 0.3 * abs(default_focal(320, 240) - true_focal)
+
+
+def test_pairs_that_disagree_give_no_estimate(tmp_path, monkeypatch):
+    import ace0_core.calibration as calibration
+
+    scene = make_scene(8, 320, 240, trajectory="orbit", seed=3, arc_deg=60)
+    folder = write_scene_folder(scene, tmp_path / "scene")
+    images = EncodedImages(load_image_collection(folder / "images", short_side=240), make_encoder("xfeat", "cpu"), "cpu")
+    focals = itertools.cycle([150.0, 400.0, 900.0, 250.0, 1500.0])
+    monkeypatch.setattr(calibration, "pair_focal", lambda *args: next(focals))
+    estimate = self_calibrate(images, KeypointMatcher())
+    assert estimate.focal_per_diagonal is None and estimate.spread > 0.25
+    assert "disagree" in estimate.describe(400.0, 280.0)
