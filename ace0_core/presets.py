@@ -22,12 +22,17 @@ class EnginePreset:
     """ACE0's final refit with a new head (the paper) or with the last round's head trained further."""
     num_seeds: int = 5
     """Seed images ACE0 tries (the paper: 5)."""
+    refit_scale: float = 1.0
+    """The final refit's iteration counts relative to a mapping round's."""
 
 
 PRESETS = {
     # Warm refit: at the 10x shorter schedule a new head ends less converged than the last
     # round's (fox: median rotation 2.09 deg after the last round, 2.73 after a refit from scratch).
+    # A 3x longer final refit: the rounds' 2500-iteration cap never early-stops, and the refit is
+    # where all poses and the map are refined together (fox from scratch: 70% within 5 deg / 5%,
+    # median 2.15 deg after a 2500-iteration refit; 88%, 1.88 deg after 7500; the same loop state).
     "cpu": EnginePreset(head=HEAD_PRESETS["cpu"], mapping=MAPPING_PRESETS["cpu"], refit_from_scratch=False,
-                        num_seeds=3),
+                        num_seeds=3, refit_scale=3.0),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),
 }

@@ -75,9 +75,9 @@ class ReconstructionConfig:
     """Leave out unreadable images instead of stopping."""
     schedule_scale: float = 1.0
     """Multiply every mapping iteration count (below 1: a quicker, rougher preview)."""
-    refit_scale: float = 1.0
-    """Multiply the final refit's iteration counts (on top of schedule_scale): a longer joint
-    refinement of all poses and the map."""
+    refit_scale: Optional[float] = None
+    """The final refit's iterations relative to a mapping round's (on top of schedule_scale; default:
+    the preset's, 3 for cpu, 1 for paper): a longer joint refinement of all poses and the map."""
     refit_from_scratch: Optional[bool] = None
     """Final refit with a new head or with the last round's head trained further (default: the preset's)."""
     buffer_passes: Optional[int] = None
@@ -259,7 +259,8 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
         CONSOLE.print(f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}")
 
     # Final refit with the standard schedule, pose refiner frozen at first.
-    refit_mapping = scaled_schedule(engine.mapping, config.refit_scale) if config.refit_scale != 1.0 else engine.mapping
+    refit_scale = engine.refit_scale if config.refit_scale is None else config.refit_scale
+    refit_mapping = scaled_schedule(engine.mapping, refit_scale) if refit_scale != 1.0 else engine.mapping
     refit_cfg = replace(refit_mapping, pose_frozen_iterations=refit_mapping.max_iterations // 5, refine_focal=refine_focal, seed=config.seed + 1000)
     scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
     head = (seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
