@@ -138,21 +138,6 @@ def reprojection(
     return cam, cam[:, :2] / z * focal + principal
 
 
-def focal_residual(cam: torch.Tensor, pixels: torch.Tensor, principal: torch.Tensor, focal_initial: torch.Tensor,
-                   scale: torch.Tensor) -> torch.Tensor:
-    """Reprojection error that trains the focal scale, in pixels of the initial focal (B,).
-
-    The predicted ray (camera-frame points (B, 3), detached) against the observed pixel's ray
-    under the refined focal `focal_initial * scale`. The pixel-space error f * x/z - u puts the
-    prediction noise on the regressor's side, which biases f short (errors-in-variables
-    attenuation: fox drifted 2% short, templering 23% short of its true focal mid-loop); here the
-    noise is on the response's side and the focal is unbiased.
-    """
-    predicted = cam[:, :2].detach() / cam[:, 2:].detach().clamp(min=1e-6)
-    observed = (pixels - principal) / (focal_initial * scale)
-    return ((predicted - observed) * focal_initial).norm(dim=1)
-
-
 def train_scene_model(
     buffer: TrainingBuffer,
     initial_poses: np.ndarray,
@@ -226,8 +211,7 @@ def train_scene_model(
             owner = owner_all[idx]
             with autocast:
                 points = head(feats_all[idx].float())
-            # The head and poses see the focal as given; the focal learns from `focal_residual`.
-            focal = k[owner, :2] * scale.detach()
+            focal = k[owner, :2] * scale
             principal = k[owner, 2:]
             pixels = pixels_all[idx]
             cam, proj = reprojection(points.float(), poses[owner], focal, principal)
@@ -246,9 +230,6 @@ def train_scene_model(
             reproj_loss = torch.where(use_depth, torch.zeros_like(err), w * torch.tanh(err / w))
             dist_loss = torch.where(use_depth, (cam - ray * depth_target[:, None]).norm(dim=1), torch.zeros_like(err))
             loss = (reproj_loss + dist_loss).mean()
-            if config.refine_focal:
-                focal_err = focal_residual(cam, pixels, principal, k[owner, :2], scale)
-                loss = loss + torch.where(use_depth, torch.zeros_like(err), w * torch.tanh(focal_err / w)).mean()
 
             opt.zero_grad(set_to_none=True)
             pose_opt.zero_grad(set_to_none=True)

@@ -125,34 +125,3 @@ def test_ransac_on_a_subset_counts_inliers_over_all_correspondences(max_points):
     assert np.linalg.norm(pose[:3, 3] - c2w[:3, 3]) < 1e-2
     assert abs(inliers - true_inliers) <= 0.01 * true_inliers
     assert inliers > 0.55 * len(pixels)  # counted over all 4800 cells, not the 1000 RANSAC saw
-
-
-def test_focal_learns_without_the_short_bias_of_pixel_space_errors():
-    # Noisy predicted camera-frame points of pixels seen with the true focal. Fitting the focal
-    # scale to the pixel-space error shrinks it (errors-in-variables); `focal_residual` does not.
-    from ace0_core.mapping import focal_residual, reprojection
-
-    gen = torch.Generator().manual_seed(0)
-    n, f_true = 20000, torch.tensor([[500.0, 500.0]])
-    principal = torch.tensor([[320.0, 240.0]])
-    pixels = torch.rand(n, 2, generator=gen) * torch.tensor([640.0, 480.0])
-    depth = 2 + 4 * torch.rand(n, 1, generator=gen)
-    cam = torch.cat([(pixels - principal) / f_true * depth, depth], dim=1)
-    noisy = cam + 0.08 * depth * torch.randn(n, 3, generator=gen)  # ~40 px of prediction noise
-    eye = torch.eye(4).expand(n, 4, 4)
-
-    def fit(residual) -> float:
-        alpha = torch.zeros((), requires_grad=True)
-        opt = torch.optim.Adam([alpha], lr=1e-2)
-        for _ in range(600):
-            err = residual(1 + alpha)
-            loss = (50 * torch.tanh(err / 50)).mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        return 1 + alpha.item()
-
-    pixel_space = fit(lambda s: (reprojection(noisy, eye, f_true * s, principal)[1] - pixels).norm(dim=1))
-    ray_space = fit(lambda s: focal_residual(noisy, pixels, principal, f_true, s))
-    assert pixel_space < 0.95  # the bias the mapping loss avoids
-    assert ray_space == pytest.approx(1.0, abs=0.02)
