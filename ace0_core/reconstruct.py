@@ -260,7 +260,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
 
     # Final refit with the standard schedule, pose refiner frozen at first.
     refit_scale = engine.refit_scale if config.refit_scale is None else config.refit_scale
-    refit_mapping = scaled_schedule(engine.mapping, refit_scale) if refit_scale != 1.0 else engine.mapping
+    refit_mapping = scaled_schedule(engine.mapping, refit_scale)
     refit_cfg = replace(refit_mapping, pose_frozen_iterations=refit_mapping.max_iterations // 5, refine_focal=refine_focal, seed=config.seed + 1000)
     scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
     head = (seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
