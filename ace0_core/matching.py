@@ -44,17 +44,26 @@ class KeypointMatcher:
             self._keypoints[index] = (out["keypoints"].cpu(), out["descriptors"].cpu())
         return self._keypoints[index]
 
-    def match(self, images: EncodedImages, first: int, second: int) -> tuple[np.ndarray, np.ndarray]:
-        """Mutual nearest-neighbour matches: pixel positions (M, 2) in `first` and in `second`."""
-        kp1, d1 = self.keypoints(images, first)
-        kp2, d2 = self.keypoints(images, second)
-        if len(kp1) == 0 or len(kp2) == 0:
-            return np.zeros((0, 2)), np.zeros((0, 2))
+    def match_indices(self, images: EncodedImages, first: int, second: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mutual nearest-neighbour matches: keypoint indices (M,) in `first` and in `second`."""
+        _, d1 = self.keypoints(images, first)
+        _, d2 = self.keypoints(images, second)
+        if len(d1) == 0 or len(d2) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
         sim = d1 @ d2.T
         m12, m21 = sim.argmax(1), sim.argmax(0)
         mutual = torch.nonzero(m21[m12] == torch.arange(len(m12)))[:, 0]
+        return mutual.numpy(), m12[mutual].numpy()
+
+    def match(self, images: EncodedImages, first: int, second: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mutual nearest-neighbour matches: pixel positions (M, 2) in `first` and in `second`."""
+        i1, i2 = self.match_indices(images, first, second)
+        return self.pixels(images, first, i1), self.pixels(images, second, i2)
+
+    def pixels(self, images: EncodedImages, index: int, keypoints: np.ndarray) -> np.ndarray:
+        """Pixel positions (M, 2) of keypoints (M,) of image `index`."""
         # XFeat's keypoints are integer pixel indices; +0.5 puts them at pixel centres.
-        return kp1[mutual].double().numpy() + 0.5, kp2[m12[mutual]].double().numpy() + 0.5
+        return self.keypoints(images, index)[0][keypoints].double().numpy().reshape(-1, 2) + 0.5
 
 
 def global_descriptors(images: EncodedImages, indices: list[int]) -> np.ndarray:

@@ -29,10 +29,10 @@ class EnginePreset:
 PRESETS = {
     # Warm refit: at the 10x shorter schedule a new head ends less converged than the last
     # round's (fox: median rotation 2.09 deg after the last round, 2.73 after a refit from scratch).
-    # A 3x longer final refit: the rounds' 2500-iteration cap never early-stops, and the refit is
-    # where all poses and the map are refined together (fox from scratch: 70% within 5 deg / 5%,
-    # median 2.15 deg after a 2500-iteration refit; 88%, 1.88 deg after 7500; the same loop state).
+    # The refit is as long as a round: a 3x longer one took fox from 70% to 88% within 5 deg / 5%
+    # (median 2.15 -> 1.88 deg), but after the bundle-adjustment polish the short refit is as good
+    # (100%, 0.65 deg against 100%, 0.70 deg; the same loop state) and about 600 s quicker on one core.
     "cpu": EnginePreset(head=HEAD_PRESETS["cpu"], mapping=MAPPING_PRESETS["cpu"], refit_from_scratch=False,
-                        num_seeds=3, refit_scale=3.0),
+                        num_seeds=3, refit_scale=1.0),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),
 }

@@ -9,6 +9,7 @@ The loop of the paper's Fig. 2, stage by stage:
       register  relocalize every image with RANSAC-PnP               (registration.py)
     until all images register or fewer than 1% more join
     refit       map once more from scratch, then register all         (mapping.py, registration.py)
+    polish      bundle-adjust the poses and focal on keypoint tracks  (polish.py; not in the paper)
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from ace0_core.images import ImageCollection, load_image_collection, with_camera
 from ace0_core.io import read_poses
 from ace0_core.mapping import MappingResult, scaled_schedule, train_scene_model
 from ace0_core.outputs import scene_point_cloud, write_reconstruction
+from ace0_core.polish import finite_or_none, polish_poses
 from ace0_core.presets import PRESETS, EnginePreset
 from ace0_core.refiners import FocalRefiner
 from ace0_core.registration import RegistrationResult, register_images
@@ -77,7 +79,10 @@ class ReconstructionConfig:
     """Multiply every mapping iteration count (below 1: a quicker, rougher preview)."""
     refit_scale: Optional[float] = None
     """The final refit's iterations relative to a mapping round's (on top of schedule_scale; default:
-    the preset's, 3 for cpu, 1 for paper): a longer joint refinement of all poses and the map."""
+    the preset's, 1): a longer joint refinement of all poses and the map."""
+    polish: bool = True
+    """After ACE0: bundle-adjust the final poses and focal on XFeat keypoint tracks (not in the paper;
+    --no-polish gives ACE0's own poses)."""
     refit_from_scratch: Optional[bool] = None
     """Final refit with a new head or with the last round's head trained further (default: the preset's)."""
     buffer_passes: Optional[int] = None
@@ -277,14 +282,27 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
                         f"or try another --seed or --depth-prior")
     state.stats.append({"round": "refit", "registered": int(state.registered.sum()), "reliable": int(reliable.sum()),
                         "iterations": result.iterations, "seconds": result.seconds, "focal_scale": focal().item()})
-    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), state.poses, focal().item())
+    focal_scale = focal().item()
+    if config.polish:
+        polish_start = time.perf_counter()
+        posed = np.flatnonzero(state.registered)
+        polished = polish_poses(encoded, matcher, state.poses, posed, focal_scale, refine_focal=refine_focal,
+                                fixed=state.anchored)
+        CONSOLE.print(polished.message)
+        state.poses, focal_scale = polished.poses, polished.focal_scale
+        state.stats.append({"round": "polish", "polished": int(polished.polished.sum()), "points": polished.points,
+                            "observations": polished.observations,
+                            "error_before_px": finite_or_none(polished.error_before_px),
+                            "error_after_px": finite_or_none(polished.error_after_px), "seconds": time.perf_counter() - polish_start,
+                            "focal_scale": focal_scale})
+    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), state.poses, focal_scale)
     rec = Reconstruction(
         names=collection.names, paths=list(collection.paths), poses=state.poses,
-        intrinsics=[collection.intrinsics(i).with_focal_scale(focal().item()) for i in range(n)],
+        intrinsics=[collection.intrinsics(i).with_focal_scale(focal_scale) for i in range(n)],
         confidence=state.inliers.astype(float), registered=state.registered.copy(), reliable=reliable,
         joined_round=state.joined_round.copy(), points=points, colors=colors, rounds=state.stats,
     )
-    k = encoded.intrinsics(0).with_focal_scale(focal().item())
+    k = encoded.intrinsics(0).with_focal_scale(focal_scale)
     SceneModel(head, encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(output)
     write_reconstruction(rec, output)
     encoded.cache.close()

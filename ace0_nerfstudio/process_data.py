@@ -65,6 +65,8 @@ class ProcessAce0:
     """Initial focal length in pixels of the original images; default: estimated from image pairs, or 70% of the image diagonal where they disagree."""
     fixed_focal: bool = False
     """Keep the focal length as given (or the default) instead of refining it."""
+    polish: bool = True
+    """After ACE0, bundle-adjust the poses and focal on XFeat keypoint tracks (not in the paper; --no-polish keeps ACE0's own poses)."""
     max_num_images: Optional[int] = None
     """Reconstruct at most this many of the images; default: all."""
     device: str = field(default_factory=_default_device)
@@ -110,6 +112,7 @@ class ProcessAce0:
             preset=self.preset or ("paper" if self.device.startswith("cuda") else "cpu"),
             focal=self.focal,
             fixed_focal=self.fixed_focal,
+            polish=self.polish,
             max_images=self.max_num_images,
             device=self.device,
             seed=self.seed,

@@ -33,18 +33,17 @@ def reconstruction(scene, tmp_path_factory):
     return run_reconstruction(folder / "images", out, QUICK), out
 
 
-def test_most_frames_register_with_roughly_right_poses(scene, reconstruction):
-    # The issue's target (>= 90% registered, median rotation < 2 deg, centre < 2%) is NOT met
-    # yet: a two-view seed with a 1.8 degree baseline gives a distorted seed geometry that the
-    # short CI schedules do not undo (measured: 83-100% registered, median 7-14 deg). This
-    # asserts what holds, far from chance (random poses: ~90-120 deg), and fails on regressions.
+def test_most_frames_register_with_accurate_poses(scene, reconstruction):
+    # The issue's bar. Measured with the bundle-adjustment polish: 23/24 registered, median
+    # rotation 0.6 deg, centre 1.5% (ACE0's own poses before the polish: 3.1 deg, 23%).
     truth, _ = scene
     rec, _ = reconstruction
     est = {n: rec.poses[i] for i, n in enumerate(rec.names) if rec.registered[i]}
     metrics = evaluate_poses(est, dict(zip(truth.names, truth.c2w)))
     print(metrics.summary())
-    assert metrics.registration_rate >= 0.6
-    assert metrics.median_rotation_deg < 30.0
+    assert metrics.registration_rate >= 0.9
+    assert metrics.median_rotation_deg < 2.0
+    assert metrics.median_centre_error < 0.02
 
 
 def test_outputs_are_written_and_consistent(reconstruction):
@@ -90,7 +89,7 @@ def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, mo
     monkeypatch.setattr(reconstruct_module, "seed_reconstruction", no_reseeding)
     resumed = run_reconstruction(folder / "images", tmp_path / "crashed", config, resume=True)
     rounds = [r["round"] for r in resumed.rounds]
-    assert rounds[-3:] == [1, 2, "refit"] and rounds.count(1) == 1
+    assert rounds[-4:] == [1, 2, "refit", "polish"] and rounds.count(1) == 1
     # Images registered before the crash keep the round they joined.
     joined = saved.joined_round >= 0
     np.testing.assert_array_equal(resumed.joined_round[joined], saved.joined_round[joined])
@@ -119,7 +118,7 @@ def test_a_run_killed_in_the_final_refit_resumes_with_the_refit(scene, tmp_path,
     assert saved.loop_done
     resumed = run_reconstruction(folder / "images", tmp_path / "out", config, resume=True)
     # No mapping round is added after the loop ended: the stats are the saved ones plus the refit.
-    assert [r["round"] for r in resumed.rounds] == [r["round"] for r in saved.stats] + ["refit"]
+    assert [r["round"] for r in resumed.rounds] == [r["round"] for r in saved.stats] + ["refit", "polish"]
 
 
 def test_bad_input_gives_one_line_errors(scene, tmp_path):

@@ -1,0 +1,108 @@
+"""Bundle-adjustment polish of the final poses on keypoint tracks (ace0_core.polish)."""
+
+import numpy as np
+import pytest
+
+from ace0_core.encoder import make_encoder
+from ace0_core.evaluation import evaluate_poses
+from ace0_core.features import EncodedImages
+from ace0_core.geometry import make_pose, project
+from ace0_core.images import load_image_collection
+from ace0_core.matching import KeypointMatcher
+from ace0_core.polish import bundle_adjust, polish_poses
+from ace0_core.synthetic import make_scene, write_scene_folder
+from scipy.spatial.transform import Rotation
+
+
+@pytest.fixture(scope="module")
+def orbit(tmp_path_factory):
+    """12 views of a 120-degree orbit with their true poses, encoded at the rendered size."""
+    scene = make_scene(12, 320, 240, trajectory="orbit", seed=5, arc_deg=120)
+    folder = write_scene_folder(scene, tmp_path_factory.mktemp("polish") / "scene")
+    collection = load_image_collection(folder / "images", short_side=240, focal=scene.intrinsics.fx)
+    return scene, EncodedImages(collection, make_encoder("xfeat", "cpu"), "cpu")
+
+
+def _distorted(scene, degrees: float, shift: float) -> np.ndarray:
+    """The true poses bent smoothly along the path, as ACE0's errors are: rotations up to
+    `degrees`, centres moved by up to `shift` of the scene size."""
+    c2w = scene.c2w.copy()
+    t = scene.trajectory_index / max(1, scene.trajectory_index.max())
+    size = np.ptp(c2w[:, :3, 3], axis=0).max()
+    for i, s in enumerate(t):
+        bend = Rotation.from_rotvec(np.radians(degrees) * np.array([np.sin(3 * s), np.cos(2 * s), s])).as_matrix()
+        c2w[i] = make_pose(bend @ c2w[i, :3, :3], c2w[i, :3, 3] + shift * size * np.array([s**2, -s, np.sin(4 * s)]))
+    return c2w
+
+
+def _metrics(c2w, scene):
+    return evaluate_poses({n: c2w[i] for i, n in enumerate(scene.names)}, {n: scene.c2w[i] for i, n in enumerate(scene.names)})
+
+
+def test_polish_undoes_a_smooth_distortion_of_the_poses_and_the_focal(orbit):
+    scene, images = orbit
+    start = _distorted(scene, degrees=3.0, shift=0.04)
+    before = _metrics(start, scene)
+    result = polish_poses(images, KeypointMatcher(), start, np.arange(len(scene)), focal_scale=1.04)
+    after = _metrics(result.poses, scene)
+    print(result.message, "|", before.summary(), "->", after.summary())
+    assert result.polished.all()
+    assert before.median_rotation_deg > 1.5 and before.median_centre_error > 0.06
+    # Measured: 1.79 -> 0.25 deg, 8.5% -> 2.5%, focal 1.04 -> 0.999. (From the true poses the
+    # same tracks give 0.9 deg: XFeat's keypoints on these renders are not exact.)
+    assert after.median_rotation_deg < before.median_rotation_deg / 3
+    assert after.median_centre_error < before.median_centre_error / 2
+    assert result.error_after_px < result.error_before_px / 3
+    assert result.focal_scale == pytest.approx(1.0, abs=0.02)
+
+
+def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit):
+    scene, _ = orbit
+    rng = np.random.default_rng(0)
+    track, image, uv = [], [], []
+    points = np.concatenate([scene.point_at(i, rng.integers(0, 320, 100), rng.integers(0, 240, 100))
+                             for i in range(len(scene))])
+    for j in range(len(scene)):
+        pixels, depth = project(points, scene.c2w[j], scene.intrinsics)
+        seen = np.flatnonzero((depth > 0) & (pixels >= 0).all(1) & (pixels < [320, 240]).all(1))
+        track += list(seen)
+        image += [j] * len(seen)
+        uv.append(pixels[seen] + rng.normal(0, 0.3, (len(seen), 2)))
+    _, track = np.unique(np.array(track), return_inverse=True)
+    intrinsics = np.tile(scene.intrinsics.vector, (len(scene), 1))
+    start = _distorted(scene, degrees=3.0, shift=0.04)
+    result = bundle_adjust(start, intrinsics, track, np.array(image), np.concatenate(uv), focal_scale=1.04)
+    after = _metrics(result.poses, scene)
+    print(result.message, "|", after.summary())
+    # Measured: 0.19 deg, 0.66%, focal 1.003 (from 1.79 deg, 8.5%, 1.04).
+    assert after.median_rotation_deg < 0.4 and after.median_centre_error < 0.015
+    assert result.focal_scale == pytest.approx(1.0, abs=0.01)
+
+
+def test_anchored_images_keep_their_poses_and_hold_the_frame(orbit):
+    scene, images = orbit
+    start = _distorted(scene, degrees=2.0, shift=0.02)
+    fixed = np.zeros(len(scene), bool)
+    order = np.argsort(scene.trajectory_index)
+    fixed[order[:4]] = True
+    start[fixed] = scene.c2w[fixed]
+    result = polish_poses(images, KeypointMatcher(), start, np.arange(len(scene)), focal_scale=1.0,
+                          refine_focal=False, fixed=fixed)
+    assert np.array_equal(result.poses[fixed], start[fixed])
+    assert not result.polished[fixed].any() and result.polished[~fixed].all()
+    assert result.focal_scale == 1.0
+    # The anchors fix the frame: no alignment needed to compare the free poses with the truth.
+    errors = [np.degrees(Rotation.from_matrix(result.poses[i, :3, :3].T @ scene.c2w[i, :3, :3]).magnitude())
+              for i in np.flatnonzero(~fixed)]
+    assert np.median(errors) < 0.5
+
+
+def test_polish_keeps_the_poses_when_there_is_nothing_to_match(tmp_path):
+    scene = make_scene(4, 160, 120, trajectory="orbit", seed=1, arc_deg=20)
+    for image in scene.images:
+        image[:] = 128  # no texture, no keypoints
+    folder = write_scene_folder(scene, tmp_path / "flat")
+    images = EncodedImages(load_image_collection(folder / "images", short_side=120), make_encoder("xfeat", "cpu"), "cpu")
+    result = polish_poses(images, KeypointMatcher(), scene.c2w, np.arange(4), focal_scale=1.0)
+    assert "polish skipped" in result.message
+    assert np.array_equal(result.poses, scene.c2w) and not result.polished.any()
