@@ -298,6 +298,7 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
         rows_all, cols_all = np.concatenate(data_rows), np.concatenate(cols)
         return coo_matrix((np.ones(len(rows_all)), (rows_all, cols_all)), shape=(len(rows), 6 * m + 3 * p + 1)).tocsr()
 
+    CONSOLE.print(f"polish: adjusting {m} poses and {p} points on {len(track)} observations")
     x = np.concatenate([np.zeros(3 * m), w2c0[free, :3, 3].ravel(), points.ravel(), [0.0]])
     for pass_ in range(2):
         args = (track, image, uv, f0, principal)
@@ -309,8 +310,14 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
             err = np.linalg.norm(fit.fun.reshape(-1, 2), axis=1)
             keep = err < config.reprojection_px
             track, image, uv, f0, principal = track[keep], image[keep], uv[keep], f0[keep], principal[keep]
-    w2c, pts, log_f = unpack(x)
+    w2c, _, log_f = unpack(x)
     after = float(np.median(np.linalg.norm(fit.fun.reshape(-1, 2), axis=1)))
+    if not after < before:
+        return unchanged(f"polish skipped: the adjustment did not lower the reprojection error ({before:.2f} px)")
+    # An image left with few observations after the filter was not held by the tracks: it keeps its pose.
+    free = free[np.bincount(image, minlength=n)[free] >= config.min_observations]
+    if len(free) == 0 or (not anchored and len(free) < config.min_images):
+        return unchanged("polish skipped: too few images kept enough track observations")
     polished = np.zeros(n, bool)
     polished[free] = True
     new = invert_pose(w2c)
@@ -323,6 +330,7 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
         if sim is None:
             return unchanged("polish skipped: the refined cameras collapsed")
         out[free] = sim.apply_to_poses(new[free])
-    message = (f"polish: {len(free)} images, {len(pts)} points, {len(track)} observations; median reprojection "
+    points = len(np.unique(track))
+    message = (f"polish: {len(free)} images, {points} points, {len(track)} observations; median reprojection "
                f"error {before:.2f} -> {after:.2f} px, focal x{np.exp(log_f):.4f}")
-    return PolishResult(out, focal_scale * float(np.exp(log_f)), polished, len(pts), len(track), before, after, message)
+    return PolishResult(out, focal_scale * float(np.exp(log_f)), polished, points, len(track), before, after, message)

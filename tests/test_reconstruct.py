@@ -64,6 +64,10 @@ def test_outputs_are_written_and_consistent(reconstruction):
     assert (out / "point_cloud.ply").read_bytes().startswith(b"ply") and len(rec.points) > 100
     stats = json.loads((out / "stats.json").read_text())
     assert stats["registered"] == int(rec.registered.sum()) and stats["rounds"][0]["round"] == 0
+    # The bundle-adjustment polish ran last and lowered the reprojection error of the tracks.
+    polish = stats["rounds"][-1]
+    assert polish["round"] == "polish" and polish["polished"] >= 0.8 * stats["registered"]
+    assert polish["error_after_px"] < polish["error_before_px"]
 
 
 def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, monkeypatch):
