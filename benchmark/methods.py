@@ -130,9 +130,11 @@ class Ace0Method:
     name: str = "ace0"
     depth_prior: str = "two-view"
     """The seed's depth prior (`ace0 reconstruct --depth-prior`)."""
+    polish: bool = True
+    """Bundle-adjust the final poses on keypoint tracks (`ace0 reconstruct --no-polish` when False)."""
 
     def settings(self) -> dict:
-        return {"device": self.device, "depth_prior": self.depth_prior}
+        return {"device": self.device, "depth_prior": self.depth_prior, "polish": self.polish}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
         from ace0_core.checkpoint import STATE_DIR
@@ -140,7 +142,7 @@ class Ace0Method:
 
         output = workdir / "reconstruction"
         resumed = (output / STATE_DIR).is_dir()
-        config = ReconstructionConfig(device=self.device, depth_prior=self.depth_prior)
+        config = ReconstructionConfig(device=self.device, depth_prior=self.depth_prior, polish=self.polish)
         rec = run_reconstruction(scene.images, output, config, resume=True)
         return _reconstruction_result(self.name, rec, {"resumed": resumed})
 
@@ -201,6 +203,7 @@ def _colmap(name: str, fast: bool) -> Method:
 METHODS: dict[str, Callable[[str], Method]] = {
     "ace0": lambda device: Ace0Method(device),
     "ace0-constant-depth": lambda device: Ace0Method(device, "ace0-constant-depth", "constant"),
+    "ace0-no-polish": lambda device: Ace0Method(device, "ace0-no-polish", polish=False),
     "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
     "colmap": lambda device: _colmap("colmap", fast=False),
     "colmap-fast": lambda device: _colmap("colmap-fast", fast=True),

@@ -239,6 +239,9 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     constant, _ = run_method(methods.METHODS["ace0-constant-depth"]("cpu"), scene, tmp_path / "constant")
     assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", depth_prior="constant")
     assert constant.method == "ace0-constant-depth" and sorted(constant.poses) == sorted(result.poses)
+    unpolished, _ = run_method(methods.METHODS["ace0-no-polish"]("cpu"), scene, tmp_path / "unpolished")
+    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", polish=False)
+    assert unpolished.method == "ace0-no-polish"
 
 
 def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, tmp_path, monkeypatch):
