@@ -80,6 +80,8 @@ class ReconstructionConfig:
     refit_scale: Optional[float] = None
     """The final refit's iterations relative to a mapping round's (on top of schedule_scale; default:
     the preset's, 1): a longer joint refinement of all poses and the map."""
+    seed_reliable_only: bool = False
+    """The seed model registers only images above the reliable-pose threshold (1000 inliers at 640x480)."""
     polish: bool = True
     """After ACE0: bundle-adjust the final poses and focal on XFeat keypoint tracks (not in the paper;
     --no-polish gives ACE0's own poses)."""
@@ -186,7 +188,12 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
                                    device=config.device, description=f"seed {trial + 1}/{len(candidates)}: mapping")
         state.head = result.head
         others = rng.permutation([i for i in range(n) if i not in seeded.indices])[:1000]
-        _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int))
+        reg = _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int))
+        if config.seed_reliable_only:
+            # A seed model extrapolates from one view pair: only its confident registrations join.
+            weak = others[~reg.reliable[len(seeded.indices):]]
+            state.registered[weak] = False
+            state.joined_round[weak] = -1
         rate = state.registered[others].mean() if len(others) else 1.0
         state.registered &= rate > 0  # a seed model that registers no other image is no seed
         CONSOLE.print(f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others")
@@ -282,7 +289,9 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
                         f"or try another --seed or --depth-prior")
     state.stats.append({"round": "refit", "registered": int(state.registered.sum()), "reliable": int(reliable.sum()),
                         "iterations": result.iterations, "seconds": result.seconds, "focal_scale": focal().item()})
-    focal_scale = focal().item()
+    # The head agrees with ACE0's own poses and focal: its point cloud and relocalizer use them.
+    focal_scale = head_focal_scale = focal().item()
+    head_poses = state.poses.copy()
     if config.polish:
         polish_start = time.perf_counter()
         posed = np.flatnonzero(state.registered)
@@ -295,14 +304,14 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
                             "error_before_px": finite_or_none(polished.error_before_px),
                             "error_after_px": finite_or_none(polished.error_after_px), "seconds": time.perf_counter() - polish_start,
                             "focal_scale": focal_scale})
-    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), state.poses, focal_scale)
+    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), head_poses, head_focal_scale)
     rec = Reconstruction(
         names=collection.names, paths=list(collection.paths), poses=state.poses,
         intrinsics=[collection.intrinsics(i).with_focal_scale(focal_scale) for i in range(n)],
         confidence=state.inliers.astype(float), registered=state.registered.copy(), reliable=reliable,
         joined_round=state.joined_round.copy(), points=points, colors=colors, rounds=state.stats,
     )
-    k = encoded.intrinsics(0).with_focal_scale(focal_scale)
+    k = encoded.intrinsics(0).with_focal_scale(head_focal_scale)
     SceneModel(head, encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(output)
     write_reconstruction(rec, output)
     encoded.cache.close()
