@@ -80,8 +80,6 @@ class ReconstructionConfig:
     refit_scale: Optional[float] = None
     """The final refit's iterations relative to a mapping round's (on top of schedule_scale; default:
     the preset's, 1): a longer joint refinement of all poses and the map."""
-    seed_reliable_only: bool = False
-    """The seed model registers only images above the reliable-pose threshold (1000 inliers at 640x480)."""
     polish: bool = True
     """After ACE0: bundle-adjust the final poses and focal on XFeat keypoint tracks (not in the paper;
     --no-polish gives ACE0's own poses)."""
@@ -188,12 +186,7 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
                                    device=config.device, description=f"seed {trial + 1}/{len(candidates)}: mapping")
         state.head = result.head
         others = rng.permutation([i for i in range(n) if i not in seeded.indices])[:1000]
-        reg = _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int))
-        if config.seed_reliable_only:
-            # A seed model extrapolates from one view pair: only its confident registrations join.
-            weak = others[~reg.reliable[len(seeded.indices):]]
-            state.registered[weak] = False
-            state.joined_round[weak] = -1
+        _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int))
         rate = state.registered[others].mean() if len(others) else 1.0
         state.registered &= rate > 0  # a seed model that registers no other image is no seed
         CONSOLE.print(f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others")
