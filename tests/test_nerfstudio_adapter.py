@@ -182,6 +182,7 @@ def fake_engine(monkeypatch, scene):
         preset: str = "cpu"
         focal: float | None = None
         fixed_focal: bool = False
+        polish: bool = True
         max_images: int | None = None
         device: str = "cpu"
         seed: int = 0
@@ -201,10 +202,11 @@ def fake_engine(monkeypatch, scene):
 
 def test_ace0_command_writes_dataset_and_colmap_export(scene, images_dir, tmp_path, fake_engine):
     out = tmp_path / "out"
-    ProcessAce0(data=images_dir, output_dir=out, device="cpu", max_num_images=8, colmap_export=True).main()
+    ProcessAce0(data=images_dir, output_dir=out, device="cpu", max_num_images=8, colmap_export=True, polish=False).main()
 
     (call,) = fake_engine
     assert call["output"] == out / "ace0" and call["config"].max_images == 8 and call["config"].preset == "cpu"
+    assert call["config"].polish is False
     meta = json.loads((out / "transforms.json").read_text())
     assert meta["ply_file_path"] == "ace0/point_cloud.ply", "the engine's point cloud is linked, not copied"
 
