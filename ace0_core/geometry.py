@@ -160,7 +160,7 @@ class Intrinsics:
     height: int
 
     @classmethod
-    def centered(cls, focal: float, width: int, height: int) -> "Intrinsics":
+    def centered(cls, focal: float, width: int, height: int) -> Intrinsics:
         """Square pixels, principal point at the image centre (the ACE0 camera model)."""
         return cls(float(focal), float(focal), width / 2.0, height / 2.0, int(width), int(height))
 
@@ -169,16 +169,16 @@ class Intrinsics:
         """The 3x3 calibration matrix K."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    def resized(self, width: int, height: int) -> "Intrinsics":
+    def resized(self, width: int, height: int) -> Intrinsics:
         """The same camera for the image resized to `width` x `height` (pixel corners aligned)."""
         sx, sy = width / self.width, height / self.height
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, int(width), int(height))
 
-    def with_focal(self, focal: float) -> "Intrinsics":
+    def with_focal(self, focal: float) -> Intrinsics:
         """A copy with both focal lengths set to `focal`."""
         return replace(self, fx=float(focal), fy=float(focal))
 
-    def with_focal_scale(self, factor: float) -> "Intrinsics":
+    def with_focal_scale(self, factor: float) -> Intrinsics:
         """A copy with both focal lengths multiplied by `factor` (the focal refiner's 1 + alpha)."""
         return replace(self, fx=self.fx * float(factor), fy=self.fy * float(factor))
 
@@ -186,6 +186,12 @@ class Intrinsics:
     def vector(self) -> np.ndarray:
         """(fx, fy, cx, cy)."""
         return np.array([self.fx, self.fy, self.cx, self.cy])
+
+    @property
+    def poselib_camera(self) -> dict:
+        """The camera as poselib's solvers take it (a PINHOLE camera dict)."""
+        return {"model": "PINHOLE", "width": self.width, "height": self.height,
+                "params": [self.fx, self.fy, self.cx, self.cy]}
 
 
 def default_focal(width: int, height: int) -> float:

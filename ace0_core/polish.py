@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 from ace0_core.console import CONSOLE, progress_bar
 from ace0_core.evaluation import _fit_similarity
 from ace0_core.features import EncodedImages
-from ace0_core.geometry import camera_centers, invert_pose, make_pose
+from ace0_core.geometry import camera_centers, invert_pose
 from ace0_core.matching import KeypointMatcher
 
 
@@ -103,10 +103,6 @@ def _pairs(c2w: np.ndarray, indices: np.ndarray, config: PolishConfig) -> list[t
     return sorted(pairs)
 
 
-def _camera(k) -> dict:
-    return {"model": "PINHOLE", "width": k.width, "height": k.height, "params": [k.fx, k.fy, k.cx, k.cy]}
-
-
 def _tracks(images: EncodedImages, matcher: KeypointMatcher, pairs, focal_scale: float, config: PolishConfig):
     """Observations (image, keypoint pixel) grouped into tracks: arrays track_id, image, uv."""
     offsets, counts = {}, 0
@@ -121,7 +117,7 @@ def _tracks(images: EncodedImages, matcher: KeypointMatcher, pairs, focal_scale:
             x1, x2 = matcher.pixels(images, first, i1), matcher.pixels(images, second, i2)
             k1 = images.intrinsics(first).with_focal_scale(focal_scale)
             k2 = images.intrinsics(second).with_focal_scale(focal_scale)
-            _, info = poselib.estimate_relative_pose(x1, x2, _camera(k1), _camera(k2),
+            _, info = poselib.estimate_relative_pose(x1, x2, k1.poselib_camera, k2.poselib_camera,
                                                      {"max_epipolar_error": config.verify_px}, {})
             inl = np.asarray(info["inliers"], dtype=bool)
             if inl.sum() < config.min_pair_inliers:

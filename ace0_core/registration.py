@@ -8,8 +8,8 @@ set) solves the camera pose from these 2D-3D correspondences. Confidence = inlie
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import poselib
@@ -99,8 +99,7 @@ def solve_pose(pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics,
     pixels = pixels[finite].astype(np.float64)
     points = points[finite].astype(np.float64)
     threshold = config.pixel_threshold(intrinsics.width, intrinsics.height)
-    camera = {"model": "PINHOLE", "width": intrinsics.width, "height": intrinsics.height,
-              "params": [intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy]}
+    camera = intrinsics.poselib_camera
     ransac = {"max_reproj_error": threshold, "min_iterations": config.min_hypotheses,
               "max_iterations": config.max_hypotheses}
     stride = max(1, -(-len(points) // max(4, config.ransac_max_points)))

@@ -15,13 +15,12 @@ and per-image depth maps at the network resolution (NaN where unknown).
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import cv2
 import numpy as np
 import poselib
-import torch
 
 from ace0_core.console import CONSOLE
 from ace0_core.features import EncodedImages
@@ -128,8 +127,8 @@ class TwoViewPrior(DepthPrior):
         if len(x1) < self.min_inliers:
             return None
         k1, k2 = images.intrinsics(seed), images.intrinsics(other)
-        cam = lambda k: {"model": "PINHOLE", "width": k.width, "height": k.height, "params": [k.fx, k.fy, k.cx, k.cy]}
-        pose, info = poselib.estimate_relative_pose(x1, x2, cam(k1), cam(k2), {"max_epipolar_error": 2.0}, {})
+        pose, info = poselib.estimate_relative_pose(x1, x2, k1.poselib_camera, k2.poselib_camera,
+                                                    {"max_epipolar_error": 2.0}, {})
         inl = np.asarray(info["inliers"], dtype=bool)
         if inl.sum() < self.min_inliers:
             return None

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from ace0_core.encoder import make_encoder
 from ace0_core.evaluation import evaluate_poses
@@ -11,7 +12,6 @@ from ace0_core.images import load_image_collection
 from ace0_core.matching import KeypointMatcher
 from ace0_core.polish import bundle_adjust, polish_poses
 from ace0_core.synthetic import make_scene, write_scene_folder
-from scipy.spatial.transform import Rotation
 
 
 @pytest.fixture(scope="module")
