@@ -14,6 +14,7 @@ import abc
 import importlib.resources
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -97,6 +98,17 @@ def crop_to_stride(image: np.ndarray, stride: int = 8) -> np.ndarray:
 def image_to_tensor(image: np.ndarray, device: str | torch.device = "cpu") -> torch.Tensor:
     """(H, W, 3) uint8 RGB -> (1, 3, H, W) float in [0, 1]."""
     return torch.from_numpy(np.ascontiguousarray(image)).to(device).permute(2, 0, 1)[None].float() / 255.0
+
+
+def cell_texture(image: np.ndarray, stride: int = 8) -> np.ndarray:
+    """Mean intensity gradient (grey levels per pixel, Sobel) of each stride x stride cell of an
+    (H, W, 3) uint8 image whose sides are multiples of the stride: (rows * cols,), row-major."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    magnitude = np.sqrt(gx * gx + gy * gy) / 8.0  # the 3x3 Sobel kernel sums 8 differences
+    h, w = grey.shape
+    return cv2.resize(magnitude, (w // stride, h // stride), interpolation=cv2.INTER_AREA).ravel()
 
 
 def cell_centers(rows: int, cols: int, stride: int = 8) -> np.ndarray:

@@ -11,7 +11,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from ace0_core.encoder import Encoder, crop_to_stride, image_to_tensor
+from ace0_core.encoder import Encoder, cell_texture, crop_to_stride, image_to_tensor
 from ace0_core.geometry import Intrinsics
 
 
@@ -85,19 +85,20 @@ class EncodedImages:
     """
 
     def __init__(self, source: ImageSource, encoder: Encoder, device: str | torch.device = "cpu",
-                 cache: FeatureCache | None = None) -> None:
+                 cache: FeatureCache | None = None, texture: dict[int, np.ndarray] | None = None) -> None:
         self.source = source
         self.encoder = encoder
         self.device = torch.device(device)
         self.cache = cache if cache is not None else FeatureCache()
         self._intrinsics: dict[int, Intrinsics] = {}
+        self._texture = texture if texture is not None else {}
 
     def with_source(self, source: ImageSource) -> "EncodedImages":
         """The same images with other intrinsics (e.g. a calibrated focal): shares the encoder and the
         feature cache, which do not depend on the intrinsics. `source` must list the same images."""
         if list(source.names) != self.names:
             raise ValueError("with_source needs the same images in the same order")
-        return EncodedImages(source, self.encoder, self.device, self.cache)
+        return EncodedImages(source, self.encoder, self.device, self.cache, self._texture)
 
     @property
     def names(self) -> list[str]:
@@ -128,4 +129,12 @@ class EncodedImages:
         if index not in self.cache:
             image, _ = self.image(index)
             self.cache.put(index, self.encode(image))
+            self._texture.setdefault(index, cell_texture(image, self.encoder.stride))
         return self.cache.get(index)
+
+    def texture(self, index: int) -> np.ndarray:
+        """Mean intensity gradient of each feature cell of image `index` (h * w,), row-major, cached."""
+        if index not in self._texture:
+            image, _ = self.image(index)
+            self._texture[index] = cell_texture(image, self.encoder.stride)
+        return self._texture[index]

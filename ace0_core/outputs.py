@@ -21,8 +21,9 @@ from ace0_core.result import (CAMERAS_FILE, PLOT_FILE, POINT_CLOUD_FILE, POSES_F
 
 def scene_point_cloud(head: SceneCoordinateHead, images: EncodedImages, indices, poses: np.ndarray,
                       focal_scale: float, max_error_px: float = 10.0, max_points: int = 500_000,
-                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted scene coordinates of images that reproject within `max_error_px` under their pose.
+                      seed: int = 0, min_texture: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted scene coordinates of images that reproject within `max_error_px` under their pose,
+    leaving out cells flatter than `min_texture` (see `RegistrationConfig.min_cell_texture`).
 
     Returns (points (P, 3), colours (P, 3) uint8), sub-sampled to at most `max_points`.
     """
@@ -38,6 +39,7 @@ def scene_point_cloud(head: SceneCoordinateHead, images: EncodedImages, indices,
         z = np.maximum(cam[:, 2], 1e-9)
         proj = np.stack([k.fx * cam[:, 0] / z + k.cx, k.fy * cam[:, 1] / z + k.cy], 1)
         good = (cam[:, 2] > 0) & (np.linalg.norm(proj - pixels, axis=1) < max_error_px)
+        good &= images.texture(int(index)) >= min_texture
         image, _ = images.image(int(index))
         px = pixels[good].astype(int)
         points.append(xyz[good])

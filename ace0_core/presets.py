@@ -24,6 +24,8 @@ class EnginePreset:
     """Seed images ACE0 tries (the paper: 5)."""
     refit_scale: float = 1.0
     """The final refit's iteration counts relative to a mapping round's."""
+    seed_batch_size: int | None = None
+    """Mapping batch of the seed trials (None: the rounds' batch). A seed maps one or two images."""
 
 
 PRESETS = {
@@ -32,7 +34,10 @@ PRESETS = {
     # The refit is as long as a round: a 3x longer one took fox from 70% to 88% within 5 deg / 5%
     # (median 2.15 -> 1.88 deg), but after the bundle-adjustment polish the short refit is as good
     # (100%, 0.65 deg against 100%, 0.70 deg; the same loop state) and about 600 s quicker on one core.
+    # Half a round (1250 iterations) is enough before the polish: fox 100%, 0.37 deg (1x: 0.39 deg).
+    # Seed trials map one or two images: half the batch (2560) costs 40% less per iteration and
+    # their models registered as many images on fox (27/25/15% against 25/25/19%).
     "cpu": EnginePreset(head=HEAD_PRESETS["cpu"], mapping=MAPPING_PRESETS["cpu"], refit_from_scratch=False,
-                        num_seeds=3, refit_scale=1.0),
+                        num_seeds=3, refit_scale=0.5, seed_batch_size=2560),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),
 }

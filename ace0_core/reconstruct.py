@@ -79,7 +79,7 @@ class ReconstructionConfig:
     """Multiply every mapping iteration count (below 1: a quicker, rougher preview)."""
     refit_scale: Optional[float] = None
     """The final refit's iterations relative to a mapping round's (on top of schedule_scale; default:
-    the preset's, 1): a longer joint refinement of all poses and the map."""
+    the preset's, 0.5 for cpu, 1 for paper): above 1, a longer joint refinement of all poses and the map."""
     polish: bool = True
     """After ACE0: bundle-adjust the final poses and focal on XFeat keypoint tracks (not in the paper;
     --no-polish gives ACE0's own poses)."""
@@ -165,13 +165,16 @@ def _register(head, images, state: LoopState, config, focal_scale: float, round_
     return reg
 
 
-def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, prior: DepthPrior) -> LoopState:
+def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, prior: DepthPrior,
+                        buffers: TrainingBufferCache) -> LoopState:
     """Try a few seed images; keep the one whose seed model registers the most other images."""
     n = len(images)
     num_seeds = config.num_seeds or config.engine.num_seeds
     rng = np.random.default_rng(config.seed)
     candidates = rng.permutation(n)[: min(num_seeds, n)]
-    mapping_cfg = replace(config.engine.mapping, refine_poses=False, refine_focal=False, seed=config.seed)
+    engine = config.engine
+    mapping_cfg = replace(engine.mapping, refine_poses=False, refine_focal=False, seed=config.seed,
+                          batch_size=engine.seed_batch_size or engine.mapping.batch_size)
     best: LoopState | None = None
     for trial, seed in enumerate(candidates):
         seeded = prior(images, int(seed))
@@ -179,7 +182,7 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
             continue
         state = LoopState(0, seeded_head(config.engine.head, config.seed + trial), np.tile(np.eye(4), (n, 1, 1)),
                           np.zeros(n, np.int64), np.zeros(n, bool), np.full(n, -1))
-        buffer = TrainingBufferCache(images, config.engine.buffer, config.seed).build(seeded.indices, seeded.depth_maps)
+        buffer = buffers.build(seeded.indices, seeded.depth_maps)
         intrinsics = np.stack([images.intrinsics(i).vector for i in seeded.indices])
         result = train_scene_model(buffer, seeded.poses, intrinsics, mapping_cfg,
                                    head=state.head, prior_depth=state.prior_depth,
@@ -218,6 +221,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     start = time.perf_counter()
 
     state = LoopState.latest(output) if resume else None
+    buffers: TrainingBufferCache | None = None
     if state is not None:
         CONSOLE.print(f"resuming after round {state.round} ({int(state.registered.sum())}/{n} registered)")
         collection, encoded = _calibrated(collection, encoded, state.focal_per_diagonal)
@@ -235,10 +239,13 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
         collection, encoded = _calibrated(collection, encoded, ratio)
         prior = depth_prior or (TwoViewPrior(matcher=matcher) if config.depth_prior == "two-view"
                                 else DEPTH_PRIORS[config.depth_prior]())
-        state = seed_reconstruction(encoded, config, prior)
+        # One buffer cache for the seed trials and the rounds: a seed's entries are not sampled twice.
+        buffers = TrainingBufferCache(encoded, engine.buffer, config.seed)
+        state = seed_reconstruction(encoded, config, prior, buffers)
         state.focal_per_diagonal = ratio
         state.save(output)
-    buffers = TrainingBufferCache(encoded, config.engine.buffer, config.seed)
+    if buffers is None:
+        buffers = TrainingBufferCache(encoded, engine.buffer, config.seed)
     focal = FocalRefiner(state.focal_alpha)
     # Anchored (given) poses come with their intrinsics: both stay as given.
     refine_focal = not config.fixed_focal and not state.anchored.any()
@@ -297,7 +304,8 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
                             "error_before_px": finite_or_none(polished.error_before_px),
                             "error_after_px": finite_or_none(polished.error_after_px), "seconds": time.perf_counter() - polish_start,
                             "focal_scale": focal_scale})
-    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), head_poses, head_focal_scale)
+    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), head_poses, head_focal_scale,
+                                       min_texture=engine.registration.min_cell_texture)
     rec = Reconstruction(
         names=collection.names, paths=list(collection.paths), poses=state.poses,
         intrinsics=[collection.intrinsics(i).with_focal_scale(focal_scale) for i in range(n)],

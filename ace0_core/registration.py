@@ -46,6 +46,12 @@ class RegistrationConfig:
     """An image with more inliers is registered (joins mapping), for 4800 cells."""
     reliable_inliers: float = 1000
     """An image with more inliers has a reliable pose (used for NeRF training), for 4800 cells."""
+    min_cell_texture: float = 0.5
+    """Cells whose mean intensity gradient is below this (grey levels per pixel) stay out of RANSAC:
+    a flat background says nothing about the pose, yet the head gives it coordinates. On
+    templering (a temple on black cloth, 75% dark cells) a seed model "registered" views 26-47 deg
+    off with 500-1050 inliers, about 60% of them on the background. 0.5 leaves out 48% of
+    templering's cells, 6% of kitti_seq00_f100's (sky), 0-3% of the other shared scenes'."""
     scale_thresholds_with_resolution: bool = True
     """Scale both thresholds by sqrt(image cells / 4800), i.e. with the image side.
 
@@ -158,7 +164,8 @@ def register_images(
                 points = head.predict_map(feats).float().cpu().numpy()  # (h*w, 3)
             pixels = cell_centers(feats.shape[1], feats.shape[2], images.encoder.stride)
             k = images.intrinsics(int(index)).with_focal_scale(focal_scale)
-            poses[q], inliers[q] = solve_pose(pixels, points, k, config)
+            textured = images.texture(int(index)) >= config.min_cell_texture
+            poses[q], inliers[q] = solve_pose(pixels[textured], points[textured], k, config)
             cells[q] = len(pixels)
             spent += time.perf_counter() - start
             bar.advance(task)

@@ -125,3 +125,42 @@ def test_ransac_on_a_subset_counts_inliers_over_all_correspondences(max_points):
     assert np.linalg.norm(pose[:3, 3] - c2w[:3, 3]) < 1e-2
     assert abs(inliers - true_inliers) <= 0.01 * true_inliers
     assert inliers > 0.55 * len(pixels)  # counted over all 4800 cells, not the 1000 RANSAC saw
+
+
+def test_cell_texture_is_zero_on_flat_cells_and_large_on_edges():
+    from ace0_core.encoder import cell_texture
+
+    image = np.full((16, 24, 3), 20, np.uint8)
+    image[:8, 12:, :] = 200  # cell (row 0, col 1) holds a vertical edge at x = 12
+    texture = cell_texture(image, 8)
+    assert texture.shape == (6,)
+    assert texture[[0, 3]].max() == 0.0  # the left column is flat
+    assert texture[1] > 10.0
+
+
+def test_flat_cells_stay_out_of_ransac(trained, tmp_path, monkeypatch):
+    """A view whose left half is flat black registers on its textured half; RANSAC never sees the rest."""
+    from PIL import Image
+
+    import ace0_core.registration as registration
+    from ace0_core.geometry import rotation_angle_deg
+
+    scene, train, query, model, result, poses = trained
+    name = query.names[3]
+    image = np.array(Image.open(query.paths[3]).convert("RGB"))
+    image[:, : image.shape[1] // 2] = 0
+    Image.fromarray(image).save(tmp_path / name)
+    flat = with_cameras(load_image_collection(tmp_path), {name: scene.intrinsics})
+    seen = []
+    real = registration.solve_pose
+
+    def solve(pixels, points, *args, **kwargs):
+        seen.append(len(pixels))
+        return real(pixels, points, *args, **kwargs)
+
+    monkeypatch.setattr(registration, "solve_pose", solve)
+    reg = relocalize(model, flat)
+    assert seen and seen[0] <= 0.55 * reg.num_cells[0]  # the black half (and only it, roughly) is left out
+    assert seen[0] >= 0.4 * reg.num_cells[0]
+    assert reg.registered[0]
+    assert rotation_angle_deg(reg.poses[0][:3, :3], poses[name][:3, :3]) < 2.0

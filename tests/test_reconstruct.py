@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+import ace0_core.buffer as buffer_module
 import ace0_core.reconstruct as reconstruct_module
 from ace0_core.checkpoint import LoopState
 from ace0_core.errors import Ace0Error
@@ -27,10 +28,40 @@ def scene(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def reconstruction(scene, tmp_path_factory):
+def mapping_calls():
+    """What the reconstruction fixture's run asked of mapping and of the training buffer."""
+    return {"batches": [], "sampled": []}
+
+
+@pytest.fixture(scope="module")
+def reconstruction(scene, tmp_path_factory, mapping_calls):
     _, folder = scene
     out = tmp_path_factory.mktemp("recon") / "out"
-    return run_reconstruction(folder / "images", out, QUICK), out
+    real_train, real_sample = reconstruct_module.train_scene_model, buffer_module._sample_image
+
+    def train(*args, description="", **kwargs):
+        mapping_calls["batches"].append((description, args[3].batch_size))
+        return real_train(*args, description=description, **kwargs)
+
+    def sample(images, index, *args, **kwargs):
+        mapping_calls["sampled"].append(index)
+        return real_sample(images, index, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(reconstruct_module, "train_scene_model", train)
+        patch.setattr(buffer_module, "_sample_image", sample)
+        return run_reconstruction(folder / "images", out, QUICK), out
+
+
+def test_seed_trials_use_their_batch_and_share_the_buffer(reconstruction, mapping_calls):
+    engine = QUICK.engine
+    seeds = [b for d, b in mapping_calls["batches"] if d.startswith("seed")]
+    rounds = [b for d, b in mapping_calls["batches"] if not d.startswith("seed")]
+    assert 1 <= len(seeds) <= QUICK.num_seeds and rounds
+    assert set(seeds) == {engine.seed_batch_size} and set(rounds) == {engine.mapping.batch_size}
+    # One cache for the seed trials and the rounds: no image's entries are sampled twice.
+    sampled = mapping_calls["sampled"]
+    assert sampled and len(sampled) == len(set(sampled))
 
 
 def test_most_frames_register_with_accurate_poses(scene, reconstruction):
