@@ -150,7 +150,10 @@ def test_flat_cells_stay_out_of_ransac(trained, tmp_path, monkeypatch):
     image = np.array(Image.open(query.paths[3]).convert("RGB"))
     image[:, : image.shape[1] // 2] = 0
     Image.fromarray(image).save(tmp_path / name)
-    flat = with_cameras(load_image_collection(tmp_path), {name: scene.intrinsics})
+    other = query.names[4]  # an untouched view beside it: a collection needs two images
+    Image.open(query.paths[4]).save(tmp_path / other)
+    flat = with_cameras(load_image_collection(tmp_path), {n: scene.intrinsics for n in (name, other)})
+    q = flat.names.index(name)
     seen = []
     real = registration.solve_pose
 
@@ -160,7 +163,7 @@ def test_flat_cells_stay_out_of_ransac(trained, tmp_path, monkeypatch):
 
     monkeypatch.setattr(registration, "solve_pose", solve)
     reg = relocalize(model, flat)
-    assert seen and seen[0] <= 0.55 * reg.num_cells[0]  # the black half (and only it, roughly) is left out
-    assert seen[0] >= 0.4 * reg.num_cells[0]
-    assert reg.registered[0]
-    assert rotation_angle_deg(reg.poses[0][:3, :3], poses[name][:3, :3]) < 2.0
+    assert len(seen) == 2 and seen[q] <= 0.55 * reg.num_cells[q]  # the black half (and only it, roughly) is left out
+    assert seen[q] >= 0.4 * reg.num_cells[q] and seen[1 - q] >= 0.95 * reg.num_cells[1 - q]
+    assert reg.registered[q]
+    assert rotation_angle_deg(reg.poses[q][:3, :3], poses[name][:3, :3]) < 2.0
