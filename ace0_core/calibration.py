@@ -14,9 +14,16 @@ from two-view geometry:
   within `max_spread` of the median).
 
 Pairs disagree where the problem is ill-conditioned: narrow fields of view (a 1520 px focal
-on 640 px images), near-pure forward motion or rotation, near-planar scenes. Then the guess
-is kept and the refiner alone moves the focal. The estimate is the refiner's starting point,
-not a fixed value.
+on 640 px images), near-pure forward motion or rotation, near-planar scenes, and above all
+optical axes that meet (an orbit around an object: the classic degeneracy of the focal from
+one fundamental matrix). Then a multi-view sweep takes over (`multiview_focal`): in a few
+clusters of similar images, keypoint tracks (verified by fundamental matrices, so no focal
+is assumed) are reconstructed at each focal of a geometric grid (relative pose of the best
+pair, PnP of the others, bundle adjustment at that fixed focal), and the focal whose
+adjustment leaves the smallest (truncated) reprojection error wins, refined by a parabola in
+log focal. Three or more views of an orbit fix the focal where two cannot. If the clusters do
+not agree either, the guess is kept and the refiner alone moves the focal. The estimate is
+the refiner's starting point, not a fixed value.
 """
 
 from __future__ import annotations
@@ -27,7 +34,8 @@ import numpy as np
 import poselib
 
 from ace0_core.features import EncodedImages
-from ace0_core.matching import KeypointMatcher, likely_neighbours
+from ace0_core.geometry import camera_centers, invert_pose, make_pose
+from ace0_core.matching import KeypointMatcher, global_descriptors, keypoint_tracks, likely_neighbours
 
 
 @dataclass(frozen=True)
@@ -48,6 +56,40 @@ class CalibrationConfig:
     """RANSAC inlier threshold in pixels of the network-resolution images."""
     max_ransac_iterations: int = 5000
     """Cap on RANSAC iterations per pair (poselib's default is 100000)."""
+    multiview: bool = True
+    """Where the pairs disagree (or too few give an estimate), try the multi-view sweep."""
+
+
+@dataclass(frozen=True)
+class MultiViewConfig:
+    """Settings of the multi-view focal sweep (`multiview_focal`)."""
+
+    clusters: int = 3
+    """Clusters of similar images, each giving one estimate (centres spread over the collection)."""
+    cluster_size: int = 6
+    """Images per cluster: the centre and its most similar others (global descriptor)."""
+    min_focal: float = 0.4
+    """Smallest focal of the grid, as a share of the image diagonal (a 102 deg diagonal field of view)."""
+    max_focal: float = 4.0
+    """Largest focal of the grid, as a share of the diagonal (14 deg)."""
+    steps: int = 9
+    """Grid points (geometric, ratio 1.33 at the defaults)."""
+    max_tracks: int = 600
+    """Tracks used per cluster, the longest first (the adjustment's cost grows with them)."""
+    min_inliers: int = 30
+    """A pair adds its matches to the tracks if its fundamental matrix has this many inliers."""
+    verify_px: float = 1.5
+    """Epipolar threshold (network pixels) of the fundamental matrix and of the relative pose."""
+    pnp_px: float = 4.0
+    """Reprojection threshold of the PnP that adds the cluster's other images."""
+    truncate_px: float = 2.0
+    """The score is the mean squared reprojection error with each error capped here."""
+    max_evaluations: int = 50
+    """Cap on residual evaluations per least-squares pass of each adjustment."""
+    max_ransac_iterations: int = 5000
+    """Cap on RANSAC iterations (fundamental matrix, relative and absolute pose)."""
+    agreement: float = 0.2
+    """The median of the clusters' estimates is used if at least two lie within this share of it."""
 
 
 @dataclass(frozen=True)
@@ -62,16 +104,26 @@ class FocalEstimate:
     """Interquartile range of the per-pair estimates over their median."""
     num_pairs: int
     """Pairs that gave an estimate."""
+    multiview: tuple[float, ...] | None = None
+    """Per-cluster focal estimates (share of the diagonal) of the multi-view sweep, if it ran."""
 
     def describe(self, diagonal: float, fallback: float) -> str:
         """One line for the console, focal lengths in pixels of an image with this diagonal."""
-        if self.focal_per_diagonal is not None:
+        if self.multiview is None and self.focal_per_diagonal is not None:
             return (f"focal: {self.focal_per_diagonal * diagonal:.1f} px from {self.num_pairs} image pairs "
                     f"(spread {self.spread:.0%}; the default guess was {fallback:.1f} px)")
         if self.median_per_diagonal is None:
-            return f"focal: only {self.num_pairs} image pairs gave an estimate; starting from {fallback:.1f} px"
-        return (f"focal: {self.num_pairs} image pairs disagree (median {self.median_per_diagonal * diagonal:.1f} px, "
-                f"spread {self.spread:.0%}); starting from {fallback:.1f} px")
+            pairs = f"only {self.num_pairs} image pairs gave an estimate"
+        else:
+            pairs = (f"{self.num_pairs} image pairs disagree (median {self.median_per_diagonal * diagonal:.1f} px, "
+                     f"spread {self.spread:.0%})")
+        if self.multiview is None:
+            return f"focal: {pairs}; starting from {fallback:.1f} px"
+        clusters = ", ".join(f"{r * diagonal:.0f}" if np.isfinite(r) else "none" for r in self.multiview)
+        if self.focal_per_diagonal is not None:
+            return (f"focal: {pairs}; {self.focal_per_diagonal * diagonal:.1f} px from the multi-view sweep "
+                    f"(clusters: {clusters} px; the default guess was {fallback:.1f} px)")
+        return f"focal: {pairs}; the multi-view sweep's clusters disagree ({clusters} px); starting from {fallback:.1f} px"
 
 
 def pair_focal(x1: np.ndarray, x2: np.ndarray, principal: np.ndarray, config: CalibrationConfig) -> float | None:
@@ -87,8 +139,8 @@ def pair_focal(x1: np.ndarray, x2: np.ndarray, principal: np.ndarray, config: Ca
     return focal
 
 
-def self_calibrate(images: EncodedImages, matcher: KeypointMatcher,
-                   config: CalibrationConfig = CalibrationConfig()) -> FocalEstimate:
+def self_calibrate(images: EncodedImages, matcher: KeypointMatcher, config: CalibrationConfig = CalibrationConfig(),
+                   multiview: MultiViewConfig = MultiViewConfig()) -> FocalEstimate:
     """Estimate one focal length (as a share of the image diagonal) from pairs of the collection."""
     pairs = likely_neighbours(images, config.neighbours)
     if len(pairs) > config.max_pairs:
@@ -102,9 +154,154 @@ def self_calibrate(images: EncodedImages, matcher: KeypointMatcher,
         focal = pair_focal(x1, x2, np.array([ki.cx, ki.cy]), config)
         if focal is not None:
             ratios.append(focal / np.hypot(ki.width, ki.height))
-    if len(ratios) < config.min_pairs:
-        return FocalEstimate(None, None, None, len(ratios))
-    median = float(np.median(ratios))
-    q1, q3 = np.percentile(ratios, [25, 75])
-    spread = float((q3 - q1) / median)
-    return FocalEstimate(median if spread <= config.max_spread else None, median, spread, len(ratios))
+    median = spread = None
+    if len(ratios) >= config.min_pairs:
+        median = float(np.median(ratios))
+        q1, q3 = np.percentile(ratios, [25, 75])
+        spread = float((q3 - q1) / median)
+        if spread <= config.max_spread:
+            return FocalEstimate(median, median, spread, len(ratios))
+    if not config.multiview:
+        return FocalEstimate(None, median, spread, len(ratios))
+    estimate, per_cluster = multiview_focal(images, matcher, multiview)
+    return FocalEstimate(estimate, median, spread, len(ratios), per_cluster)
+
+
+def _clusters(images: EncodedImages, config: MultiViewConfig) -> list[list[int]]:
+    """Up to `config.clusters` groups of similar images of one size: a centre and its nearest others."""
+    n = len(images)
+    if n < 3:
+        return []
+    desc = global_descriptors(images, list(range(n)))
+    sims = desc @ desc.T
+    np.fill_diagonal(sims, -np.inf)
+    sizes = [(images.intrinsics(i).width, images.intrinsics(i).height) for i in range(n)]
+    centres = np.unique(np.linspace(0, n - 1, config.clusters + 2)[1:-1].round().astype(int))
+    out = []
+    for c in centres:
+        others = [int(j) for j in np.argsort(-sims[c], kind="stable") if j != c and sizes[j] == sizes[c]]
+        if len(others) >= 2:
+            out.append([int(c)] + others[: config.cluster_size - 1])
+    return out
+
+
+def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[float, float, int, int],
+                    config: MultiViewConfig) -> float:
+    """Score of one focal (network pixels) on a cluster's tracks: the truncated mean squared
+    reprojection error after a small reconstruction and bundle adjustment at that fixed focal."""
+    from ace0_core.polish import PolishConfig, _rays, _triangulate, bundle_adjust
+
+    track, image, uv = tracks
+    cx, cy, width, height = camera
+    cam = {"model": "SIMPLE_PINHOLE", "width": width, "height": height, "params": [focal, cx, cy]}
+    ransac = {"max_iterations": config.max_ransac_iterations}
+    num_tracks = int(track.max()) + 1
+    n = int(image.max()) + 1
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    lookup = {(int(t), int(i)): k for k, (t, i) in enumerate(zip(track, image))}
+
+    def seen(i):
+        return set(track[image == i].tolist())
+
+    # The pair with the most shared tracks starts the reconstruction.
+    pair = max(((a, b) for ai, a in enumerate(cluster) for b in cluster[ai + 1:]), key=lambda p: len(seen(p[0]) & seen(p[1])))
+    shared = sorted(seen(pair[0]) & seen(pair[1]))
+    x1 = uv[[lookup[(t, pair[0])] for t in shared]]
+    x2 = uv[[lookup[(t, pair[1])] for t in shared]]
+    pose, info = poselib.estimate_relative_pose(x1, x2, cam, cam, dict(ransac, max_epipolar_error=config.verify_px), {})
+    if info["num_inliers"] < config.min_inliers:
+        return float("inf")
+    c2w[pair[1]] = invert_pose(make_pose(pose.R, pose.t))
+    posed = list(pair)
+    focal_pp = lambda m: (np.full((m, 2), focal), np.tile([cx, cy], (m, 1)))
+
+    def triangulate(c2w, posed):
+        sel = np.isin(image, posed)
+        rays = _rays(image[sel], uv[sel], c2w, focal_pp(int(sel.sum())))
+        points = _triangulate(track[sel], rays, camera_centers(c2w)[image[sel]], num_tracks)
+        points[np.bincount(track[sel], minlength=num_tracks) < 2] = np.nan
+        return points
+
+    while len(posed) < len(cluster):
+        points = triangulate(c2w, posed)
+        best = None
+        for c in cluster:
+            if c in posed:
+                continue
+            ts = np.array(sorted(seen(c)))
+            ts = ts[np.isfinite(points[ts, 0])]
+            if len(ts) < config.min_inliers:
+                continue
+            x = uv[[lookup[(int(t), c)] for t in ts]]
+            absolute, ainfo = poselib.estimate_absolute_pose(x, points[ts], cam, dict(ransac, max_reproj_error=config.pnp_px), {})
+            if ainfo["num_inliers"] >= config.min_inliers and (best is None or ainfo["num_inliers"] > best[1]):
+                best = (c, ainfo["num_inliers"], absolute)
+        if best is None:
+            break
+        c2w[best[0]] = invert_pose(make_pose(best[2].R, best[2].t))
+        posed.append(best[0])
+    if len(posed) < 3:
+        return float("inf")
+    sel = np.isin(image, posed)
+    intrinsics = np.tile([focal, focal, cx, cy], (n, 1))
+    adjusted = bundle_adjust(c2w, intrinsics, track[sel], image[sel], uv[sel], refine_focal=False, quiet=True,
+                             config=PolishConfig(min_observations=10, min_images=2, max_evaluations=config.max_evaluations))
+    # Every observation of the cluster counts, an image that did not register with the full cap.
+    points = triangulate(adjusted.poses, posed)
+    w2c = invert_pose(adjusted.poses)[image[sel]]
+    cam_points = np.einsum("mij,mj->mi", w2c[:, :3, :3], points[track[sel]]) + w2c[:, :3, 3]
+    proj = cam_points[:, :2] / cam_points[:, 2:] * focal + np.array([cx, cy])
+    err = np.linalg.norm(proj - uv[sel], axis=1)
+    err = np.where(np.isfinite(err) & (cam_points[:, 2] > 0), err, np.inf)
+    capped = np.minimum(err, config.truncate_px) ** 2
+    missing = (len(cluster) - len(posed)) * len(track) / max(len(cluster), 1) / max(len(posed), 1)
+    return float((capped.sum() + missing * config.truncate_px ** 2) / (len(capped) + missing))
+
+
+def cluster_focal(images: EncodedImages, matcher: KeypointMatcher, cluster: list[int],
+                  config: MultiViewConfig = MultiViewConfig()) -> tuple[float | None, np.ndarray]:
+    """The focal (share of the diagonal) that best explains one cluster's keypoint tracks, or None
+    if the best grid focal is at the grid's end; also the score of each grid focal."""
+    grid = np.geomspace(config.min_focal, config.max_focal, config.steps)
+    pairs = [(a, b) for ai, a in enumerate(cluster) for b in cluster[ai + 1:]]
+    tracks = keypoint_tracks(images, matcher, pairs, config.min_inliers, config.verify_px, None,
+                             max_iterations=config.max_ransac_iterations)
+    scores = np.full(len(grid), np.inf)
+    if tracks is None:
+        return None, scores
+    track, image, uv = tracks
+    length = np.bincount(track)
+    order = np.lexsort((np.arange(len(length)), -length))  # the longest tracks first, ties by id
+    keep = order[: config.max_tracks]
+    keep = keep[length[keep] >= 2]
+    sel = np.isin(track, keep)
+    _, track = np.unique(track[sel], return_inverse=True)
+    tracks = (track, image[sel], uv[sel])
+    k = images.intrinsics(cluster[0])
+    diagonal = float(np.hypot(k.width, k.height))
+    for g, ratio in enumerate(grid):
+        scores[g] = _reconstruct_at(ratio * diagonal, tracks, cluster, (k.cx, k.cy, k.width, k.height), config)
+    best = int(np.argmin(scores))
+    if not np.isfinite(scores[best]) or best in (0, len(grid) - 1):
+        return None, scores
+    # Parabola through the best score and its neighbours, in log focal (the grid is geometric).
+    s0, s1, s2 = scores[best - 1: best + 2]
+    curvature = s0 - 2 * s1 + s2
+    step = 0.5 * (s0 - s2) / curvature if curvature > 0 else 0.0
+    return float(grid[best] * (grid[1] / grid[0]) ** np.clip(step, -0.5, 0.5)), scores
+
+
+def multiview_focal(images: EncodedImages, matcher: KeypointMatcher,
+                    config: MultiViewConfig = MultiViewConfig()) -> tuple[float | None, tuple[float, ...]]:
+    """Focal (share of the diagonal) from clusters of similar images (see the module docstring):
+    the median of the clusters' estimates if at least two agree, else None; also each cluster's."""
+    per_cluster = []
+    for cluster in _clusters(images, config):
+        estimate, _ = cluster_focal(images, matcher, cluster, config)
+        per_cluster.append(np.nan if estimate is None else estimate)
+    found = np.array([r for r in per_cluster if np.isfinite(r)])
+    if len(found) < 2:
+        return None, tuple(per_cluster)
+    median = float(np.median(found))
+    agree = np.abs(found / median - 1) <= config.agreement
+    return (median if agree.sum() >= 2 else None), tuple(per_cluster)

@@ -42,6 +42,9 @@ class LoopState:
     """The mapping/registration loop has ended (what is left is the final refit)."""
     focal_per_diagonal: float | None = None
     """Self-calibrated initial focal over the image diagonal (None: --focal or the default guess)."""
+    focal_from_sweep: bool = False
+    """The initial focal came from the multi-view sweep (image pairs could not fix it): mapping keeps
+    it fixed, as the refiner drifts where the focal is weakly observed; the polish refines it."""
 
     def __post_init__(self):
         if self.anchored is None:
@@ -52,7 +55,7 @@ class LoopState:
         path = Path(folder) / STATE_DIR / f"round_{self.round:03d}.pt"
         blob = {k: getattr(self, k) for k in ("round", "poses", "inliers", "registered", "joined_round",
                                              "focal_alpha", "prior_depth", "stats", "anchored",
-                                             "focal_per_diagonal", "loop_done")}
+                                             "focal_per_diagonal", "focal_from_sweep", "loop_done")}
         blob["head_config"] = asdict(self.head.config)
         blob["head"] = self.head.state_dict()
         buf = io.BytesIO()

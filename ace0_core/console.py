@@ -8,8 +8,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 CONSOLE = Console(stderr=True, highlight=False)
 
 
-def progress_bar(transient: bool = True) -> Progress:
-    """A progress bar with a free-text `info` field, e.g. `loss 3.1 inliers 64%`."""
+def progress_bar(transient: bool = True, disable: bool = False) -> Progress:
+    """A progress bar with a free-text `info` field, e.g. `loss 3.1 inliers 64%` (none off a terminal or if `disable`)."""
     return Progress(
         TextColumn("[bold blue]{task.description}"),
         BarColumn(),
@@ -19,5 +19,5 @@ def progress_bar(transient: bool = True) -> Progress:
         TimeRemainingColumn(),
         console=CONSOLE,
         transient=transient,
-        disable=not CONSOLE.is_terminal,
+        disable=disable or not CONSOLE.is_terminal,
     )

@@ -1,15 +1,20 @@
 """Sparse keypoint matching between images of a collection: XFeat keypoints, mutual nearest neighbours.
 
 Used where the engine needs two-view geometry before any scene model exists: the two-view
-seed prior (`seed.TwoViewPrior`) and the focal self-calibration (`calibration.py`). Both share
-one `KeypointMatcher`, so each image's keypoints are detected once.
+seed prior (`seed.TwoViewPrior`) and the focal self-calibration (`calibration.py`), and for the
+keypoint tracks of the final polish (`polish.py`). All share one `KeypointMatcher`, so each
+image's keypoints are detected once.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import poselib
 import torch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
+from ace0_core.console import progress_bar
 from ace0_core.features import EncodedImages
 
 
@@ -50,10 +55,11 @@ class KeypointMatcher:
         _, d2 = self.keypoints(images, second)
         if len(d1) == 0 or len(d2) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        sim = d1 @ d2.T
-        m12, m21 = sim.argmax(1), sim.argmax(0)
-        mutual = torch.nonzero(m21[m12] == torch.arange(len(m12)))[:, 0]
-        return mutual.numpy(), m12[mutual].numpy()
+        # Two products and row-wise argmax: a column-wise argmax of one product is 3x slower on CPU.
+        m12 = (d1 @ d2.T).numpy().argmax(1)
+        m21 = (d2 @ d1.T).numpy().argmax(1)
+        mutual = np.flatnonzero(m21[m12] == np.arange(len(m12)))
+        return mutual, m12[mutual]
 
     def match(self, images: EncodedImages, first: int, second: int) -> tuple[np.ndarray, np.ndarray]:
         """Mutual nearest-neighbour matches: pixel positions (M, 2) in `first` and in `second`."""
@@ -86,3 +92,62 @@ def likely_neighbours(images: EncodedImages, count: int) -> list[tuple[int, int]
         for j in np.argsort(-sims[i], kind="stable")[: min(count, n - 1)]:
             pairs.add((min(i, int(j)), max(i, int(j))))
     return sorted(pairs)
+
+
+def keypoint_tracks(images: EncodedImages, matcher: KeypointMatcher, pairs, min_inliers: int, max_error_px: float,
+                    focal_scale: float | None = None, label: str | None = None, max_iterations: int = 100000):
+    """Verified matches of image pairs joined into tracks: (track id (M,), image index (M,), pixel (M, 2)), or None.
+
+    A pair's mutual-nearest-neighbour matches are verified by RANSAC: a calibrated relative pose
+    with the images' focal lengths times `focal_scale`, or (focal_scale None: the focal is what
+    is being estimated) a fundamental matrix. A pair with fewer than `min_inliers` verified
+    matches adds none. Tracks are connected components of the matches; a track that sees one
+    image twice joined two different points and is dropped.
+    """
+    offsets, counts = {}, 0
+    edges = []
+    ransac = {"max_epipolar_error": max_error_px, "max_iterations": max_iterations}
+    with progress_bar(disable=label is None) as bar:
+        task = bar.add_task(label or "", total=len(pairs), info="")
+        for first, second in pairs:
+            bar.advance(task)
+            i1, i2 = matcher.match_indices(images, first, second)
+            if len(i1) < min_inliers:
+                continue
+            x1, x2 = matcher.pixels(images, first, i1), matcher.pixels(images, second, i2)
+            if focal_scale is None:
+                _, info = poselib.estimate_fundamental(x1, x2, ransac, {})
+            else:
+                k1 = images.intrinsics(first).with_focal_scale(focal_scale)
+                k2 = images.intrinsics(second).with_focal_scale(focal_scale)
+                _, info = poselib.estimate_relative_pose(x1, x2, k1.poselib_camera, k2.poselib_camera, ransac, {})
+            inl = np.asarray(info["inliers"], dtype=bool)
+            if inl.sum() < min_inliers:
+                continue
+            for index in (first, second):
+                if index not in offsets:
+                    offsets[index] = counts
+                    counts += len(matcher.keypoints(images, index)[0])
+            edges.append(np.stack([offsets[first] + i1[inl], offsets[second] + i2[inl]], axis=1))
+    if not edges:
+        return None
+    edges = np.concatenate(edges)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(counts, counts))
+    _, component = connected_components(graph, directed=False)
+    nodes = np.unique(edges)
+    owner = np.empty(counts, np.int64)
+    for index, start in offsets.items():
+        owner[start:start + len(matcher.keypoints(images, index)[0])] = index
+    track, image = component[nodes], owner[nodes]
+    order = np.lexsort((image, track))
+    track, image, nodes = track[order], image[order], nodes[order]
+    twice = np.zeros(len(track), bool)
+    twice[1:] = (track[1:] == track[:-1]) & (image[1:] == image[:-1])
+    keep = ~np.isin(track, np.unique(track[twice]))
+    track, image, nodes = track[keep], image[keep], nodes[keep]
+    uv = np.empty((len(nodes), 2))
+    for index, start in offsets.items():
+        sel = image == index
+        uv[sel] = matcher.pixels(images, index, nodes[sel] - start)
+    _, track = np.unique(track, return_inverse=True)
+    return track, image, uv

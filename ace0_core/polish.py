@@ -10,8 +10,8 @@ frames the seed model registered). Classic feature tracks do not share that erro
 3. joins the matches into tracks (connected components; a track that sees one image twice is
    dropped) and triangulates each track with ACE0's poses,
 4. refines all poses, the points and the shared focal length by robust least squares
-   (scipy's trust-region solver with the problem's sparsity), twice, dropping the observations
-   that do not fit after the first pass,
+   (Levenberg-Marquardt on the reduced camera system, the points eliminated by their Schur
+   complement), twice, dropping the observations that do not fit after the first pass,
 5. maps the result back into ACE0's world frame by the similarity of the camera centres, so
    the scene model (relocalizer, point cloud) stays consistent with the poses.
 
@@ -25,16 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import poselib
-from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse import bsr_matrix, coo_matrix
 from scipy.spatial.transform import Rotation
 
 from ace0_core.console import CONSOLE, progress_bar
 from ace0_core.evaluation import _fit_similarity
 from ace0_core.features import EncodedImages
 from ace0_core.geometry import camera_centers, invert_pose
-from ace0_core.matching import KeypointMatcher
+from ace0_core.matching import KeypointMatcher, keypoint_tracks
 
 
 @dataclass(frozen=True)
@@ -103,56 +101,6 @@ def _pairs(c2w: np.ndarray, indices: np.ndarray, config: PolishConfig) -> list[t
     return sorted(pairs)
 
 
-def _tracks(images: EncodedImages, matcher: KeypointMatcher, pairs, focal_scale: float, config: PolishConfig):
-    """Observations (image, keypoint pixel) grouped into tracks: arrays track_id, image, uv."""
-    offsets, counts = {}, 0
-    edges = []
-    with progress_bar() as bar:
-        task = bar.add_task("polish: matching", total=len(pairs), info="")
-        for first, second in pairs:
-            bar.advance(task)
-            i1, i2 = matcher.match_indices(images, first, second)
-            if len(i1) < config.min_pair_inliers:
-                continue
-            x1, x2 = matcher.pixels(images, first, i1), matcher.pixels(images, second, i2)
-            k1 = images.intrinsics(first).with_focal_scale(focal_scale)
-            k2 = images.intrinsics(second).with_focal_scale(focal_scale)
-            _, info = poselib.estimate_relative_pose(x1, x2, k1.poselib_camera, k2.poselib_camera,
-                                                     {"max_epipolar_error": config.verify_px}, {})
-            inl = np.asarray(info["inliers"], dtype=bool)
-            if inl.sum() < config.min_pair_inliers:
-                continue
-            for index in (first, second):
-                if index not in offsets:
-                    offsets[index] = counts
-                    counts += len(matcher.keypoints(images, index)[0])
-            edges.append(np.stack([offsets[first] + i1[inl], offsets[second] + i2[inl]], axis=1))
-    if not edges:
-        return None
-    edges = np.concatenate(edges)
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(counts, counts))
-    _, label = connected_components(graph, directed=False)
-    nodes = np.unique(edges)
-    owner = np.empty(counts, np.int64)
-    for index, start in offsets.items():
-        owner[start:start + len(matcher.keypoints(images, index)[0])] = index
-    track, image = label[nodes], owner[nodes]
-    # A track that sees one image twice joined two different points: drop it.
-    order = np.lexsort((image, track))
-    track, image, nodes = track[order], image[order], nodes[order]
-    twice = np.zeros(len(track), bool)
-    twice[1:] = (track[1:] == track[:-1]) & (image[1:] == image[:-1])
-    bad = np.unique(track[twice])
-    keep = ~np.isin(track, bad)
-    track, image, nodes = track[keep], image[keep], nodes[keep]
-    uv = np.empty((len(nodes), 2))
-    for index, start in offsets.items():
-        sel = image == index
-        uv[sel] = matcher.pixels(images, index, nodes[sel] - start)
-    _, track = np.unique(track, return_inverse=True)
-    return track, image, uv
-
-
 def _rays(image, uv, c2w, focal):
     """World ray directions (M, 3) of pixels uv in cameras c2w (M, 4, 4) with focal (M, 2) and principal (M, 2)."""
     f, c = focal
@@ -174,6 +122,82 @@ def _triangulate(track, rays, centres, num_tracks):
     return points
 
 
+def _skew(v):
+    """Cross-product matrices (M, 3, 3) of vectors (M, 3)."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+def _soft_l1(res: np.ndarray, scale: float) -> tuple[float, np.ndarray]:
+    """Robust cost sum 2 s^2 (sqrt(1 + r^2 / s^2) - 1) over residual components, and the IRLS weights."""
+    z = 1.0 + (res / scale) ** 2
+    return float((2 * scale ** 2 * (np.sqrt(z) - 1)).sum()), 1.0 / np.sqrt(z)
+
+
+def _levenberg_marquardt(blocks, x, cols, track, m, p, robust_px, max_evaluations):
+    """Robust Levenberg-Marquardt on the bundle structure (x: 6m camera parameters, 3p point
+    coordinates, the log focal), each step solved on the reduced camera system (Schur complement
+    of the points' 3x3 blocks). Returns the final x and residuals (M, 2)."""
+    size = 6 * m + 2  # cameras, the focal, a spare column for fixed cameras (dropped)
+    red = np.r_[np.arange(6 * m), 6 * m + 3 * p]  # positions of the reduced parameters in x
+    res, camera, d_focal, point = blocks(x)
+    cost, weight = _soft_l1(res, robust_px)
+    lam, evaluations = 1e-3, 1
+    while evaluations < max_evaluations:
+        jr = np.concatenate([camera, d_focal[:, :, None]], axis=2)  # (M, 2, 7)
+        u_blocks = np.einsum("mki,mk,mkj->mij", jr, weight, jr)
+        u = np.bincount((cols[:, :, None] * size + cols[:, None, :]).ravel(), u_blocks.ravel(),
+                        minlength=size * size).reshape(size, size)
+        v = np.zeros((p, 3, 3))
+        np.add.at(v, track, np.einsum("mki,mk,mkj->mij", point, weight, point))
+        w_blocks = np.einsum("mki,mk,mkj->mij", jr, weight, point)  # (M, 7, 3)
+        b_red = -np.bincount(cols.ravel(), np.einsum("mki,mk,mk->mi", jr, weight, res).ravel(), minlength=size)
+        b_pt = np.zeros((p, 3))
+        np.add.at(b_pt, track, -np.einsum("mki,mk,mk->mi", point, weight, res))
+        w_sparse = coo_matrix((w_blocks.ravel(), (np.repeat(cols, 3, axis=1).ravel(),
+                                                  (3 * track[:, None, None] + np.arange(3)[None, None]).repeat(7, 1).ravel())),
+                              shape=(size, 3 * p)).tocsr()
+        while True:
+            v_damped = v + lam * (v * np.eye(3)) + 1e-9 * np.eye(3)
+            v_inv = np.linalg.inv(v_damped)
+            v_inv_sparse = bsr_matrix((v_inv, np.arange(p), np.arange(p + 1)), shape=(3 * p, 3 * p))
+            t = (w_sparse @ v_inv_sparse).tocsr()
+            schur = u + lam * np.diag(np.diag(u)) - (t @ w_sparse.T).toarray()
+            rhs = b_red - t @ b_pt.ravel()
+            keep = np.arange(size - 1)  # without the spare column
+            schur, rhs = schur[np.ix_(keep, keep)], rhs[keep]
+            schur[np.diag_indices_from(schur)] += 1e-9
+            try:
+                d_red = np.linalg.solve(schur, rhs)
+            except np.linalg.LinAlgError:
+                d_red = np.linalg.lstsq(schur, rhs, rcond=None)[0]
+            d_red_full = np.r_[d_red, 0.0]
+            back = b_pt.copy()
+            np.add.at(back, track, -np.einsum("mij,mi->mj", w_blocks, d_red_full[cols]))
+            d_pt = np.einsum("pij,pj->pi", v_inv, back)
+            step = np.zeros_like(x)
+            step[red] = d_red
+            step[6 * m: 6 * m + 3 * p] = d_pt.ravel()
+            x_new = x + step
+            got = blocks(x_new)
+            evaluations += 1
+            new_cost, new_weight = _soft_l1(got[0], robust_px)
+            if new_cost < cost:
+                break
+            lam *= 10.0
+            if lam > 1e8 or evaluations >= max_evaluations:
+                return x, res
+        converged = cost - new_cost < 1e-7 * cost
+        x, cost, weight = x_new, new_cost, new_weight
+        res, camera, d_focal, point = got
+        lam = max(lam / 10.0, 1e-7)
+        if converged:
+            break
+    return x, res
+
+
 def _project(points, w2c, focal, principal):
     cam = np.einsum("mij,mj->mi", w2c[:, :3, :3], points) + w2c[:, :3, 3]
     z = cam[:, 2:]
@@ -193,7 +217,8 @@ def polish_poses(images: EncodedImages, matcher: KeypointMatcher, c2w: np.ndarra
     intrinsics = np.stack([images.intrinsics(i).vector for i in range(len(c2w))])
     if len(indices) < config.min_images:
         return _unchanged(c2w, focal_scale, f"polish skipped: {len(indices)} posed images, it needs {config.min_images}")
-    got = _tracks(images, matcher, _pairs(c2w, indices, config), focal_scale, config)
+    got = keypoint_tracks(images, matcher, _pairs(c2w, indices, config), config.min_pair_inliers, config.verify_px,
+                          focal_scale, label="polish: matching")
     if got is None:
         return _unchanged(c2w, focal_scale, "polish skipped: no image pair has enough verified keypoint matches")
     return bundle_adjust(c2w, intrinsics, *got, focal_scale=focal_scale, refine_focal=refine_focal, fixed=fixed,
@@ -206,11 +231,12 @@ def _unchanged(c2w: np.ndarray, focal_scale: float, why: str) -> PolishResult:
 
 def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, image: np.ndarray, uv: np.ndarray,
                   focal_scale: float = 1.0, refine_focal: bool = True, fixed=None,
-                  config: PolishConfig = PolishConfig()) -> PolishResult:
+                  config: PolishConfig = PolishConfig(), quiet: bool = False) -> PolishResult:
     """Triangulate tracks with the given poses, then refine poses, points and the shared focal.
 
     c2w: (N, 4, 4); intrinsics: (N, 4) fx, fy, cx, cy before `focal_scale`; observations: track
     id (M,), image index (M,) and pixel (M, 2). fixed: (N,) bool, poses that stay as given.
+    quiet: no console line (the result's message says what happened).
     """
     c2w = np.asarray(c2w, dtype=np.float64).copy()
     n = len(c2w)
@@ -273,41 +299,59 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
         log_f = x[-1] if refine_focal else 0.0
         return w2c, pts, log_f
 
-    def residuals(x, track, image, uv, f0, principal):
+    def blocks(x, track, image, uv, f0, principal):
+        """Residuals (M, 2) and their Jacobian blocks per observation: camera (M, 2, 6; zero for a
+        fixed camera), focal (M, 2) and point (M, 2, 3). d exp(phi) R0 X / d phi = -[R X]x J_l(phi)."""
         w2c, pts, log_f = unpack(x)
-        proj, _ = _project(pts[track], w2c[image], f0 * np.exp(log_f), principal)
-        return (proj - uv).ravel()
+        rot, trans = w2c[image, :3, :3], w2c[image, :3, 3]
+        rotated = np.einsum("mij,mj->mi", rot, pts[track])
+        cam = rotated + trans
+        z = np.where(np.abs(cam[:, 2]) < 1e-12, 1e-12, cam[:, 2])
+        focal = f0 * np.exp(log_f)
+        normalized = cam[:, :2] / z[:, None]
+        d_cam = np.zeros((len(track), 2, 3))  # d proj / d camera point
+        d_cam[:, 0, 0] = focal[:, 0] / z
+        d_cam[:, 1, 1] = focal[:, 1] / z
+        d_cam[:, :, 2] = -focal * normalized / z[:, None]
+        s = slot[image]
+        moving = s >= 0
+        phi = x[: 3 * m].reshape(m, 3)[s[moving]]
+        theta = np.linalg.norm(phi, axis=1)[:, None, None]
+        small = theta < 1e-8
+        theta = np.where(small, 1.0, theta)
+        hat = _skew(phi)
+        left = (np.eye(3)[None] + np.where(small, 0.5, (1 - np.cos(theta)) / theta ** 2) * hat
+                + np.where(small, 1.0 / 6.0, (theta - np.sin(theta)) / theta ** 3) * hat @ hat)
+        camera = np.zeros((len(track), 2, 6))
+        camera[moving, :, :3] = d_cam[moving] @ (-_skew(rotated[moving]) @ left)
+        camera[moving, :, 3:] = d_cam[moving]
+        d_focal = focal * normalized if refine_focal else np.zeros((len(track), 2))
+        return focal * normalized + principal - uv, camera, d_focal, d_cam @ rot
 
-    def sparsity(track, image):
-        rows = np.arange(2 * len(track))
-        obs = rows // 2
-        cols = [np.full(len(rows), 6 * m + 3 * p)]  # the focal
-        data_rows = [rows]
-        s = slot[image[obs]]
-        fixed = s < 0
+    def columns(image):
+        """Per observation, its 7 columns in the reduced (camera + focal) system; fixed: a spare column."""
+        s = slot[image]
+        spare = 6 * m + 1
+        cols = np.empty((len(image), 7), np.int64)
         for d in range(3):
-            for base in (0, 3 * m):
-                cols.append(np.where(fixed, 6 * m + 3 * p, base + 3 * s + d))
-                data_rows.append(rows)
-            cols.append(6 * m + 3 * track[obs] + d)
-            data_rows.append(rows)
-        rows_all, cols_all = np.concatenate(data_rows), np.concatenate(cols)
-        return coo_matrix((np.ones(len(rows_all)), (rows_all, cols_all)), shape=(len(rows), 6 * m + 3 * p + 1)).tocsr()
+            cols[:, d] = np.where(s >= 0, 3 * s + d, spare)
+            cols[:, 3 + d] = np.where(s >= 0, 3 * m + 3 * s + d, spare)
+        cols[:, 6] = 6 * m if refine_focal else spare
+        return cols
 
-    CONSOLE.print(f"polish: adjusting {m} poses and {p} points on {len(track)} observations")
+    if not quiet:
+        CONSOLE.print(f"polish: adjusting {m} poses and {p} points on {len(track)} observations")
     x = np.concatenate([np.zeros(3 * m), w2c0[free, :3, 3].ravel(), points.ravel(), [0.0]])
     for pass_ in range(2):
         args = (track, image, uv, f0, principal)
-        fit = least_squares(residuals, x, jac_sparsity=sparsity(track, image), loss="soft_l1",
-                            f_scale=config.robust_px, x_scale="jac", max_nfev=config.max_evaluations,
-                            method="trf", tr_solver="lsmr", args=args)
-        x = fit.x
+        x, res = _levenberg_marquardt(lambda x: blocks(x, *args), x, columns(image), track, m, p,
+                                      config.robust_px, config.max_evaluations)
+        err = np.linalg.norm(res, axis=1)
         if pass_ == 0:
-            err = np.linalg.norm(fit.fun.reshape(-1, 2), axis=1)
             keep = err < config.reprojection_px
             track, image, uv, f0, principal = track[keep], image[keep], uv[keep], f0[keep], principal[keep]
     w2c, _, log_f = unpack(x)
-    after = float(np.median(np.linalg.norm(fit.fun.reshape(-1, 2), axis=1)))
+    after = float(np.median(err))
     if not after < before:
         return unchanged(f"polish skipped: the adjustment did not lower the reprojection error ({before:.2f} px)")
     # An image left with few observations after the filter was not held by the tracks: it keeps its pose.

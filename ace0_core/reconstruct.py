@@ -230,25 +230,31 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     else:
         if (output / STATE_DIR).exists():
             shutil.rmtree(output / STATE_DIR)
-        ratio = None
+        ratio, from_sweep = None, False
         if config.self_calibrate and config.focal is None:
             estimate = self_calibrate(encoded, matcher)
             k = encoded.intrinsics(0)
             CONSOLE.print(estimate.describe(float(np.hypot(k.width, k.height)), k.fx))
             ratio = estimate.focal_per_diagonal
+            from_sweep = ratio is not None and estimate.multiview is not None
         collection, encoded = _calibrated(collection, encoded, ratio)
         prior = depth_prior or (TwoViewPrior(matcher=matcher) if config.depth_prior == "two-view"
                                 else DEPTH_PRIORS[config.depth_prior]())
         # One buffer cache for the seed trials and the rounds: a seed's entries are not sampled twice.
         buffers = TrainingBufferCache(encoded, engine.buffer, config.seed)
         state = seed_reconstruction(encoded, config, prior, buffers)
-        state.focal_per_diagonal = ratio
+        state.focal_per_diagonal, state.focal_from_sweep = ratio, from_sweep
         state.save(output)
     if buffers is None:
         buffers = TrainingBufferCache(encoded, engine.buffer, config.seed)
     focal = FocalRefiner(state.focal_alpha)
     # Anchored (given) poses come with their intrinsics: both stay as given.
     refine_focal = not config.fixed_focal and not state.anchored.any()
+    # A focal only the multi-view sweep could fix is weakly observed: the mapping refiner drifts
+    # with it (templering: x0.70 in three rounds from the true value), so only the polish refines it.
+    refine_in_mapping = refine_focal and not state.focal_from_sweep
+    if refine_focal and state.focal_from_sweep:
+        CONSOLE.print("focal: kept during mapping (image pairs could not fix it); the polish refines it on keypoint tracks")
     frozen = engine.mapping.max_iterations // 5
     given = replace(engine.mapping, pose_frozen_iterations=frozen) if init_frames else engine.mapping
 
@@ -256,7 +262,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     while not state.loop_done and state.round < config.max_rounds and not (refine_only and state.round >= 1):
         round_ = state.round + 1
         before = int(state.registered.sum())
-        cfg = replace(given if round_ == 1 else engine.mapping, refine_focal=refine_focal, seed=config.seed + round_)
+        cfg = replace(given if round_ == 1 else engine.mapping, refine_focal=refine_in_mapping, seed=config.seed + round_)
         result = _map(state, encoded, buffers, config, cfg, state.head, focal, f"round {round_}: mapping {before} images")
         state.head = result.head
         _register(result.head, encoded, state, config, focal().item(), round_,
@@ -273,7 +279,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     # Final refit with the standard schedule, pose refiner frozen at first.
     refit_scale = engine.refit_scale if config.refit_scale is None else config.refit_scale
     refit_mapping = scaled_schedule(engine.mapping, refit_scale)
-    refit_cfg = replace(refit_mapping, pose_frozen_iterations=refit_mapping.max_iterations // 5, refine_focal=refine_focal, seed=config.seed + 1000)
+    refit_cfg = replace(refit_mapping, pose_frozen_iterations=refit_mapping.max_iterations // 5, refine_focal=refine_in_mapping, seed=config.seed + 1000)
     scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
     head = (seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
             else copy.deepcopy(state.head))

@@ -5,7 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-from ace0_core.calibration import CalibrationConfig, pair_focal, self_calibrate
+from ace0_core.calibration import CalibrationConfig, MultiViewConfig, cluster_focal, pair_focal, self_calibrate
 from ace0_core.encoder import make_encoder
 from ace0_core.features import EncodedImages
 from ace0_core.geometry import Intrinsics, default_focal, project
@@ -54,14 +54,43 @@ def test_self_calibration_finds_a_focal_far_from_the_default_guess(tmp_path):
     assert abs(estimate.focal_per_diagonal * 400.0 - true_focal) < 0.3 * abs(default_focal(320, 240) - true_focal)
 
 
-def test_pairs_that_disagree_give_no_estimate(tmp_path, monkeypatch):
+@pytest.fixture(scope="module")
+def orbit_images(tmp_path_factory):
+    """8 views along 60 deg of an orbit, focal 560 px on 320x240 (1.4 x the diagonal; the default guess is 280)."""
+    scene = make_scene(8, 320, 240, trajectory="orbit", seed=3, arc_deg=60, focal=560.0)
+    folder = write_scene_folder(scene, tmp_path_factory.mktemp("orbit") / "scene")
+    return EncodedImages(load_image_collection(folder / "images", short_side=240), make_encoder("xfeat", "cpu"), "cpu")
+
+
+def _disagreeing_pairs(monkeypatch):
     import ace0_core.calibration as calibration
 
-    scene = make_scene(8, 320, 240, trajectory="orbit", seed=3, arc_deg=60)
-    folder = write_scene_folder(scene, tmp_path / "scene")
-    images = EncodedImages(load_image_collection(folder / "images", short_side=240), make_encoder("xfeat", "cpu"), "cpu")
     focals = itertools.cycle([150.0, 400.0, 900.0, 250.0, 1500.0])
     monkeypatch.setattr(calibration, "pair_focal", lambda *args: next(focals))
-    estimate = self_calibrate(images, KeypointMatcher())
-    assert estimate.focal_per_diagonal is None and estimate.spread > 0.25
+
+
+def test_pairs_that_disagree_give_no_estimate_without_the_sweep(orbit_images, monkeypatch):
+    _disagreeing_pairs(monkeypatch)
+    estimate = self_calibrate(orbit_images, KeypointMatcher(), CalibrationConfig(multiview=False))
+    assert estimate.focal_per_diagonal is None and estimate.spread > 0.25 and estimate.multiview is None
     assert "disagree" in estimate.describe(400.0, 280.0)
+
+
+def test_multiview_sweep_finds_the_focal_where_the_pairs_disagree(orbit_images, monkeypatch):
+    _disagreeing_pairs(monkeypatch)
+    estimate = self_calibrate(orbit_images, KeypointMatcher())
+    print(estimate.describe(400.0, 280.0))
+    assert estimate.multiview is not None and len(estimate.multiview) == 3
+    assert estimate.focal_per_diagonal is not None
+    assert estimate.focal_per_diagonal * 400.0 == pytest.approx(560.0, rel=0.1)
+    assert "multi-view sweep" in estimate.describe(400.0, 280.0)
+
+
+def test_the_sweep_scores_the_true_focal_best(orbit_images):
+    """The grid focal nearest the truth scores better than the far ends of the grid."""
+    config = MultiViewConfig()
+    estimate, scores = cluster_focal(orbit_images, KeypointMatcher(), [0, 1, 2, 3, 4, 5], config)
+    grid = np.geomspace(config.min_focal, config.max_focal, config.steps)
+    nearest = int(np.argmin(np.abs(np.log(grid * 400.0 / 560.0))))
+    assert scores[nearest] < scores[0] and scores[nearest] < scores[-1]
+    assert estimate is not None and estimate * 400.0 == pytest.approx(560.0, rel=0.1)
