@@ -135,6 +135,38 @@ def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, mo
     assert resumed.intrinsics[0].fx == pytest.approx(straight.intrinsics[0].fx, abs=1e-6)
 
 
+@pytest.mark.parametrize("from_sweep", [False, True])
+def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_path, monkeypatch, from_sweep):
+    """Pairs' focal: refined while mapping; the sweep's (weakly observed): kept, the polish refines it."""
+    from ace0_core.calibration import FocalEstimate
+
+    _, folder = scene
+    ratio = 0.7
+    estimate = FocalEstimate(ratio, 2.0, 1.5, 9, (ratio, ratio, ratio)) if from_sweep else FocalEstimate(ratio, ratio, 0.1, 9)
+    monkeypatch.setattr(reconstruct_module, "self_calibrate", lambda *args, **kwargs: estimate)
+    calls = []
+    real_train, real_polish = reconstruct_module.train_scene_model, reconstruct_module.polish_poses
+
+    def train(*args, description="", **kwargs):
+        calls.append((description, args[3].refine_focal))
+        return real_train(*args, description=description, **kwargs)
+
+    def polish(*args, **kwargs):
+        calls.append(("polish", kwargs["refine_focal"]))
+        return real_polish(*args, **kwargs)
+
+    monkeypatch.setattr(reconstruct_module, "train_scene_model", train)
+    monkeypatch.setattr(reconstruct_module, "polish_poses", polish)
+    config = ReconstructionConfig(short_side=240, schedule_scale=0.1, buffer_passes=2, num_seeds=1, max_rounds=1)
+    run_reconstruction(folder / "images", tmp_path / "out", config)
+    def refined(step):
+        return {r for d, r in calls if d.startswith(step)}
+
+    assert refined("seed") == {False} and refined("polish") == {True}
+    assert refined("round 1") == {not from_sweep} and refined("final refit") == {not from_sweep}
+    assert LoopState.latest(tmp_path / "out").focal_from_sweep is from_sweep
+
+
 def test_a_run_killed_in_the_final_refit_resumes_with_the_refit(scene, tmp_path, monkeypatch):
     _, folder = scene
     config = ReconstructionConfig(short_side=240, schedule_scale=0.1, buffer_passes=2, num_seeds=1, max_rounds=8)
