@@ -90,6 +90,9 @@ class MultiViewConfig:
     """Cap on RANSAC iterations (fundamental matrix, relative and absolute pose)."""
     agreement: float = 0.2
     """The median of the clusters' estimates is used if at least two lie within this share of it."""
+    min_contrast: float = 0.9
+    """A cluster gives an estimate only if its best score is below this share of the better end of
+    the grid: a flat score (opensfm_lund's facade: best/end 0.97) says the tracks do not fix the focal."""
 
 
 @dataclass(frozen=True)
@@ -261,7 +264,7 @@ def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[floa
 def cluster_focal(images: EncodedImages, matcher: KeypointMatcher, cluster: list[int],
                   config: MultiViewConfig = MultiViewConfig()) -> tuple[float | None, np.ndarray]:
     """The focal (share of the diagonal) that best explains one cluster's keypoint tracks, or None
-    if the best grid focal is at the grid's end; also the score of each grid focal."""
+    if the best grid focal is at the grid's end or the scores are flat; also each grid focal's score."""
     grid = np.geomspace(config.min_focal, config.max_focal, config.steps)
     pairs = [(a, b) for ai, a in enumerate(cluster) for b in cluster[ai + 1:]]
     tracks = keypoint_tracks(images, matcher, pairs, config.min_inliers, config.verify_px, None,
@@ -283,6 +286,8 @@ def cluster_focal(images: EncodedImages, matcher: KeypointMatcher, cluster: list
         scores[g] = _reconstruct_at(ratio * diagonal, tracks, cluster, (k.cx, k.cy, k.width, k.height), config)
     best = int(np.argmin(scores))
     if not np.isfinite(scores[best]) or best in (0, len(grid) - 1):
+        return None, scores
+    if scores[best] > config.min_contrast * min(scores[0], scores[-1]):
         return None, scores
     # Parabola through the best score and its neighbours, in log focal (the grid is geometric).
     s0, s1, s2 = scores[best - 1: best + 2]

@@ -94,3 +94,18 @@ def test_the_sweep_scores_the_true_focal_best(orbit_images):
     nearest = int(np.argmin(np.abs(np.log(grid * 400.0 / 560.0))))
     assert scores[nearest] < scores[0] and scores[nearest] < scores[-1]
     assert estimate is not None and estimate * 400.0 == pytest.approx(560.0, rel=0.1)
+
+
+@pytest.mark.parametrize("depth, expected", [(1.0, 600.0), (0.01, None)])
+def test_the_sweep_interpolates_a_clear_minimum_and_rejects_a_flat_score(orbit_images, monkeypatch, depth, expected):
+    import ace0_core.calibration as calibration
+
+    # Score of each grid focal: a bowl in log focal around 600 px, deep or nearly flat.
+    monkeypatch.setattr(calibration, "_reconstruct_at",
+                        lambda focal, *args: 1.0 + depth * np.log(focal / 600.0) ** 2)
+    estimate, scores = cluster_focal(orbit_images, KeypointMatcher(), [0, 1, 2, 3], MultiViewConfig())
+    assert np.isfinite(scores).all()
+    if expected is None:
+        assert estimate is None
+    else:
+        assert estimate * 400.0 == pytest.approx(expected, rel=0.02)
