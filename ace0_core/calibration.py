@@ -35,7 +35,8 @@ import poselib
 
 from ace0_core.features import EncodedImages
 from ace0_core.geometry import camera_centers, invert_pose, make_pose
-from ace0_core.matching import KeypointMatcher, global_descriptors, keypoint_tracks, likely_neighbours
+from ace0_core.matching import KeypointMatcher, descriptor_similarity, keypoint_tracks, likely_neighbours
+from ace0_core.polish import PolishConfig, _project, _rays, _triangulate, bundle_adjust
 
 
 @dataclass(frozen=True)
@@ -175,9 +176,7 @@ def _clusters(images: EncodedImages, config: MultiViewConfig) -> list[list[int]]
     n = len(images)
     if n < 3:
         return []
-    desc = global_descriptors(images, list(range(n)))
-    sims = desc @ desc.T
-    np.fill_diagonal(sims, -np.inf)
+    sims = descriptor_similarity(images)
     sizes = [(images.intrinsics(i).width, images.intrinsics(i).height) for i in range(n)]
     centres = np.unique(np.linspace(0, n - 1, config.clusters + 2)[1:-1].round().astype(int))
     out = []
@@ -191,31 +190,22 @@ def _clusters(images: EncodedImages, config: MultiViewConfig) -> list[list[int]]
 def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[float, float, int, int],
                     config: MultiViewConfig) -> float:
     """Score of one focal (network pixels) on a cluster's tracks: the truncated mean squared
-    reprojection error after a small reconstruction and bundle adjustment at that fixed focal."""
-    from ace0_core.polish import PolishConfig, _rays, _triangulate, bundle_adjust
-
-    track, image, uv = tracks
+    reprojection error after a small reconstruction and bundle adjustment at that fixed focal.
+    tracks: `_ClusterTracks` (what does not depend on the focal, prepared once per cluster)."""
+    track, image, uv = tracks.track, tracks.image, tracks.uv
     cx, cy, width, height = camera
     cam = {"model": "SIMPLE_PINHOLE", "width": width, "height": height, "params": [focal, cx, cy]}
     ransac = {"max_iterations": config.max_ransac_iterations}
     num_tracks = int(track.max()) + 1
     n = int(image.max()) + 1
     c2w = np.tile(np.eye(4), (n, 1, 1))
-    lookup = {(int(t), int(i)): k for k, (t, i) in enumerate(zip(track, image))}
-
-    def seen(i):
-        return set(track[image == i].tolist())
-
-    # The pair with the most shared tracks starts the reconstruction.
-    pair = max(((a, b) for ai, a in enumerate(cluster) for b in cluster[ai + 1:]), key=lambda p: len(seen(p[0]) & seen(p[1])))
-    shared = sorted(seen(pair[0]) & seen(pair[1]))
-    x1 = uv[[lookup[(t, pair[0])] for t in shared]]
-    x2 = uv[[lookup[(t, pair[1])] for t in shared]]
-    pose, info = poselib.estimate_relative_pose(x1, x2, cam, cam, dict(ransac, max_epipolar_error=config.verify_px), {})
+    first, second = tracks.pair
+    pose, info = poselib.estimate_relative_pose(tracks.pair_x1, tracks.pair_x2, cam, cam,
+                                                dict(ransac, max_epipolar_error=config.verify_px), {})
     if info["num_inliers"] < config.min_inliers:
         return float("inf")
-    c2w[pair[1]] = invert_pose(make_pose(pose.R, pose.t))
-    posed = list(pair)
+    c2w[second] = invert_pose(make_pose(pose.R, pose.t))
+    posed = [first, second]
     focal_pp = lambda m: (np.full((m, 2), focal), np.tile([cx, cy], (m, 1)))
 
     def triangulate(c2w, posed):
@@ -231,12 +221,12 @@ def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[floa
         for c in cluster:
             if c in posed:
                 continue
-            ts = np.array(sorted(seen(c)))
-            ts = ts[np.isfinite(points[ts, 0])]
-            if len(ts) < config.min_inliers:
+            ts, rows = tracks.seen[c]
+            ok = np.isfinite(points[ts, 0])
+            if ok.sum() < config.min_inliers:
                 continue
-            x = uv[[lookup[(int(t), c)] for t in ts]]
-            absolute, ainfo = poselib.estimate_absolute_pose(x, points[ts], cam, dict(ransac, max_reproj_error=config.pnp_px), {})
+            absolute, ainfo = poselib.estimate_absolute_pose(uv[rows[ok]], points[ts[ok]], cam,
+                                                             dict(ransac, max_reproj_error=config.pnp_px), {})
             if ainfo["num_inliers"] >= config.min_inliers and (best is None or ainfo["num_inliers"] > best[1]):
                 best = (c, ainfo["num_inliers"], absolute)
         if best is None:
@@ -251,14 +241,41 @@ def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[floa
                              config=PolishConfig(min_observations=10, min_images=2, max_evaluations=config.max_evaluations))
     # Every observation of the cluster counts, an image that did not register with the full cap.
     points = triangulate(adjusted.poses, posed)
-    w2c = invert_pose(adjusted.poses)[image[sel]]
-    cam_points = np.einsum("mij,mj->mi", w2c[:, :3, :3], points[track[sel]]) + w2c[:, :3, 3]
-    proj = cam_points[:, :2] / cam_points[:, 2:] * focal + np.array([cx, cy])
+    proj, depth = _project(points[track[sel]], invert_pose(adjusted.poses)[image[sel]], focal, np.array([cx, cy]))
     err = np.linalg.norm(proj - uv[sel], axis=1)
-    err = np.where(np.isfinite(err) & (cam_points[:, 2] > 0), err, np.inf)
+    err = np.where(np.isfinite(err) & (depth > 0), err, np.inf)
     capped = np.minimum(err, config.truncate_px) ** 2
     missing = (len(cluster) - len(posed)) * len(track) / max(len(cluster), 1) / max(len(posed), 1)
     return float((capped.sum() + missing * config.truncate_px ** 2) / (len(capped) + missing))
+
+
+@dataclass
+class _ClusterTracks:
+    """A cluster's tracks and what the sweep needs of them at every focal."""
+
+    track: np.ndarray
+    image: np.ndarray
+    uv: np.ndarray
+    seen: dict
+    """Per image: (its track ids, sorted; the rows of those observations)."""
+    pair: tuple[int, int]
+    """The pair with the most shared tracks: it starts each reconstruction."""
+    pair_x1: np.ndarray
+    pair_x2: np.ndarray
+    """Pixels of the pair's shared tracks in its first and second image."""
+
+    @classmethod
+    def prepare(cls, track, image, uv, cluster: list[int]) -> "_ClusterTracks":
+        seen = {}
+        for c in cluster:
+            rows = np.flatnonzero(image == c)
+            order = np.argsort(track[rows], kind="stable")
+            seen[c] = (track[rows][order], rows[order])
+        pairs = [(a, b) for ai, a in enumerate(cluster) for b in cluster[ai + 1:]]
+        pair = max(pairs, key=lambda p: len(np.intersect1d(seen[p[0]][0], seen[p[1]][0])))
+        (t1, r1), (t2, r2) = seen[pair[0]], seen[pair[1]]
+        _, i1, i2 = np.intersect1d(t1, t2, assume_unique=True, return_indices=True)
+        return cls(track, image, uv, seen, pair, uv[r1[i1]], uv[r2[i2]])
 
 
 def cluster_focal(images: EncodedImages, matcher: KeypointMatcher, cluster: list[int],
@@ -275,11 +292,9 @@ def cluster_focal(images: EncodedImages, matcher: KeypointMatcher, cluster: list
     track, image, uv = tracks
     length = np.bincount(track)
     order = np.lexsort((np.arange(len(length)), -length))  # the longest tracks first, ties by id
-    keep = order[: config.max_tracks]
-    keep = keep[length[keep] >= 2]
-    sel = np.isin(track, keep)
+    sel = np.isin(track, order[: config.max_tracks])  # every track has two or more observations
     _, track = np.unique(track[sel], return_inverse=True)
-    tracks = (track, image[sel], uv[sel])
+    tracks = _ClusterTracks.prepare(track, image[sel], uv[sel], cluster)
     k = images.intrinsics(cluster[0])
     diagonal = float(np.hypot(k.width, k.height))
     for g, ratio in enumerate(grid):

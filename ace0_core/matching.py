@@ -81,12 +81,18 @@ def global_descriptors(images: EncodedImages, indices: list[int]) -> np.ndarray:
     return np.stack(out)
 
 
+def descriptor_similarity(images: EncodedImages) -> np.ndarray:
+    """(N, N) cosine similarity of the images' global descriptors, -inf on the diagonal."""
+    desc = global_descriptors(images, list(range(len(images))))
+    sims = desc @ desc.T
+    np.fill_diagonal(sims, -np.inf)
+    return sims
+
+
 def likely_neighbours(images: EncodedImages, count: int) -> list[tuple[int, int]]:
     """For every image, its `count` most similar others by global descriptor: unordered pairs (i < j)."""
     n = len(images)
-    desc = global_descriptors(images, list(range(n)))
-    sims = desc @ desc.T
-    np.fill_diagonal(sims, -np.inf)
+    sims = descriptor_similarity(images)
     pairs = set()
     for i in range(n):
         for j in np.argsort(-sims[i], kind="stable")[: min(count, n - 1)]:

@@ -24,11 +24,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import poselib
 from scipy.sparse import bsr_matrix, coo_matrix
 from scipy.spatial.transform import Rotation
 
-from ace0_core.console import CONSOLE, progress_bar
+from ace0_core.console import CONSOLE
 from ace0_core.evaluation import _fit_similarity
 from ace0_core.features import EncodedImages
 from ace0_core.geometry import camera_centers, invert_pose
@@ -166,8 +165,7 @@ def _levenberg_marquardt(blocks, x, cols, track, m, p, robust_px, max_evaluation
             t = (w_sparse @ v_inv_sparse).tocsr()
             schur = u + lam * np.diag(np.diag(u)) - (t @ w_sparse.T).toarray()
             rhs = b_red - t @ b_pt.ravel()
-            keep = np.arange(size - 1)  # without the spare column
-            schur, rhs = schur[np.ix_(keep, keep)], rhs[keep]
+            schur, rhs = schur[:-1, :-1], rhs[:-1]  # without the spare column
             schur[np.diag_indices_from(schur)] += 1e-9
             try:
                 d_red = np.linalg.solve(schur, rhs)
