@@ -16,6 +16,7 @@ from scipy.sparse.csgraph import connected_components
 
 from ace0_core.console import progress_bar
 from ace0_core.features import EncodedImages
+from ace0_core.geometry import make_pose
 
 
 class KeypointMatcher:
@@ -100,6 +101,26 @@ def likely_neighbours(images: EncodedImages, count: int) -> list[tuple[int, int]
     return sorted(pairs)
 
 
+def relative_pose(images: EncodedImages, matcher: KeypointMatcher, first: int, second: int, focal_scale: float = 1.0,
+                  max_error_px: float = 2.0, min_matches: int = 8, max_iterations: int = 100000):
+    """Calibrated relative pose of two images from their mutual-nearest-neighbour matches (poselib
+    RANSAC, each image's focal times `focal_scale`).
+
+    Returns (second's world-to-camera (4, 4) with `first` at the identity and a unit baseline,
+    inlier mask (M,), keypoint indices (M,) in `first` and in `second`), or None with fewer than
+    `min_matches` matches.
+    """
+    i1, i2 = matcher.match_indices(images, first, second)
+    if len(i1) < max(min_matches, 5):
+        return None
+    k1 = images.intrinsics(first).with_focal_scale(focal_scale)
+    k2 = images.intrinsics(second).with_focal_scale(focal_scale)
+    pose, info = poselib.estimate_relative_pose(matcher.pixels(images, first, i1), matcher.pixels(images, second, i2),
+                                                k1.poselib_camera, k2.poselib_camera,
+                                                {"max_epipolar_error": max_error_px, "max_iterations": max_iterations}, {})
+    return make_pose(np.asarray(pose.R), np.asarray(pose.t)), np.asarray(info["inliers"], dtype=bool), i1, i2
+
+
 def keypoint_tracks(images: EncodedImages, matcher: KeypointMatcher, pairs, min_inliers: int, max_error_px: float,
                     focal_scale: float | None = None, label: str | None = None, max_iterations: int = 100000):
     """Verified matches of image pairs joined into tracks: (track id (M,), image index (M,), pixel (M, 2)), or None.
@@ -117,17 +138,18 @@ def keypoint_tracks(images: EncodedImages, matcher: KeypointMatcher, pairs, min_
         task = bar.add_task(label or "", total=len(pairs), info="")
         for first, second in pairs:
             bar.advance(task)
-            i1, i2 = matcher.match_indices(images, first, second)
-            if len(i1) < min_inliers:
-                continue
-            x1, x2 = matcher.pixels(images, first, i1), matcher.pixels(images, second, i2)
             if focal_scale is None:
-                _, info = poselib.estimate_fundamental(x1, x2, ransac, {})
+                i1, i2 = matcher.match_indices(images, first, second)
+                if len(i1) < min_inliers:
+                    continue
+                _, info = poselib.estimate_fundamental(matcher.pixels(images, first, i1),
+                                                       matcher.pixels(images, second, i2), ransac, {})
+                inl = np.asarray(info["inliers"], dtype=bool)
             else:
-                k1 = images.intrinsics(first).with_focal_scale(focal_scale)
-                k2 = images.intrinsics(second).with_focal_scale(focal_scale)
-                _, info = poselib.estimate_relative_pose(x1, x2, k1.poselib_camera, k2.poselib_camera, ransac, {})
-            inl = np.asarray(info["inliers"], dtype=bool)
+                got = relative_pose(images, matcher, first, second, focal_scale, max_error_px, min_inliers, max_iterations)
+                if got is None:
+                    continue
+                _, inl, i1, i2 = got
             if inl.sum() < min_inliers:
                 continue
             for index in (first, second):

@@ -8,6 +8,7 @@ from ace0_core.buffer import BufferConfig
 from ace0_core.head import HEAD_PRESETS, HeadConfig
 from ace0_core.mapping import MAPPING_PRESETS, MappingConfig
 from ace0_core.registration import RegistrationConfig
+from ace0_core.twoview import TwoViewCheckConfig
 
 
 @dataclass(frozen=True)
@@ -18,6 +19,7 @@ class EnginePreset:
     mapping: MappingConfig
     buffer: BufferConfig = BufferConfig()
     registration: RegistrationConfig = RegistrationConfig()
+    two_view: TwoViewCheckConfig = TwoViewCheckConfig()
     refit_from_scratch: bool = True
     """ACE0's final refit with a new head (the paper) or with the last round's head trained further."""
     num_seeds: int = 5

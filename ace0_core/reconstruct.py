@@ -7,6 +7,8 @@ The loop of the paper's Fig. 2, stage by stage:
       map       train the head on the registered images, refining    (buffer.py, mapping.py)
                 their poses and the shared focal length
       register  relocalize every image with RANSAC-PnP               (registration.py)
+      check     turn a new registration to the two-view rotation to   (twoview.py; not in the paper)
+                its most similar mapped image where they disagree
     until all images register or fewer than 1% more join
     refit       map once more from scratch, then register all         (mapping.py, registration.py)
     polish      bundle-adjust the poses and focal on keypoint tracks  (polish.py; not in the paper)
@@ -45,6 +47,7 @@ from ace0_core.relocalizer import SceneModel, mapping_prior_depth
 from ace0_core.result import Reconstruction
 from ace0_core.matching import KeypointMatcher
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
+from ace0_core.twoview import TwoViewChecker
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,9 @@ class ReconstructionConfig:
     refit_scale: Optional[float] = None
     """The final refit's iterations relative to a mapping round's (on top of schedule_scale; default:
     the preset's, 0.5 for cpu, 1 for paper): above 1, a longer joint refinement of all poses and the map."""
+    two_view_check: bool = True
+    """Compare each new registration with a two-view relative pose (keypoint matches) to its most similar
+    mapped image and take the two-view rotation where they disagree (not in the paper; see twoview.py)."""
     polish: bool = True
     """After ACE0: bundle-adjust the final poses and focal on XFeat keypoint tracks (not in the paper;
     --no-polish gives ACE0's own poses)."""
@@ -151,8 +157,11 @@ def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, de
 
 
 def _register(head, images, state: LoopState, config, focal_scale: float, round_: int,
-              indices=None) -> RegistrationResult:
+              indices=None, check: TwoViewChecker | None = None) -> tuple[RegistrationResult, int]:
+    """Register `indices` (default: all images) and update the state; returns the registration and
+    how many new registrations the two-view check corrected."""
     indices = np.arange(len(images)) if indices is None else np.asarray(indices)
+    mapped = state.registered.copy()
     reg = register_images(head, images, indices, focal_scale, config.engine.registration,
                           description=f"round {round_}: registering")
     # Anchored images (given poses) keep them; their inlier count still says how well they fit.
@@ -160,14 +169,21 @@ def _register(head, images, state: LoopState, config, focal_scale: float, round_
     state.poses[indices[free]] = reg.poses[free]
     state.inliers[indices] = reg.inliers
     state.registered[indices] = reg.registered | ~free
-    new = indices[reg.registered & (state.joined_round[indices] < 0)]
-    state.joined_round[new] = round_
-    return reg
+    new = indices[reg.registered & free & ~mapped[indices]]
+    state.joined_round[new[state.joined_round[new] < 0]] = round_
+    corrected = 0
+    if check is not None and len(new) and mapped.any():
+        result = check.check(head, images, state.poses, new, np.flatnonzero(mapped), focal_scale)
+        state.poses[new] = result.poses
+        corrected = int(result.corrected.sum())
+        CONSOLE.print(result.describe())
+    return reg, corrected
 
 
 def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, prior: DepthPrior,
-                        buffers: TrainingBufferCache) -> LoopState:
-    """Try a few seed images; keep the one whose seed model registers the most other images."""
+                        buffers: TrainingBufferCache, check: TwoViewChecker | None = None) -> LoopState:
+    """Try a few seed images; keep the one whose seed model registers the most other images
+    (their registrations checked against the seed round's images by `check`)."""
     n = len(images)
     num_seeds = config.num_seeds or config.engine.num_seeds
     rng = np.random.default_rng(config.seed)
@@ -189,7 +205,8 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
                                    device=config.device, description=f"seed {trial + 1}/{len(candidates)}: mapping")
         state.head = result.head
         others = rng.permutation([i for i in range(n) if i not in seeded.indices])[:1000]
-        _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int))
+        state.registered[seeded.indices] = True  # the seed round's mapping set
+        _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int), check)
         rate = state.registered[others].mean() if len(others) else 1.0
         state.registered &= rate > 0  # a seed model that registers no other image is no seed
         CONSOLE.print(f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others")
@@ -218,6 +235,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
     matcher = KeypointMatcher()
     n, engine = len(collection), config.engine
+    check = TwoViewChecker(matcher, engine.two_view) if config.two_view_check else None
     start = time.perf_counter()
 
     state = LoopState.latest(output) if resume else None
@@ -242,7 +260,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
                                 else DEPTH_PRIORS[config.depth_prior]())
         # One buffer cache for the seed trials and the rounds: a seed's entries are not sampled twice.
         buffers = TrainingBufferCache(encoded, engine.buffer, config.seed)
-        state = seed_reconstruction(encoded, config, prior, buffers)
+        state = seed_reconstruction(encoded, config, prior, buffers, check)
         state.focal_per_diagonal, state.focal_from_sweep = ratio, from_sweep
         state.save(output)
     if buffers is None:
@@ -265,12 +283,12 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
         cfg = replace(given if round_ == 1 else engine.mapping, refine_focal=refine_in_mapping, seed=config.seed + round_)
         result = _map(state, encoded, buffers, config, cfg, state.head, focal, f"round {round_}: mapping {before} images")
         state.head = result.head
-        _register(result.head, encoded, state, config, focal().item(), round_,
-                  np.flatnonzero(state.registered) if refine_only else None)
+        _, corrected = _register(result.head, encoded, state, config, focal().item(), round_,
+                                 np.flatnonzero(state.registered) if refine_only else None, check)
         after = int(state.registered.sum())
         state.round = round_
         state.stats.append({"round": round_, "mapped": before, "registered": after, "iterations": result.iterations,
-                            "seconds": result.seconds, "focal_scale": focal().item()})
+                            "seconds": result.seconds, "focal_scale": focal().item(), "two_view_corrected": corrected})
         # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
         state.loop_done = after == n or refine_only or after < before * 1.01
         state.save(output)
@@ -285,8 +303,8 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
             else copy.deepcopy(state.head))
     result = _map(state, encoded, buffers, config, refit_cfg, head, focal, "final refit" + ("" if scratch else " (warm)"))
     head = result.head.round_to_fp16()
-    final = _register(head, encoded, state, config, focal().item(), state.round + 1,
-                      np.flatnonzero(state.registered) if refine_only else None)
+    final, _ = _register(head, encoded, state, config, focal().item(), state.round + 1,
+                         np.flatnonzero(state.registered) if refine_only else None, check)
     reliable = state.anchored.copy()
     reliable[final.indices] |= final.reliable
     if reliable.sum() < 2:

@@ -20,12 +20,11 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-import poselib
 
 from ace0_core.console import CONSOLE
 from ace0_core.features import EncodedImages
-from ace0_core.geometry import Intrinsics, invert_pose, make_pose
-from ace0_core.matching import KeypointMatcher, global_descriptors
+from ace0_core.geometry import Intrinsics, invert_pose
+from ace0_core.matching import KeypointMatcher, global_descriptors, relative_pose
 
 # The seed's depths are scaled to this median (scene units), so the mapping's absolute
 # thresholds (0.1 minimum depth) mean the same in every reconstruction.
@@ -123,16 +122,12 @@ class TwoViewPrior(DepthPrior):
         self.matcher = matcher or KeypointMatcher()
 
     def _pair(self, images: EncodedImages, seed: int, other: int):
-        x1, x2 = self.matcher.match(images, seed, other)
-        if len(x1) < self.min_inliers:
+        got = relative_pose(images, self.matcher, seed, other, min_matches=self.min_inliers)
+        if got is None or got[1].sum() < self.min_inliers:
             return None
+        w2c2, inl, i1, i2 = got
+        x1, x2 = self.matcher.pixels(images, seed, i1), self.matcher.pixels(images, other, i2)
         k1, k2 = images.intrinsics(seed), images.intrinsics(other)
-        pose, info = poselib.estimate_relative_pose(x1, x2, k1.poselib_camera, k2.poselib_camera,
-                                                    {"max_epipolar_error": 2.0}, {})
-        inl = np.asarray(info["inliers"], dtype=bool)
-        if inl.sum() < self.min_inliers:
-            return None
-        w2c2 = make_pose(np.asarray(pose.R), np.asarray(pose.t))
         pts = triangulate(x1[inl], x2[inl], k1, k2, w2c2)
         z1 = pts[:, 2]
         z2 = (pts @ w2c2[:3, :3].T + w2c2[:3, 3])[:, 2]
