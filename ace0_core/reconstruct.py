@@ -83,6 +83,11 @@ class ReconstructionConfig:
     refit_scale: Optional[float] = None
     """The final refit's iterations relative to a mapping round's (on top of schedule_scale; default:
     the preset's, 0.5 for cpu, 1 for paper): above 1, a longer joint refinement of all poses and the map."""
+    refine_poses: Optional[bool] = None
+    """Train ACE0's pose refiner jointly with the head in the rounds and the refit (default: only with
+    --refine-only, where it is what refines the given poses). Off by default because, once the
+    two-view check has set the new registrations, it bends them: on templering one round from the
+    seed model took a view 6 frames from the seed from 2 to 6 deg off (1 to 4 deg after re-registration: 2 deg without it)."""
     two_view_check: bool = True
     """Compare each new registration with a two-view relative pose (keypoint matches) to its most similar
     mapped image and take the two-view rotation where they disagree (not in the paper; see twoview.py)."""
@@ -274,13 +279,15 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     if refine_focal and state.focal_from_sweep:
         CONSOLE.print("focal: kept during mapping (image pairs could not fix it); the polish refines it on keypoint tracks")
     frozen = engine.mapping.max_iterations // 5
-    given = replace(engine.mapping, pose_frozen_iterations=frozen) if init_frames else engine.mapping
+    refine_poses = refine_only if config.refine_poses is None else config.refine_poses
+    mapping = replace(engine.mapping, refine_poses=refine_poses and engine.mapping.refine_poses)
+    given = replace(mapping, pose_frozen_iterations=frozen) if init_frames else mapping
 
     # Neural mapping and relocalization, until no more images join.
     while not state.loop_done and state.round < config.max_rounds and not (refine_only and state.round >= 1):
         round_ = state.round + 1
         before = int(state.registered.sum())
-        cfg = replace(given if round_ == 1 else engine.mapping, refine_focal=refine_in_mapping, seed=config.seed + round_)
+        cfg = replace(given if round_ == 1 else mapping, refine_focal=refine_in_mapping, seed=config.seed + round_)
         result = _map(state, encoded, buffers, config, cfg, state.head, focal, f"round {round_}: mapping {before} images")
         state.head = result.head
         _, corrected = _register(result.head, encoded, state, config, focal().item(), round_,
@@ -296,7 +303,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
 
     # Final refit with the standard schedule, pose refiner frozen at first.
     refit_scale = engine.refit_scale if config.refit_scale is None else config.refit_scale
-    refit_mapping = scaled_schedule(engine.mapping, refit_scale)
+    refit_mapping = scaled_schedule(mapping, refit_scale)
     refit_cfg = replace(refit_mapping, pose_frozen_iterations=refit_mapping.max_iterations // 5, refine_focal=refine_in_mapping, seed=config.seed + 1000)
     scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
     head = (seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch

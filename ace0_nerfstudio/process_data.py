@@ -67,6 +67,8 @@ class ProcessAce0:
     """Keep the focal length as given (or the default) instead of refining it."""
     polish: bool = True
     """After ACE0, bundle-adjust the poses and focal on XFeat keypoint tracks (not in the paper; --no-polish keeps ACE0's own poses)."""
+    refine_poses: Optional[bool] = None
+    """Train ACE0's pose refiner MLP jointly with the map (default: only with --refine-only; elsewhere it bent the two-view-checked registrations of an orbit)."""
     two_view_check: bool = True
     """Compare each new registration with a two-view relative pose (keypoint matches) to its most similar mapped image and take the two-view rotation where they disagree by more than 3 deg (not in the paper; --no-two-view-check keeps ACE0's registrations)."""
     max_num_images: Optional[int] = None
@@ -116,6 +118,7 @@ class ProcessAce0:
             fixed_focal=self.fixed_focal,
             polish=self.polish,
             two_view_check=self.two_view_check,
+            refine_poses=self.refine_poses,
             max_images=self.max_num_images,
             device=self.device,
             seed=self.seed,
