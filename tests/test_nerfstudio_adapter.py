@@ -12,7 +12,6 @@ import os
 import subprocess
 import sys
 import types
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -177,15 +176,7 @@ def fake_engine(monkeypatch, scene):
     """A stand-in `ace0_core.reconstruct` that returns the ground truth and records its call."""
     calls = []
 
-    @dataclass
-    class ReconstructionConfig:
-        preset: str = "cpu"
-        focal: float | None = None
-        fixed_focal: bool = False
-        polish: bool = True
-        max_images: int | None = None
-        device: str = "cpu"
-        seed: int = 0
+    from ace0_core.reconstruct import ReconstructionConfig  # the real one: the adapter's options must exist there
 
     def run_reconstruction(images, output, config, *, init_from=None, refine_only=False, resume=False, overwrite=False):
         calls.append(dict(images=images, output=output, config=config, init_from=init_from, resume=resume))
