@@ -87,7 +87,8 @@ class ReconstructionConfig:
     """Train ACE0's pose refiner jointly with the head in the rounds and the refit (default: only with
     --refine-only, where it is what refines the given poses). Off by default because, once the
     two-view check has set the new registrations, it bends them: on templering one round from the
-    seed model took a view 6 frames from the seed from 2 to 6 deg off (1 to 4 deg after re-registration: 2 deg without it)."""
+    seed model moved a view 6 frames from the seed from 2 to 6 deg off (4 deg after re-registration;
+    2 deg without the refiner)."""
     two_view_check: bool = True
     """Compare each new registration with a two-view relative pose (keypoint matches) to its most similar
     mapped image and take the two-view rotation where they disagree (not in the paper; see twoview.py)."""

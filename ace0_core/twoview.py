@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from ace0_core.features import EncodedImages
-from ace0_core.geometry import Intrinsics, invert_pose, rotation_angle_deg
+from ace0_core.geometry import Intrinsics, invert_pose, make_pose, project, rotation_angle_deg
 from ace0_core.head import SceneCoordinateHead
 from ace0_core.matching import KeypointMatcher, descriptor_similarity, relative_pose
 
@@ -62,12 +62,16 @@ class TwoViewCheck:
                 f"{np.median(self.disagreement_deg[self.corrected]):.1f} deg off, median)")
 
 
-def _coordinates_at(head: SceneCoordinateHead, images: EncodedImages, index: int, uv: np.ndarray) -> np.ndarray:
-    """Scene coordinates (M, 3) the head predicts at pixels uv (M, 2) of a mapped image, bilinear between cells."""
+def _coordinate_grid(head: SceneCoordinateHead, images: EncodedImages, index: int) -> np.ndarray:
+    """(h, w, 3) scene coordinates the head predicts for the cells of an image."""
     feats = images.features(index)  # (C, h, w)
-    h, w, stride = feats.shape[1], feats.shape[2], images.encoder.stride
     with torch.no_grad():
-        grid = head.predict_map(feats).float().cpu().numpy().reshape(h, w, 3)
+        return head.predict_map(feats).float().cpu().numpy().reshape(feats.shape[1], feats.shape[2], 3)
+
+
+def _bilinear(grid: np.ndarray, uv: np.ndarray, stride: int) -> np.ndarray:
+    """Values (M, 3) of a (h, w, 3) cell grid at pixels uv (M, 2), bilinear between cell centres."""
+    h, w = grid.shape[:2]
     x = np.clip(uv[:, 0] / stride - 0.5, 0, w - 1 - 1e-6)
     y = np.clip(uv[:, 1] / stride - 0.5, 0, h - 1 - 1e-6)
     x0, y0 = x.astype(int), y.astype(int)
@@ -102,11 +106,9 @@ def translation_for_rotation(rotation: np.ndarray, pixels: np.ndarray, points: n
         b[0::2] = r[:, 1] * rx[:, 2] - rx[:, 1]
         b[1::2] = rx[:, 0] - r[:, 0] * rx[:, 2]
         t = np.linalg.lstsq(a, b, rcond=None)[0]
-        cam = rotated + t
-        with np.errstate(divide="ignore", invalid="ignore"):
-            proj = cam[:, :2] / cam[:, 2:] * np.array([intrinsics.fx, intrinsics.fy]) + np.array([intrinsics.cx, intrinsics.cy])
-            err = np.linalg.norm(proj - pixels, axis=1)
-        fits = np.isfinite(err) & (err < max_error_px) & (cam[:, 2] > 0)
+        proj, depth = project(points, invert_pose(make_pose(rotation, t)), intrinsics)
+        err = np.linalg.norm(proj - pixels, axis=1)
+        fits = np.isfinite(err) & (err < max_error_px) & (depth > 0)
         if (fits == keep).all():
             break
         keep = fits
@@ -139,6 +141,7 @@ class TwoViewChecker:
         if len(mapped) == 0:
             return TwoViewCheck(out, corrected, disagreement)
         sims = self.similarity(images)
+        grids: dict[int, np.ndarray] = {}  # a partner often serves several new images
         for q, index in enumerate(new):
             partner = int(mapped[np.argmax(sims[index, mapped])])
             got = relative_pose(images, self.matcher, partner, int(index), focal_scale, config.epipolar_px,
@@ -153,12 +156,12 @@ class TwoViewChecker:
                 continue
             uv_partner = self.matcher.pixels(images, partner, i_partner[inliers])
             uv_new = self.matcher.pixels(images, int(index), i_new[inliers])
-            points = _coordinates_at(head, images, partner, uv_partner)
+            if partner not in grids:
+                grids[partner] = _coordinate_grid(head, images, partner)
+            points = _bilinear(grids[partner], uv_partner, images.encoder.stride)
             k = images.intrinsics(int(index)).with_focal_scale(focal_scale)
             solved = translation_for_rotation(rotation, uv_new, points, k, config.reprojection_px)
             if solved is None or solved[1] < config.min_inliers // 2:
                 continue
-            w2c = np.eye(4)
-            w2c[:3, :3], w2c[:3, 3] = rotation, solved[0]
-            out[q], corrected[q] = invert_pose(w2c), True
+            out[q], corrected[q] = invert_pose(make_pose(rotation, solved[0])), True
         return TwoViewCheck(out, corrected, disagreement)
