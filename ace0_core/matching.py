@@ -73,6 +73,66 @@ class KeypointMatcher:
         return self.keypoints(images, index)[0][keypoints].double().numpy().reshape(-1, 2) + 0.5
 
 
+
+class SiftMatcher(KeypointMatcher):
+    """OpenCV SIFT keypoints (RootSIFT descriptors) with mutual nearest neighbours and Lowe's ratio
+    test: the same interface as `KeypointMatcher`, for the polish's tracks.
+
+    Why a second detector: XFeat's keypoints sit on whole pixels; its tracks on templering leave a
+    0.6 px median reprojection error at the reference poses and pull a free focal to x0.90 of the
+    true one, where COLMAP's SIFT tracks (sub-pixel, 0.16 px) keep it within 0.3% in the same
+    bundle adjustment.
+    """
+
+    def __init__(self, num_keypoints: int = 4096, ratio: float = 0.8) -> None:
+        super().__init__(num_keypoints)
+        self.ratio = ratio
+        self._sift = None
+
+    def keypoints(self, images: EncodedImages, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(keypoints (K, 2) in pixels of the network-resolution image, unit RootSIFT descriptors (K, 128)), cached."""
+        if index not in self._keypoints:
+            import cv2
+
+            if self._sift is None:
+                self._sift = cv2.SIFT_create(nfeatures=self.num_keypoints)
+            image, _ = images.image(index)
+            found, desc = self._sift.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY), None)
+            if desc is None:
+                points, desc = np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+            else:
+                points = np.array([k.pt for k in found], np.float32).reshape(-1, 2)
+                desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))  # RootSIFT: unit L2 norm
+            self._keypoints[index] = (torch.from_numpy(points), torch.from_numpy(desc.astype(np.float32)))
+        return self._keypoints[index]
+
+    def match_indices(self, images: EncodedImages, first: int, second: int) -> tuple[np.ndarray, np.ndarray]:
+        """Mutual nearest neighbours that pass the ratio test both ways: keypoint indices in `first` and `second`."""
+        _, d1 = self.keypoints(images, first)
+        _, d2 = self.keypoints(images, second)
+        if len(d1) < 2 or len(d2) < 2:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        sims = (d1 @ d2.T).numpy()
+        dist = np.sqrt(np.maximum(2.0 - 2.0 * sims, 0.0))
+
+        def best(d):
+            two = np.argpartition(d, 1, axis=1)[:, :2]
+            pair = np.take_along_axis(d, two, axis=1)
+            order = np.argsort(pair, axis=1)
+            nearest = np.take_along_axis(two, order[:, :1], axis=1)[:, 0]
+            pair = np.sort(pair, axis=1)
+            return nearest, pair[:, 0] < self.ratio * pair[:, 1]
+
+        m12, ok12 = best(dist)
+        m21, ok21 = best(dist.T)
+        mutual = np.flatnonzero((m21[m12] == np.arange(len(m12))) & ok12 & ok21[m12])
+        return mutual, m12[mutual]
+
+    def pixels(self, images: EncodedImages, index: int, keypoints: np.ndarray) -> np.ndarray:
+        """Pixel positions (M, 2) of keypoints (M,): OpenCV's sub-pixel positions, pixel centres at +0.5."""
+        return self.keypoints(images, index)[0][keypoints].double().numpy().reshape(-1, 2) + 0.5
+
+
 def global_descriptors(images: EncodedImages, indices: list[int]) -> np.ndarray:
     """(N, C) unit-norm image descriptors: the mean of each image's cached dense features."""
     out = []

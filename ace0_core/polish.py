@@ -5,8 +5,12 @@ it: a smooth distortion of the camera path of a few percent (fox: 6-11% centre e
 frames the seed model registered). Classic feature tracks do not share that error. This step:
 
 1. pairs each posed image with its nearest posed images (viewing direction and position),
-2. matches XFeat keypoints (mutual nearest neighbours) and keeps the matches of a calibrated
-   relative pose (poselib RANSAC), independently of ACE0's poses,
+2. matches SIFT keypoints (`matching.SiftMatcher`: OpenCV, RootSIFT, mutual nearest neighbours
+   and the ratio test) and keeps the matches of a calibrated relative pose (poselib RANSAC),
+   independently of ACE0's poses. SIFT, not the XFeat keypoints the rest of the engine uses:
+   XFeat's sit on whole pixels, and on templering their tracks left 0.6 px at the reference
+   poses and pulled the focal to x0.90 of the true one; SIFT's left 0.14 px and kept it
+   (x1.005), the same bundle adjustment,
 3. joins the matches into tracks (connected components; a track that sees one image twice is
    dropped) and triangulates each track with ACE0's poses,
 4. refines all poses, the points and the shared focal length by robust least squares

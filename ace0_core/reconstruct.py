@@ -45,7 +45,7 @@ from ace0_core.refiners import FocalRefiner
 from ace0_core.registration import RegistrationResult, register_images
 from ace0_core.relocalizer import SceneModel, mapping_prior_depth
 from ace0_core.result import Reconstruction
-from ace0_core.matching import KeypointMatcher
+from ace0_core.matching import KeypointMatcher, SiftMatcher
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
 from ace0_core.twoview import TwoViewChecker
 
@@ -327,7 +327,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     if config.polish:
         polish_start = time.perf_counter()
         posed = np.flatnonzero(state.registered)
-        polished = polish_poses(encoded, matcher, state.poses, posed, focal_scale, refine_focal=refine_focal,
+        polished = polish_poses(encoded, SiftMatcher(), state.poses, posed, focal_scale, refine_focal=refine_focal,
                                 fixed=state.anchored)
         CONSOLE.print(polished.message)
         state.poses, focal_scale = polished.poses, polished.focal_scale

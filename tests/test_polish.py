@@ -9,7 +9,7 @@ from ace0_core.evaluation import evaluate_poses
 from ace0_core.features import EncodedImages
 from ace0_core.geometry import make_pose, project
 from ace0_core.images import load_image_collection
-from ace0_core.matching import KeypointMatcher
+from ace0_core.matching import SiftMatcher
 from ace0_core.polish import bundle_adjust, polish_poses
 from ace0_core.synthetic import make_scene, write_scene_folder
 
@@ -43,13 +43,13 @@ def test_polish_undoes_a_smooth_distortion_of_the_poses_and_the_focal(orbit):
     scene, images = orbit
     start = _distorted(scene, degrees=3.0, shift=0.04)
     before = _metrics(start, scene)
-    result = polish_poses(images, KeypointMatcher(), start, np.arange(len(scene)), focal_scale=1.04)
+    result = polish_poses(images, SiftMatcher(), start, np.arange(len(scene)), focal_scale=1.04)
     after = _metrics(result.poses, scene)
     print(result.message, "|", before.summary(), "->", after.summary())
     assert result.polished.all()
     assert before.median_rotation_deg > 1.5 and before.median_centre_error > 0.06
-    # Measured: 1.79 -> 0.25 deg, 8.5% -> 2.5%, focal 1.04 -> 0.999. (From the true poses the
-    # same tracks give 0.9 deg: XFeat's keypoints on these renders are not exact.)
+    # Measured with SIFT tracks: 1.79 -> 0.05 deg, 8.5% -> 0.45%, focal 1.04 -> 1.0015 (XFeat's
+    # tracks: 0.25 deg, 2.5%; its keypoints sit on whole pixels).
     assert after.median_rotation_deg < before.median_rotation_deg / 3
     assert after.median_centre_error < before.median_centre_error / 2
     assert result.error_after_px < result.error_before_px / 3
@@ -86,7 +86,7 @@ def test_anchored_images_keep_their_poses_and_hold_the_frame(orbit):
     order = np.argsort(scene.trajectory_index)
     fixed[order[:4]] = True
     start[fixed] = scene.c2w[fixed]
-    result = polish_poses(images, KeypointMatcher(), start, np.arange(len(scene)), focal_scale=1.0,
+    result = polish_poses(images, SiftMatcher(), start, np.arange(len(scene)), focal_scale=1.0,
                           refine_focal=False, fixed=fixed)
     assert np.array_equal(result.poses[fixed], start[fixed])
     assert not result.polished[fixed].any() and result.polished[~fixed].all()
@@ -103,6 +103,6 @@ def test_polish_keeps_the_poses_when_there_is_nothing_to_match(tmp_path):
         image[:] = 128  # no texture, no keypoints
     folder = write_scene_folder(scene, tmp_path / "flat")
     images = EncodedImages(load_image_collection(folder / "images", short_side=120), make_encoder("xfeat", "cpu"), "cpu")
-    result = polish_poses(images, KeypointMatcher(), scene.c2w, np.arange(4), focal_scale=1.0)
+    result = polish_poses(images, SiftMatcher(), scene.c2w, np.arange(4), focal_scale=1.0)
     assert "polish skipped" in result.message
     assert np.array_equal(result.poses, scene.c2w) and not result.polished.any()
