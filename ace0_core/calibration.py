@@ -17,8 +17,8 @@ Pairs disagree where the problem is ill-conditioned: narrow fields of view (a 15
 on 640 px images), near-pure forward motion or rotation, near-planar scenes, and above all
 optical axes that meet (an orbit around an object: the classic degeneracy of the focal from
 one fundamental matrix). Then a multi-view sweep takes over (`multiview_focal`): in a few
-clusters of similar images, keypoint tracks (verified by fundamental matrices, so no focal
-is assumed) are reconstructed at each focal of a geometric grid (relative pose of the best
+clusters of similar images, SIFT keypoint tracks (verified by fundamental matrices, so no
+focal is assumed; sub-pixel keypoints, as the score is a reprojection error) are reconstructed at each focal of a geometric grid (relative pose of the best
 pair, PnP of the others, bundle adjustment at that fixed focal), and the focal whose
 adjustment leaves the smallest (truncated) reprojection error wins, refined by a parabola in
 log focal. Three or more views of an orbit fix the focal where two cannot. If the clusters do
@@ -35,7 +35,7 @@ import poselib
 
 from ace0_core.features import EncodedImages
 from ace0_core.geometry import camera_centers, invert_pose, make_pose
-from ace0_core.matching import KeypointMatcher, descriptor_similarity, keypoint_tracks, likely_neighbours
+from ace0_core.matching import KeypointMatcher, SiftMatcher, descriptor_similarity, keypoint_tracks, likely_neighbours
 from ace0_core.polish import PolishConfig, _project, _rays, _triangulate, bundle_adjust
 
 
@@ -144,8 +144,12 @@ def pair_focal(x1: np.ndarray, x2: np.ndarray, principal: np.ndarray, config: Ca
 
 
 def self_calibrate(images: EncodedImages, matcher: KeypointMatcher, config: CalibrationConfig = CalibrationConfig(),
-                   multiview: MultiViewConfig = MultiViewConfig()) -> FocalEstimate:
-    """Estimate one focal length (as a share of the image diagonal) from pairs of the collection."""
+                   multiview: MultiViewConfig = MultiViewConfig(), track_matcher: KeypointMatcher | None = None) -> FocalEstimate:
+    """Estimate one focal length (as a share of the image diagonal) from pairs of the collection.
+
+    `matcher` matches the pairs; the multi-view sweep's tracks use `track_matcher` (default SIFT:
+    its score is a reprojection error, and XFeat's whole-pixel keypoints biased it, templering
+    1459 px against the true 1520.4, SIFT 1538)."""
     pairs = likely_neighbours(images, config.neighbours)
     if len(pairs) > config.max_pairs:
         pairs = [pairs[i] for i in np.linspace(0, len(pairs) - 1, config.max_pairs).round().astype(int)]
@@ -167,7 +171,7 @@ def self_calibrate(images: EncodedImages, matcher: KeypointMatcher, config: Cali
             return FocalEstimate(median, median, spread, len(ratios))
     if not config.multiview:
         return FocalEstimate(None, median, spread, len(ratios))
-    estimate, per_cluster = multiview_focal(images, matcher, multiview)
+    estimate, per_cluster = multiview_focal(images, track_matcher or SiftMatcher(), multiview)
     return FocalEstimate(estimate, median, spread, len(ratios), per_cluster)
 
 

@@ -10,7 +10,7 @@ from ace0_core.encoder import make_encoder
 from ace0_core.features import EncodedImages
 from ace0_core.geometry import Intrinsics, default_focal, project
 from ace0_core.images import load_image_collection
-from ace0_core.matching import KeypointMatcher
+from ace0_core.matching import KeypointMatcher, SiftMatcher
 from ace0_core.synthetic import look_at, make_scene, write_scene_folder
 
 
@@ -89,7 +89,7 @@ def test_multiview_sweep_finds_the_focal_where_the_pairs_disagree(orbit_images, 
 def test_the_sweep_scores_the_true_focal_best(orbit_images):
     """The grid focal nearest the truth scores better than the far ends of the grid."""
     config = MultiViewConfig()
-    estimate, scores = cluster_focal(orbit_images, KeypointMatcher(), [0, 1, 2, 3, 4, 5], config)
+    estimate, scores = cluster_focal(orbit_images, SiftMatcher(), [0, 1, 2, 3, 4, 5], config)
     grid = np.geomspace(config.min_focal, config.max_focal, config.steps)
     nearest = int(np.argmin(np.abs(np.log(grid * 400.0 / 560.0))))
     assert scores[nearest] < scores[0] and scores[nearest] < scores[-1]
