@@ -156,7 +156,9 @@ class Reconstruct:
     self_calibrate: bool = True
     """Without --focal, estimate the initial focal from image pairs before the seed (--no-self-calibrate: start from 70% of the diagonal)."""
     polish: bool = True
-    """After ACE0, bundle-adjust the poses and focal on XFeat keypoint tracks (not in the paper; --no-polish keeps ACE0's own poses)."""
+    """After ACE0, bundle-adjust the poses and focal on SIFT keypoint tracks (not in the paper; --no-polish keeps ACE0's own poses)."""
+    polish_register: bool = True
+    """The polish also poses the images ACE0 left unregistered, by PnP on its tracks' points, adjusted with the rest (not in the paper; --no-polish-register leaves them out)."""
     refine_poses: Optional[bool] = None
     """Train ACE0's pose refiner MLP jointly with the map (default: only with --refine-only; elsewhere it bent the two-view-checked registrations of an orbit)."""
     two_view_check: bool = True
@@ -188,7 +190,7 @@ class Reconstruct:
         config = ReconstructionConfig(preset=self.preset, focal=self.focal, fixed_focal=self.fixed_focal,
                                       max_images=self.max_images, device=check_device(self.device), seed=self.seed,
                                       depth_prior=self.depth_prior, skip_corrupt=self.skip_corrupt,
-                                      self_calibrate=self.self_calibrate, polish=self.polish, two_view_check=self.two_view_check, refine_poses=self.refine_poses)
+                                      self_calibrate=self.self_calibrate, polish=self.polish, polish_register=self.polish_register, two_view_check=self.two_view_check, refine_poses=self.refine_poses)
         run_reconstruction(self.images, self.output, config, init_from=self.init_from, refine_only=self.refine_only,
                            resume=self.resume, overwrite=self.overwrite)
 

@@ -25,17 +25,19 @@ If the tracks are too few to trust, ACE0's poses are kept and the reason is repo
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
+import poselib
 from scipy.sparse import bsr_matrix, coo_matrix
 from scipy.spatial.transform import Rotation
 
 from ace0_core.console import CONSOLE
 from ace0_core.evaluation import _fit_similarity
 from ace0_core.features import EncodedImages
-from ace0_core.geometry import camera_centers, invert_pose
-from ace0_core.matching import KeypointMatcher, keypoint_tracks
+from ace0_core.geometry import camera_centers, invert_pose, make_pose
+from ace0_core.matching import KeypointMatcher, descriptor_similarity, keypoint_tracks
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,12 @@ class PolishConfig:
     """An image with fewer track observations keeps its ACE0 pose."""
     min_images: int = 3
     """Fewer images with enough observations: nothing is polished."""
+    min_resection_inliers: int = 50
+    """An image without a pose joins (PnP on the tracks' points) with at least this many inliers."""
+    resection_px: float = 4.0
+    """RANSAC threshold of that PnP (network pixels)."""
+    max_resection_passes: int = 6
+    """Passes of resection and adjustment: an image can join once its neighbours have."""
 
 
 @dataclass
@@ -74,6 +82,8 @@ class PolishResult:
     """Factor on the focal length given to `polish_poses`."""
     polished: np.ndarray
     """(N,) bool, images whose pose the bundle adjustment refined."""
+    resected: np.ndarray
+    """(N,) bool, images without a pose that joined by PnP on the tracks and were adjusted with the rest."""
     points: int
     observations: int
     error_before_px: float
@@ -207,28 +217,111 @@ def _project(points, w2c, focal, principal):
 
 
 def polish_poses(images: EncodedImages, matcher: KeypointMatcher, c2w: np.ndarray, indices, focal_scale: float,
-                 refine_focal: bool = True, fixed=None, config: PolishConfig = PolishConfig()) -> PolishResult:
+                 refine_focal: bool = True, fixed=None, config: PolishConfig = PolishConfig(),
+                 unposed=()) -> PolishResult:
     """Bundle-adjust the poses of `indices` (posed images) on keypoint tracks; see the module docstring.
 
     c2w: (N, 4, 4) poses of all images; focal_scale: factor on `images`' focal lengths.
     fixed: (N,) bool, images whose poses stay as given (anchors: they also fix the frame, so no
     similarity is applied afterwards).
+    unposed: images without a pose that may join: each is matched with its most similar images,
+    and once enough of its keypoints lie on tracks the posed images triangulate, PnP (poselib
+    LO-RANSAC) poses it and the next adjustment refines it with the rest; passes repeat while
+    images join (`config.max_resection_passes`).
     """
     c2w = np.asarray(c2w, dtype=np.float64)
+    n = len(c2w)
     indices = np.asarray(indices, dtype=np.int64)
-    intrinsics = np.stack([images.intrinsics(i).vector for i in range(len(c2w))])
+    unposed = np.setdiff1d(np.asarray(unposed, dtype=np.int64), indices)
+    intrinsics = np.stack([images.intrinsics(i).vector for i in range(n)])
     if len(indices) < config.min_images:
         return _unchanged(c2w, focal_scale, f"polish skipped: {len(indices)} posed images, it needs {config.min_images}")
-    got = keypoint_tracks(images, matcher, _pairs(c2w, indices, config), config.min_pair_inliers, config.verify_px,
-                          focal_scale, label="polish: matching")
+    pairs = _pairs(c2w, indices, config)
+    if len(unposed):
+        pairs = sorted(set(pairs) | set(_unposed_pairs(images, unposed, indices, config.neighbours)))
+    got = keypoint_tracks(images, matcher, pairs, config.min_pair_inliers, config.verify_px, focal_scale,
+                          label="polish: matching")
     if got is None:
         return _unchanged(c2w, focal_scale, "polish skipped: no image pair has enough verified keypoint matches")
-    return bundle_adjust(c2w, intrinsics, *got, focal_scale=focal_scale, refine_focal=refine_focal, fixed=fixed,
-                         config=config)
+    track, image, uv = got
+    posed = np.zeros(n, bool)
+    posed[indices] = True
+    resected = np.zeros(n, bool)
+    result, poses, scale = None, c2w, focal_scale
+    for pass_ in range(config.max_resection_passes + 1):
+        seen = posed[image]
+        attempt = bundle_adjust(poses, intrinsics, track[seen], image[seen], uv[seen], focal_scale=scale,
+                                refine_focal=refine_focal, fixed=fixed, config=config, quiet=pass_ > 0)
+        if not attempt.polished.any():
+            if result is None:
+                return attempt
+            break  # the last joiners spoilt the adjustment: the previous one stands (without them)
+        result, scale = attempt, attempt.focal_scale
+        poses = result.poses.copy()
+        if pass_ == config.max_resection_passes or not (unposed_left := unposed[~posed[unposed]]).size:
+            break
+        joined = _resect(poses, intrinsics, scale, track, image, uv, posed, unposed_left, images, config)
+        if not joined:
+            break
+        for u, pose in joined.items():
+            poses[u], posed[u], resected[u] = pose, True, True
+    # A joiner the last adjustment did not hold (too few observations left) is dropped again.
+    resected &= result.polished
+    out = result.poses.copy()
+    out[unposed[~resected[unposed]]] = c2w[unposed[~resected[unposed]]]
+    message = result.message + (f"; {int(resected.sum())} of {len(unposed)} images without a pose joined by PnP on "
+                                 f"the tracks" if len(unposed) else "")
+    return dataclasses.replace(result, poses=out, polished=result.polished & ~resected, resected=resected, message=message)
+
+
+def _unposed_pairs(images: EncodedImages, unposed: np.ndarray, posed: np.ndarray, count: int) -> list[tuple[int, int]]:
+    """Each image without a pose with its `count` most similar others (global descriptor), posed or not:
+    an image far from every posed one can still join through a neighbour that joins first."""
+    sims = descriptor_similarity(images)
+    candidates = np.union1d(unposed, posed)
+    pairs = set()
+    for u in unposed:
+        others = candidates[candidates != u]
+        for v in others[np.argsort(-sims[u, others], kind="stable")[:count]]:
+            pairs.add((int(min(u, v)), int(max(u, v))))
+    return sorted(pairs)
+
+
+def _resect(c2w, intrinsics, focal_scale, track, image, uv, posed, candidates, images, config: PolishConfig) -> dict:
+    """Poses (camera-to-world) of `candidates` from PnP on the tracks' points triangulated by the posed images."""
+    sel = posed[image]
+    num = int(track.max()) + 1
+    f, c = intrinsics[image[sel], :2] * focal_scale, intrinsics[image[sel], 2:]
+    rays = _rays(image[sel], uv[sel], c2w, (f, c))
+    points = _triangulate(track[sel], rays, camera_centers(c2w)[image[sel]], num)
+    proj, z = _project(points[track[sel]], invert_pose(c2w)[image[sel]], f, c)
+    fits = (np.linalg.norm(proj - uv[sel], axis=1) < config.reprojection_px) & (z > 0)
+    # A point every posed view of which fits, seen by two or more, along rays that span an angle.
+    mean_ray = np.zeros((num, 3))
+    np.add.at(mean_ray, track[sel], rays)
+    mean_ray /= np.maximum(np.linalg.norm(mean_ray, axis=1, keepdims=True), 1e-12)
+    spread = np.zeros(num)
+    np.maximum.at(spread, track[sel], np.degrees(np.arccos(np.clip((rays * mean_ray[track[sel]]).sum(1), -1, 1))))
+    bad = np.zeros(num, bool)
+    np.logical_or.at(bad, track[sel], ~fits)
+    good = (np.bincount(track[sel], minlength=num) >= 2) & ~bad & (spread >= 0.5 * config.min_triangulation_deg)
+    good &= np.isfinite(points).all(1)
+    joined = {}
+    for u in candidates:
+        obs = (image == u) & good[track]
+        if obs.sum() < config.min_resection_inliers:
+            continue
+        camera = images.intrinsics(int(u)).with_focal_scale(focal_scale).poselib_camera
+        pose, info = poselib.estimate_absolute_pose(uv[obs], points[track[obs]], camera,
+                                                    {"max_reproj_error": config.resection_px}, {})
+        if info["num_inliers"] >= config.min_resection_inliers:
+            joined[int(u)] = invert_pose(make_pose(np.asarray(pose.R), np.asarray(pose.t)))
+    return joined
 
 
 def _unchanged(c2w: np.ndarray, focal_scale: float, why: str) -> PolishResult:
-    return PolishResult(c2w.copy(), focal_scale, np.zeros(len(c2w), bool), 0, 0, float("nan"), float("nan"), why)
+    n = len(c2w)
+    return PolishResult(c2w.copy(), focal_scale, np.zeros(n, bool), np.zeros(n, bool), 0, 0, float("nan"), float("nan"), why)
 
 
 def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, image: np.ndarray, uv: np.ndarray,
@@ -375,4 +468,5 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
     points = len(np.unique(track))
     message = (f"polish: {len(free)} images, {points} points, {len(track)} observations; median reprojection "
                f"error {before:.2f} -> {after:.2f} px, focal x{np.exp(log_f):.4f}")
-    return PolishResult(out, focal_scale * float(np.exp(log_f)), polished, points, len(track), before, after, message)
+    return PolishResult(out, focal_scale * float(np.exp(log_f)), polished, np.zeros(n, bool), points, len(track),
+                        before, after, message)

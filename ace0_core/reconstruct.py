@@ -93,8 +93,11 @@ class ReconstructionConfig:
     """Compare each new registration with a two-view relative pose (keypoint matches) to its most similar
     mapped image and take the two-view rotation where they disagree (not in the paper; see twoview.py)."""
     polish: bool = True
-    """After ACE0: bundle-adjust the final poses and focal on XFeat keypoint tracks (not in the paper;
+    """After ACE0: bundle-adjust the final poses and focal on SIFT keypoint tracks (not in the paper;
     --no-polish gives ACE0's own poses)."""
+    polish_register: bool = True
+    """The polish also poses the images ACE0 left unregistered, by PnP on its tracks' points, and
+    adjusts them with the rest (not in the paper; --no-polish-register leaves them out)."""
     refit_from_scratch: Optional[bool] = None
     """Final refit with a new head or with the last round's head trained further (default: the preset's)."""
     buffer_passes: Optional[int] = None
@@ -278,7 +281,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     # with it (templering: x0.70 in three rounds from the true value), so only the polish refines it.
     refine_in_mapping = refine_focal and not state.focal_from_sweep
     if refine_focal and state.focal_from_sweep:
-        CONSOLE.print("focal: kept during mapping (image pairs could not fix it); the polish refines it on keypoint tracks")
+        CONSOLE.print("focal: kept during mapping (image pairs could not fix it); the polish refines it on SIFT tracks")
     frozen = engine.mapping.max_iterations // 5
     refine_poses = refine_only if config.refine_poses is None else config.refine_poses
     mapping = replace(engine.mapping, refine_poses=refine_poses and engine.mapping.refine_poses)
@@ -327,16 +330,27 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     if config.polish:
         polish_start = time.perf_counter()
         posed = np.flatnonzero(state.registered)
+        unposed = np.flatnonzero(~state.registered) if config.polish_register and not refine_only else []
         polished = polish_poses(encoded, SiftMatcher(), state.poses, posed, focal_scale, refine_focal=refine_focal,
-                                fixed=state.anchored)
+                                fixed=state.anchored, unposed=unposed)
         CONSOLE.print(polished.message)
         state.poses, focal_scale = polished.poses, polished.focal_scale
-        state.stats.append({"round": "polish", "polished": int(polished.polished.sum()), "points": polished.points,
+        # Images the polish posed: registered, and reliable (their poses are held by the tracks).
+        joined = polished.resected
+        state.registered |= joined
+        state.joined_round[joined] = state.round + 2
+        cloud_images = np.flatnonzero(reliable)
+        reliable = reliable | joined
+        state.stats.append({"round": "polish", "polished": int(polished.polished.sum()), "joined": int(joined.sum()),
+                            "points": polished.points,
                             "observations": polished.observations,
                             "error_before_px": finite_or_none(polished.error_before_px),
                             "error_after_px": finite_or_none(polished.error_after_px), "seconds": time.perf_counter() - polish_start,
                             "focal_scale": focal_scale})
-    points, colors = scene_point_cloud(head, encoded, np.flatnonzero(reliable), head_poses, head_focal_scale,
+    else:
+        cloud_images = np.flatnonzero(reliable)
+    # The point cloud comes from the head, at ACE0's own poses: only images ACE0 posed reliably.
+    points, colors = scene_point_cloud(head, encoded, cloud_images, head_poses, head_focal_scale,
                                        min_texture=engine.registration.min_cell_texture)
     rec = Reconstruction(
         names=collection.names, paths=list(collection.paths), poses=state.poses,

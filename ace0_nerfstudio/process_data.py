@@ -66,7 +66,9 @@ class ProcessAce0:
     fixed_focal: bool = False
     """Keep the focal length as given (or the default) instead of refining it."""
     polish: bool = True
-    """After ACE0, bundle-adjust the poses and focal on XFeat keypoint tracks (not in the paper; --no-polish keeps ACE0's own poses)."""
+    """After ACE0, bundle-adjust the poses and focal on SIFT keypoint tracks (not in the paper; --no-polish keeps ACE0's own poses)."""
+    polish_register: bool = True
+    """The polish also poses the images ACE0 left unregistered, by PnP on its tracks' points, adjusted with the rest (not in the paper; --no-polish-register leaves them out)."""
     refine_poses: Optional[bool] = None
     """Train ACE0's pose refiner MLP jointly with the map (default: only with --refine-only; elsewhere it bent the two-view-checked registrations of an orbit)."""
     two_view_check: bool = True
@@ -117,6 +119,7 @@ class ProcessAce0:
             focal=self.focal,
             fixed_focal=self.fixed_focal,
             polish=self.polish,
+            polish_register=self.polish_register,
             two_view_check=self.two_view_check,
             refine_poses=self.refine_poses,
             max_images=self.max_num_images,

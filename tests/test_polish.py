@@ -106,3 +106,45 @@ def test_polish_keeps_the_poses_when_there_is_nothing_to_match(tmp_path):
     result = polish_poses(images, SiftMatcher(), scene.c2w, np.arange(4), focal_scale=1.0)
     assert "polish skipped" in result.message
     assert np.array_equal(result.poses, scene.c2w) and not result.polished.any()
+
+
+def test_images_without_a_pose_join_by_pnp_on_the_tracks(orbit):
+    """Three consecutive views of the orbit's end, given no pose (identity), join one after the
+    other through their neighbours and come out near their true poses; the rest stay polished."""
+    scene, images = orbit
+    order = np.argsort(scene.trajectory_index)
+    missing = order[-3:]  # the far end: the last view sees no posed view but through the others
+    start = _distorted(scene, degrees=2.0, shift=0.02)
+    start[missing] = np.eye(4)
+    posed = np.setdiff1d(np.arange(len(scene)), missing)
+    result = polish_poses(images, SiftMatcher(), start, posed, focal_scale=1.0, unposed=missing)
+    print(result.message)
+    assert result.resected[missing].all() and not result.resected[posed].any()
+    assert result.polished[posed].all() and not result.polished[missing].any()
+    after = _metrics(result.poses, scene)
+    assert after.median_rotation_deg < 0.5 and after.median_centre_error < 0.02
+    errors = after.per_frame
+    assert max(errors[scene.names[i]][0] for i in missing) < 1.0
+    # Without the option they keep the pose they came with.
+    kept = polish_poses(images, SiftMatcher(), start, posed, focal_scale=1.0)
+    assert not kept.resected.any() and np.array_equal(kept.poses[missing], start[missing])
+
+
+def test_an_image_of_another_scene_does_not_join(orbit, tmp_path):
+    """An unrelated image (another synthetic scene) finds no track points and keeps no pose."""
+    scene, images = orbit
+    other = make_scene(2, 320, 240, trajectory="orbit", seed=99, arc_deg=10)
+    folder = tmp_path / "mixed" / "images"
+    folder.mkdir(parents=True)
+    import shutil
+    for path in images.source.paths:
+        shutil.copy(path, folder / path.name)
+    stranger = write_scene_folder(other, tmp_path / "other")
+    shutil.copy(sorted((stranger / "images").iterdir())[0], folder / "zz_stranger.png")
+    collection = load_image_collection(folder, short_side=240, focal=scene.intrinsics.fx)
+    mixed = EncodedImages(collection, make_encoder("xfeat", "cpu"), "cpu")
+    c2w = np.concatenate([scene.c2w, np.eye(4)[None]])
+    result = polish_poses(mixed, SiftMatcher(), c2w, np.arange(len(scene)), focal_scale=1.0, unposed=[len(scene)])
+    print(result.message)
+    assert not result.resected.any() and result.polished[: len(scene)].all()
+    assert np.array_equal(result.poses[-1], np.eye(4))
