@@ -112,19 +112,13 @@ class SiftMatcher(KeypointMatcher):
         _, d2 = self.keypoints(images, second)
         if len(d1) < 2 or len(d2) < 2:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        sims = (d1 @ d2.T).numpy()
-        dist = np.sqrt(np.maximum(2.0 - 2.0 * sims, 0.0))
+        def best(sim):  # unit descriptors: distance = sqrt(2 - 2 similarity)
+            top, index = sim.topk(2, dim=1)
+            dist = torch.sqrt(torch.clamp(2.0 - 2.0 * top, min=0.0))
+            return index[:, 0].numpy(), (dist[:, 0] < self.ratio * dist[:, 1]).numpy()
 
-        def best(d):
-            two = np.argpartition(d, 1, axis=1)[:, :2]
-            pair = np.take_along_axis(d, two, axis=1)
-            order = np.argsort(pair, axis=1)
-            nearest = np.take_along_axis(two, order[:, :1], axis=1)[:, 0]
-            pair = np.sort(pair, axis=1)
-            return nearest, pair[:, 0] < self.ratio * pair[:, 1]
-
-        m12, ok12 = best(dist)
-        m21, ok21 = best(dist.T)
+        m12, ok12 = best(d1 @ d2.T)
+        m21, ok21 = best(d2 @ d1.T)  # a second product: row-wise top-k is faster than column-wise
         mutual = np.flatnonzero((m21[m12] == np.arange(len(m12))) & ok12 & ok21[m12])
         return mutual, m12[mutual]
 
