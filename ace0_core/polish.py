@@ -20,6 +20,9 @@ frames the seed model registered). Classic feature tracks do not share that erro
    the scene model (relocalizer, point cloud) stays consistent with the poses.
 
 Images with too few track observations keep their ACE0 pose (moved by the same similarity).
+Images ACE0 left without a pose (`unposed`) can join: matched with their most similar images,
+posed by PnP on the points the posed images triangulate, then adjusted with the rest, in passes
+while images join.
 If the tracks are too few to trust, ACE0's poses are kept and the reason is reported.
 """
 
