@@ -98,6 +98,7 @@ class SiftMatcher(KeypointMatcher):
                 self._sift = cv2.SIFT_create(nfeatures=self.num_keypoints)
             image, _ = images.image(index)
             found, desc = self._sift.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY), None)
+            # OpenCV's sub-pixel positions put pixel centres at integers, as XFeat's: `pixels` adds 0.5.
             if desc is None:
                 points, desc = np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
             else:
@@ -121,10 +122,6 @@ class SiftMatcher(KeypointMatcher):
         m21, ok21 = best(d2 @ d1.T)  # a second product: row-wise top-k is faster than column-wise
         mutual = np.flatnonzero((m21[m12] == np.arange(len(m12))) & ok12 & ok21[m12])
         return mutual, m12[mutual]
-
-    def pixels(self, images: EncodedImages, index: int, keypoints: np.ndarray) -> np.ndarray:
-        """Pixel positions (M, 2) of keypoints (M,): OpenCV's sub-pixel positions, pixel centres at +0.5."""
-        return self.keypoints(images, index)[0][keypoints].double().numpy().reshape(-1, 2) + 0.5
 
 
 def global_descriptors(images: EncodedImages, indices: list[int]) -> np.ndarray:

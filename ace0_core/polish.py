@@ -138,6 +138,16 @@ def _triangulate(track, rays, centres, num_tracks):
     return points
 
 
+def _ray_spread(track, rays, num_tracks):
+    """(num_tracks,) largest angle (deg) between a track's rays and their mean direction."""
+    mean_ray = np.zeros((num_tracks, 3))
+    np.add.at(mean_ray, track, rays)
+    mean_ray /= np.maximum(np.linalg.norm(mean_ray, axis=1, keepdims=True), 1e-12)
+    spread = np.zeros(num_tracks)
+    np.maximum.at(spread, track, np.degrees(np.arccos(np.clip((rays * mean_ray[track]).sum(1), -1, 1))))
+    return spread
+
+
 def _skew(v):
     """Cross-product matrices (M, 3, 3) of vectors (M, 3)."""
     out = np.zeros(v.shape[:-1] + (3, 3))
@@ -300,11 +310,7 @@ def _resect(c2w, intrinsics, focal_scale, track, image, uv, posed, candidates, i
     proj, z = _project(points[track[sel]], invert_pose(c2w)[image[sel]], f, c)
     fits = (np.linalg.norm(proj - uv[sel], axis=1) < config.reprojection_px) & (z > 0)
     # A point every posed view of which fits, seen by two or more, along rays that span an angle.
-    mean_ray = np.zeros((num, 3))
-    np.add.at(mean_ray, track[sel], rays)
-    mean_ray /= np.maximum(np.linalg.norm(mean_ray, axis=1, keepdims=True), 1e-12)
-    spread = np.zeros(num)
-    np.maximum.at(spread, track[sel], np.degrees(np.arccos(np.clip((rays * mean_ray[track[sel]]).sum(1), -1, 1))))
+    spread = _ray_spread(track[sel], rays, num)
     bad = np.zeros(num, bool)
     np.logical_or.at(bad, track[sel], ~fits)
     good = (np.bincount(track[sel], minlength=num) >= 2) & ~bad & (spread >= 0.5 * config.min_triangulation_deg)
@@ -364,12 +370,7 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
     _, points, err = triangulate_and_filter(track, image, uv, f0, principal)
     # Wide enough rays only: a track seen along nearly one ray fixes no depth.
     rays = _rays(image, uv, c2w, (f0, principal))
-    mean_ray = np.zeros((len(points), 3))
-    np.add.at(mean_ray, track, rays)
-    mean_ray /= np.linalg.norm(mean_ray, axis=1, keepdims=True)
-    spread = np.zeros(len(points))
-    np.maximum.at(spread, track, np.degrees(np.arccos(np.clip((rays * mean_ray[track]).sum(1), -1, 1))))
-    wide = spread[track] >= 0.5 * config.min_triangulation_deg
+    wide = _ray_spread(track, rays, len(points))[track] >= 0.5 * config.min_triangulation_deg
     track, image, uv, f0, principal = track[wide], image[wide], uv[wide], f0[wide], principal[wide]
     used_tracks, track = np.unique(track, return_inverse=True)
     points = points[used_tracks]

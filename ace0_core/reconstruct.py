@@ -242,7 +242,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
     collection = _collection(images, config, init_frames)
     output = prepare_output_folder(output, overwrite, resume)
     encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
-    matcher = KeypointMatcher()
+    matcher, sift = KeypointMatcher(), SiftMatcher()  # each detects an image's keypoints once
     n, engine = len(collection), config.engine
     check = TwoViewChecker(matcher, engine.two_view) if config.two_view_check else None
     start = time.perf_counter()
@@ -259,7 +259,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
             shutil.rmtree(output / STATE_DIR)
         ratio, from_sweep = None, False
         if config.self_calibrate and config.focal is None:
-            estimate = self_calibrate(encoded, matcher)
+            estimate = self_calibrate(encoded, matcher, track_matcher=sift)
             k = encoded.intrinsics(0)
             CONSOLE.print(estimate.describe(float(np.hypot(k.width, k.height)), k.fx))
             ratio = estimate.focal_per_diagonal
@@ -331,7 +331,7 @@ def run_reconstruction(images: Path | Sequence[Path], output: Path, config: Reco
         polish_start = time.perf_counter()
         posed = np.flatnonzero(state.registered)
         unposed = np.flatnonzero(~state.registered) if config.polish_register and not refine_only else []
-        polished = polish_poses(encoded, SiftMatcher(), state.poses, posed, focal_scale, refine_focal=refine_focal,
+        polished = polish_poses(encoded, sift, state.poses, posed, focal_scale, refine_focal=refine_focal,
                                 fixed=state.anchored, unposed=unposed)
         CONSOLE.print(polished.message)
         state.poses, focal_scale = polished.poses, polished.focal_scale
