@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ace0_core.head import HeadConfig, SceneCoordinateHead
-from ace0_core.io import atomic_write_bytes
+from ace0_core.scr.head import HeadConfig, SceneCoordinateHead
+from ace0_core.io.files import atomic_write_bytes
+from ace0_core.stats import StageStats, stats_from_dict, stats_to_dict
 
 STATE_DIR = "state"
 
@@ -34,8 +35,8 @@ class LoopState:
     """The focal refiner's alpha, carried between rounds."""
     prior_depth: float = 3.0
     """Depth invalid predictions are pulled to (scene units)."""
-    stats: list[dict] = field(default_factory=list)
-    """Per-round statistics."""
+    stats: list[StageStats] = field(default_factory=list)
+    """Per-stage statistics so far (seed trials, rounds)."""
     anchored: np.ndarray | None = None
     """(N,) bool: images whose poses came from --init-from and stay as given (None: none)."""
     loop_done: bool = False
@@ -56,6 +57,7 @@ class LoopState:
         blob = {k: getattr(self, k) for k in ("round", "poses", "inliers", "registered", "joined_round",
                                              "focal_alpha", "prior_depth", "stats", "anchored",
                                              "focal_per_diagonal", "focal_from_sweep", "loop_done")}
+        blob["stats"] = [stats_to_dict(s) for s in self.stats]
         blob["head_config"] = asdict(self.head.config)
         blob["head"] = self.head.state_dict()
         buf = io.BytesIO()
@@ -72,4 +74,5 @@ class LoopState:
         blob = torch.load(files[-1], map_location="cpu", weights_only=False)
         head = SceneCoordinateHead(HeadConfig(**blob.pop("head_config")))
         head.load_state_dict(blob.pop("head"))
+        blob["stats"] = [stats_from_dict(s) for s in blob["stats"]]
         return cls(head=head, **blob)

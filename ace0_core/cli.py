@@ -2,49 +2,25 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Literal, Optional, Union
 
-import torch
 import tyro
 
-from ace0_core.console import CONSOLE
-from ace0_core.errors import Ace0Error, exit_on_user_error
-from ace0_core.geometry import Intrinsics
-from ace0_core.images import load_image_collection, with_cameras
-from ace0_core.io import PosedFrame, read_poses, write_transforms
+from ace0_core.common.console import CONSOLE
+from ace0_core.common.device import check_device, default_device
+from ace0_core.common.precision import PrecisionChoice, resolve_precision
+from ace0_core.common.errors import Ace0Error, exit_on_user_error
+from ace0_core.common.geometry import Intrinsics
+from ace0_core.io.images import load_image_collection, with_cameras
+from ace0_core.io.poses import PosedFrame, read_poses, write_transforms
+from ace0_core.io.files import prepare_output_folder
 from ace0_core.presets import PRESETS
-
-
-def default_device() -> str:
-    """cuda when a GPU is present, else cpu."""
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
-def check_device(device: str) -> str:
-    """Refuse a CUDA device on a machine without one, with the fix."""
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise Ace0Error(f"--device {device} asked for, but no CUDA GPU is available: pass --device cpu")
-    return device
-
-
-def prepare_output_folder(folder: Path, overwrite: bool, resume: bool = False) -> Path:
-    """Create `folder`, refusing a non-empty one unless `overwrite` (or `resume`) is given."""
-    folder = Path(folder)
-    if folder.exists() and not folder.is_dir():
-        raise Ace0Error(f"output {folder} exists and is not a folder: choose another --output")
-    if folder.is_dir() and any(folder.iterdir()) and not (overwrite or resume):
-        raise Ace0Error(f"output folder {folder} is not empty: choose another, or pass --overwrite to write into it")
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise Ace0Error(f"cannot create output folder {folder} ({err.strerror}): choose a writable --output") from None
-    if not os.access(folder, os.W_OK):
-        raise Ace0Error(f"output folder {folder} is not writable: choose a writable --output")
-    return folder
+from ace0_core.reconstruct import ReconstructionConfig, StartOptions, run_reconstruction
 
 
 @dataclass
@@ -59,8 +35,10 @@ class Map:
     """Model folder to write (scene_model.pt)."""
     preset: Literal["cpu", "paper"] = "cpu"
     """cpu: 256-wide head and a 10x shorter schedule (minutes on a CPU); paper: the published settings."""
-    device: str = default_device()
+    device: str = field(default_factory=default_device)
     """Torch device (cuda if available, else cpu)."""
+    precision: PrecisionChoice = "auto"
+    """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
     seed: int = 0
     """Random seed (buffer sampling, initialisation)."""
     skip_unposed: bool = False
@@ -71,7 +49,7 @@ class Map:
     """Allow writing into a non-empty output folder."""
 
     def main(self) -> None:
-        from ace0_core.relocalizer import map_scene
+        from ace0_core.scr.relocalizer import map_scene
 
         check_device(self.device)
         frames = {f.name: f for f in read_poses(self.poses)}
@@ -87,7 +65,11 @@ class Map:
         output = prepare_output_folder(self.output, self.overwrite)
         CONSOLE.print(f"mapping {len(collection)} images with known poses (preset {self.preset}, {self.device})")
         start = time.perf_counter()
-        model, result = map_scene(collection, {n: f.c2w for n, f in frames.items()}, PRESETS[self.preset],
+        precision = resolve_precision(self.precision, self.device)
+        preset = PRESETS[self.preset]
+        preset = replace(preset, mapping=replace(preset.mapping, precision=precision),
+                         registration=replace(preset.registration, precision=precision))
+        model, result = map_scene(collection, {n: f.c2w for n, f in frames.items()}, preset,
                                   self.device, self.seed)
         path = model.save(output)
         CONSOLE.print(f"trained {result.iterations} iterations in {time.perf_counter() - start:.0f} s, "
@@ -106,15 +88,17 @@ class Relocalize:
     """nerfstudio-style transforms file to write (OpenGL c2w, intrinsics, per-frame confidence)."""
     focal: Optional[float] = None
     """Focal length of the queries in pixels; default: the model's focal, scaled to each query's height."""
-    device: str = default_device()
+    device: str = field(default_factory=default_device)
     """Torch device (cuda if available, else cpu)."""
+    precision: PrecisionChoice = "auto"
+    """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
     skip_corrupt: bool = False
     """Leave out unreadable images instead of stopping."""
     overwrite: bool = False
     """Allow replacing an existing output file."""
 
     def main(self) -> None:
-        from ace0_core.relocalizer import SceneModel, relocalize
+        from ace0_core.scr.relocalizer import SceneModel, relocalize
 
         check_device(self.device)
         if self.output.exists() and not self.overwrite:
@@ -125,6 +109,8 @@ class Relocalize:
         if self.focal is None:
             collection = with_cameras(collection, {
                 n: Intrinsics.centered(model.focal_per_height * h, w, h) for n, (w, h) in zip(collection.names, collection.sizes)})
+        precision = resolve_precision(self.precision, self.device)
+        model = replace(model, registration=replace(model.registration, precision=precision))
         result = relocalize(model, collection, self.device)
         out_dir = self.output.resolve().parent
         frames = [
@@ -147,52 +133,11 @@ class Reconstruct:
     """Folder of images (jpg, png, bmp, tif), not searched recursively."""
     output: Path
     """Folder for transforms.json, poses.txt, scene_model.pt, point_cloud.ply, cameras.ply, reconstruction.png."""
-    preset: Literal["cpu", "paper"] = "cpu"
-    """cpu: 256-wide head, 10x shorter schedules, 3 seeds; paper: the published settings."""
-    focal: Optional[float] = None
-    """Initial focal length in pixels, refined unless --fixed-focal. Default: estimated from image pairs (self-calibration), or 70% of the image diagonal where the pairs disagree."""
-    fixed_focal: bool = False
-    """Keep the focal length fixed."""
-    self_calibrate: bool = True
-    """Without --focal, estimate the initial focal from image pairs before the seed (--no-self-calibrate: start from 70% of the diagonal)."""
-    polish: bool = True
-    """After ACE0, bundle-adjust the poses and focal on SIFT keypoint tracks (not in the paper; --no-polish keeps ACE0's own poses)."""
-    polish_register: bool = True
-    """The polish also poses the images ACE0 left unregistered, by PnP on its tracks' points, adjusted with the rest (not in the paper; --no-polish-register leaves them out)."""
-    refine_poses: Optional[bool] = None
-    """Train ACE0's pose refiner MLP jointly with the map (default: only with --refine-only; elsewhere it bent the two-view-checked registrations of an orbit)."""
-    two_view_check: bool = True
-    """Compare each new registration with a two-view relative pose (keypoint matches) to its most similar mapped image and take the two-view rotation where they disagree by more than 3 deg (not in the paper; --no-two-view-check keeps ACE0's registrations)."""
-    max_images: Optional[int] = None
-    """Use at most this many images, spread evenly over the sorted names."""
-    depth_prior: Literal["two-view", "constant"] = "two-view"
-    """Seed depth: triangulation with the best-matching partner image, or a constant depth."""
-    device: str = default_device()
-    """Torch device (cuda if available, else cpu)."""
-    seed: int = 0
-    """Random seed (seed images, buffer sampling, initialisation); the same seed on the same machine gives the same result."""
-    init_from: Optional[Path] = None
-    """Start from given poses: a COLMAP sparse model folder or a transforms.json. Its poses and intrinsics are kept as given (the map's anchors); the other images are registered onto it."""
-    refine_only: bool = False
-    """With --init-from: refine the given poses and focal (re-registering them) instead of keeping them; add no other images."""
-    resume: bool = False
-    """Continue a killed run from its last finished round."""
-    overwrite: bool = False
-    """Allow writing into a non-empty output folder."""
-    skip_corrupt: bool = False
-    """Leave out unreadable images instead of stopping."""
+    engine: Annotated[ReconstructionConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=ReconstructionConfig)
+    start: Annotated[StartOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=StartOptions)
 
     def main(self) -> None:
-        from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
-
-        if self.refine_only and self.init_from is None:
-            raise Ace0Error("--refine-only needs --init-from with the poses to refine")
-        config = ReconstructionConfig(preset=self.preset, focal=self.focal, fixed_focal=self.fixed_focal,
-                                      max_images=self.max_images, device=check_device(self.device), seed=self.seed,
-                                      depth_prior=self.depth_prior, skip_corrupt=self.skip_corrupt,
-                                      self_calibrate=self.self_calibrate, polish=self.polish, polish_register=self.polish_register, two_view_check=self.two_view_check, refine_poses=self.refine_poses)
-        run_reconstruction(self.images, self.output, config, init_from=self.init_from, refine_only=self.refine_only,
-                           resume=self.resume, overwrite=self.overwrite)
+        run_reconstruction(self.images, self.output, self.engine, **dataclasses.asdict(self.start.check()))
 
 
 Commands = Union[

@@ -4,21 +4,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ace0_core.buffer import BufferConfig
-from ace0_core.head import HEAD_PRESETS, HeadConfig
-from ace0_core.mapping import MAPPING_PRESETS, MappingConfig
-from ace0_core.registration import RegistrationConfig
+from ace0_core.scr.config import ScrConfig
+from ace0_core.scr.head import HEAD_PRESETS
+from ace0_core.scr.mapping import MAPPING_PRESETS
 from ace0_core.twoview import TwoViewCheckConfig
 
 
 @dataclass(frozen=True)
-class EnginePreset:
-    """Everything that sets the engine's speed/accuracy trade."""
+class EnginePreset(ScrConfig):
+    """Everything that sets the engine's speed/accuracy trade: the scene coordinate part and the loop's."""
 
-    head: HeadConfig
-    mapping: MappingConfig
-    buffer: BufferConfig = BufferConfig()
-    registration: RegistrationConfig = RegistrationConfig()
     two_view: TwoViewCheckConfig = TwoViewCheckConfig()
     refit_from_scratch: bool = True
     """ACE0's final refit with a new head (the paper) or with the last round's head trained further."""
@@ -31,14 +26,10 @@ class EnginePreset:
 
 
 PRESETS = {
-    # Warm refit: at the 10x shorter schedule a new head ends less converged than the last
-    # round's (fox: median rotation 2.09 deg after the last round, 2.73 after a refit from scratch).
-    # The refit is as long as a round: a 3x longer one took fox from 70% to 88% within 5 deg / 5%
-    # (median 2.15 -> 1.88 deg), but after the bundle-adjustment polish the short refit is as good
-    # (100%, 0.65 deg against 100%, 0.70 deg; the same loop state) and about 600 s quicker on one core.
-    # Half a round (1250 iterations) is enough before the polish: fox 100%, 0.37 deg (1x: 0.39 deg).
-    # Seed trials map one or two images: half the batch (2560) costs 40% less per iteration and
-    # their models registered as many images on fox (27/25/15% against 25/25/19%).
+    # The cpu preset: a 10x shorter schedule (scr.mapping), the refit warm and half a round long
+    # (at this schedule a new head ends less converged than the last round's, and the polish
+    # carries the final accuracy), 3 seeds whose trials map at half the batch (a seed maps one
+    # or two images). Measurements behind these choices: docs/experiments.md.
     "cpu": EnginePreset(head=HEAD_PRESETS["cpu"], mapping=MAPPING_PRESETS["cpu"], refit_from_scratch=False,
                         num_seeds=3, refit_scale=0.5, seed_batch_size=2560),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),

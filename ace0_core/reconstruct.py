@@ -1,17 +1,17 @@
 """ACE0: pose an unordered image collection by incremental learning of a relocalizer.
 
-The loop of the paper's Fig. 2, stage by stage:
+The paper's Fig. 2, plus two stages of classical geometry (marked +), as `run_reconstruction` runs them:
 
-    seed        one image at the identity pose + a depth prior        (seed.py)
-    repeat:
-      map       train the head on the registered images, refining    (buffer.py, mapping.py)
-                their poses and the shared focal length
-      register  relocalize every image with RANSAC-PnP               (registration.py)
-      check     turn a new registration to the two-view rotation to   (twoview.py; not in the paper)
-                its most similar mapped image where they disagree
-    until all images register or fewer than 1% more join
-    refit       map once more from scratch, then register all         (mapping.py, registration.py)
-    polish      bundle-adjust the poses and focal on keypoint tracks  (polish.py; not in the paper)
+    start       load the images; or resume a killed run; or start from given poses
+    calibrate + the initial focal from image pairs, or a multi-view sweep     (sfm/calibration.py)
+    seed        a few seed images with a two-view depth prior; keep the best (seed.py)
+    grow        repeat until fewer than 1% more images join:
+                  map       train the head on the registered images          (scr/buffer.py, scr/mapping.py)
+                  register  relocalize every image with RANSAC-PnP           (scr/registration.py)
+                  check   + turn a new registration to the two-view rotation (twoview.py)
+    refit       map once more, then register all images
+    polish    + bundle-adjust poses and focal on SIFT tracks, pose the rest  (sfm/polish.py)
+    export      transforms.json, poses.txt, scene model, point cloud, plots  (io/outputs.py)
 """
 
 from __future__ import annotations
@@ -20,56 +20,64 @@ import copy
 import dataclasses
 import shutil
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, Optional, Sequence
 
 import numpy as np
+import torch
 
-from ace0_core.buffer import TrainingBufferCache
-from ace0_core.calibration import self_calibrate
 from ace0_core.checkpoint import STATE_DIR, LoopState
-from ace0_core.console import CONSOLE
-from ace0_core.encoder import make_encoder
-from ace0_core.errors import Ace0Error
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import Intrinsics
-from ace0_core.head import seeded_head
-from ace0_core.images import ImageCollection, load_image_collection, with_cameras
-from ace0_core.io import read_poses
-from ace0_core.mapping import MappingResult, scaled_schedule, train_scene_model
-from ace0_core.outputs import scene_point_cloud, write_reconstruction
-from ace0_core.polish import finite_or_none, polish_poses
+from ace0_core.common.console import CONSOLE
+from ace0_core.common.device import check_device, default_device
+from ace0_core.common.encoder import make_encoder
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import Intrinsics
+from ace0_core.common.precision import PrecisionChoice, device_name, resolve_precision
+from ace0_core.io.files import prepare_output_folder
+from ace0_core.io.images import ImageCollection, load_image_collection, with_cameras
+from ace0_core.io.outputs import write_reconstruction
+from ace0_core.io.poses import read_poses
+from ace0_core.io.result import Reconstruction
 from ace0_core.presets import PRESETS, EnginePreset
-from ace0_core.refiners import FocalRefiner
-from ace0_core.registration import RegistrationResult, register_images
-from ace0_core.relocalizer import SceneModel, mapping_prior_depth
-from ace0_core.result import Reconstruction
-from ace0_core.matching import KeypointMatcher, SiftMatcher
+from ace0_core.scr.buffer import TrainingBufferCache
+from ace0_core.scr.head import seeded_head
+from ace0_core.scr.mapping import MappingConfig, MappingResult, scaled_schedule, train_scene_model
+from ace0_core.scr.point_cloud import scene_point_cloud
+from ace0_core.scr.refiners import FocalRefiner
+from ace0_core.scr.registration import RegistrationResult, register_images
+from ace0_core.scr.relocalizer import SceneModel, mapping_prior_depth
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
+from ace0_core.sfm.calibration import self_calibrate
+from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
+from ace0_core.sfm.polish import polish_poses
+from ace0_core.stats import PolishStats, RefitStats, RoundStats, RunInfo, SeedTrialStats, finite_or_none, stats_to_dict
 from ace0_core.twoview import TwoViewChecker
 
 
 @dataclass(frozen=True)
 class ReconstructionConfig:
-    """Settings of an ACE0 reconstruction."""
+    """Settings of an ACE0 reconstruction (the options of `ace0 reconstruct` and `ns-process-data ace0`)."""
 
-    preset: Literal["cpu", "paper"] = "cpu"
-    """cpu: 256-wide head, 10x shorter schedules, 3 seeds; paper: the published settings."""
+    preset: Optional[Literal["cpu", "paper"]] = None
+    """paper: the published schedules (for a GPU); cpu: 256-wide head, 10x shorter schedules (default without cuda)."""
+    device: str = field(default_factory=default_device)
+    """Torch device, e.g. cuda, cuda:1 or cpu (default: cuda if available)."""
+    precision: PrecisionChoice = "auto"
+    """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
     focal: Optional[float] = None
-    """Initial focal length in pixels of the original images (default: self-calibrated, else 70% of the diagonal)."""
+    """Initial focal length in pixels of the original images (default: self-calibrated from image pairs)."""
     self_calibrate: bool = True
-    """Without --focal: estimate the initial focal from image pairs (shared-focal relative poses) before the seed."""
+    """Without --focal, estimate the initial focal from image pairs, or a multi-view sweep where they disagree."""
     fixed_focal: bool = False
     """Keep the focal length fixed instead of refining it."""
     max_images: Optional[int] = None
     """Use at most this many images, spread evenly over the sorted names."""
-    device: str = "cpu"
-    """Torch device."""
     seed: int = 0
-    """Random seed (seed images, buffer sampling, initialisation); the same seed on the same machine gives the same result."""
+    """Random seed; the same seed on the same machine gives the same result."""
     depth_prior: Literal["two-view", "constant"] = "two-view"
-    """Seed depth: two-view triangulation with the best-matching partner, or a constant depth."""
+    """Seed depth: triangulated with the best-matching partner image, or a constant depth."""
     num_seeds: Optional[int] = None
     """Seed images to try (default: the preset's, 3 for cpu, 5 for paper)."""
     short_side: int = 480
@@ -77,38 +85,284 @@ class ReconstructionConfig:
     max_rounds: int = 50
     """Safety cap on mapping/registration rounds."""
     skip_corrupt: bool = False
-    """Leave out unreadable images instead of stopping."""
+    """Leave out unreadable images with a warning instead of stopping."""
     schedule_scale: float = 1.0
-    """Multiply every mapping iteration count (below 1: a quicker, rougher preview)."""
+    """Multiply every mapping iteration count (below 1: a quicker, rougher result)."""
     refit_scale: Optional[float] = None
-    """The final refit's iterations relative to a mapping round's (on top of schedule_scale; default:
-    the preset's, 0.5 for cpu, 1 for paper): above 1, a longer joint refinement of all poses and the map."""
-    refine_poses: Optional[bool] = None
-    """Train ACE0's pose refiner jointly with the head in the rounds and the refit (default: only with
-    --refine-only, where it is what refines the given poses). Off by default because, once the
-    two-view check has set the new registrations, it bends them: on templering one round from the
-    seed model moved a view 6 frames from the seed from 2 to 6 deg off (4 deg after re-registration;
-    2 deg without the refiner)."""
-    two_view_check: bool = True
-    """Compare each new registration with a two-view relative pose (keypoint matches) to its most similar
-    mapped image and take the two-view rotation where they disagree (not in the paper; see twoview.py)."""
-    polish: bool = True
-    """After ACE0: bundle-adjust the final poses and focal on SIFT keypoint tracks (not in the paper;
-    --no-polish gives ACE0's own poses)."""
-    polish_register: bool = True
-    """The polish also poses the images ACE0 left unregistered, by PnP on its tracks' points, and
-    adjusts them with the rest (not in the paper; --no-polish-register leaves them out)."""
+    """The final refit's iterations relative to a round's (default: the preset's, 0.5 for cpu, 1 for paper)."""
     refit_from_scratch: Optional[bool] = None
     """Final refit with a new head or with the last round's head trained further (default: the preset's)."""
     buffer_passes: Optional[int] = None
     """Augmented passes per image in the training buffer (default: the preset's)."""
+    refine_poses: Optional[bool] = None
+    """Train ACE0's pose refiner with the head (default: only with --refine-only; it bends two-view-checked poses)."""
+    two_view_check: bool = True
+    """Turn a new registration to the two-view rotation to its nearest mapped image if they disagree (not in the paper)."""
+    polish: bool = True
+    """After ACE0, bundle-adjust the poses and focal on SIFT keypoint tracks (not in the paper)."""
+    polish_register: bool = True
+    """The polish also poses the images ACE0 left unregistered, by PnP on its tracks (not in the paper)."""
+
+    @property
+    def preset_name(self) -> str:
+        return self.preset or ("paper" if self.device.startswith("cuda") else "cpu")
 
     @property
     def engine(self) -> EnginePreset:
-        preset = PRESETS[self.preset]
+        """The preset with this config's schedule, buffer and (once resolved) precision."""
+        preset = PRESETS[self.preset_name]
         mapping = scaled_schedule(preset.mapping, self.schedule_scale) if self.schedule_scale != 1.0 else preset.mapping
         buffer = replace(preset.buffer, max_passes=self.buffer_passes) if self.buffer_passes else preset.buffer
-        return replace(preset, mapping=mapping, buffer=buffer)
+        registration = preset.registration
+        if self.precision != "auto":
+            mapping = replace(mapping, precision=self.precision)
+            registration = replace(registration, precision=self.precision)
+        return replace(preset, mapping=mapping, buffer=buffer, registration=registration)
+
+
+@dataclass(frozen=True)
+class StartOptions:
+    """How a run starts: from scratch, from given poses, or where a killed run stopped."""
+
+    init_from: Optional[Path] = None
+    """Register onto given poses (COLMAP sparse model folder or transforms.json), kept as given with their cameras."""
+    refine_only: bool = False
+    """With --init-from: refine the given poses and focal instead of keeping them; add no other images."""
+    resume: bool = False
+    """Continue a killed run in the output folder from its last finished round."""
+    overwrite: bool = False
+    """Write into a non-empty output folder, replacing the files of an earlier run; other files are kept."""
+
+    def check(self) -> "StartOptions":
+        """One-line errors for combinations that cannot work."""
+        if self.refine_only and self.init_from is None:
+            raise Ace0Error("--refine-only needs --init-from: pass the COLMAP model or transforms.json to refine")
+        if self.resume and self.overwrite:
+            raise Ace0Error("--resume and --overwrite exclude each other: resume continues the run in the output "
+                            "folder, overwrite starts it again")
+        return self
+
+
+@dataclass
+class _Run:
+    """What every stage of one run shares."""
+
+    config: ReconstructionConfig
+    output: Path
+    collection: ImageCollection
+    encoded: EncodedImages
+    matcher: KeypointMatcher
+    sift: SiftMatcher
+    check: TwoViewChecker | None
+    init_frames: list
+    refine_only: bool
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def engine(self) -> EnginePreset:
+        return self.config.engine
+
+    def timed(self, stage: str, start: float) -> None:
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
+
+
+def run_reconstruction(images: Path | Sequence[Path], output: Path,
+                       config: ReconstructionConfig = ReconstructionConfig(), *, init_from: Path | None = None,
+                       refine_only: bool = False, resume: bool = False, overwrite: bool = False,
+                       depth_prior: DepthPrior | None = None) -> Reconstruction:
+    """Pose the images with ACE0 and write the results into `output` (see `io.outputs.write_reconstruction`)."""
+    start = time.perf_counter()
+    run = _start(images, output, config, init_from, refine_only, overwrite, resume)
+    state, buffers = _start_or_resume(run, resume, depth_prior)
+    focal = FocalRefiner(state.focal_alpha)
+    mapping, refine_focal, refine_in_mapping = _mapping_settings(run, state)
+    _grow(run, state, buffers, focal, mapping, refine_in_mapping)
+    head, reliable = _refit(run, state, buffers, focal, mapping, refine_in_mapping)
+    # The head agrees with ACE0's own poses and focal: its point cloud and relocalizer use them.
+    head_poses, head_focal_scale = state.poses.copy(), focal().item()
+    cloud_images = np.flatnonzero(reliable)
+    focal_scale = head_focal_scale
+    if run.config.polish:
+        focal_scale, reliable = _polish(run, state, head_focal_scale, refine_focal, reliable)
+    return _export(run, state, head, head_poses, head_focal_scale, focal_scale, reliable, cloud_images, start)
+
+
+def _start(images, output, config: ReconstructionConfig, init_from, refine_only, overwrite, resume) -> _Run:
+    """Check the inputs, choose the precision, load the collection and prepare the output folder."""
+    check_device(config.device)
+    precision = resolve_precision(config.precision, config.device)
+    config = replace(config, precision=precision)
+    init_frames = read_poses(init_from) if init_from is not None else []
+    collection = _collection(images, config, init_frames)
+    output = prepare_output_folder(output, overwrite, resume)
+    encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
+    matcher, sift = KeypointMatcher(), SiftMatcher()  # each detects an image's keypoints once
+    check = TwoViewChecker(matcher, config.engine.two_view) if config.two_view_check else None
+    CONSOLE.print(f"ACE0: {len(collection)} images, preset {config.preset_name}, {config.device} "
+                  f"({device_name(config.device)}, {torch.get_num_threads()} threads), {precision}")
+    return _Run(config, output, collection, encoded, matcher, sift, check, init_frames, refine_only)
+
+
+def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) -> tuple[LoopState, TrainingBufferCache]:
+    """Resume the last saved round, start from given poses, or calibrate and seed a new reconstruction."""
+    config, n = run.config, len(run.collection)
+    state = LoopState.latest(run.output) if resume else None
+    if state is not None:
+        CONSOLE.print(f"resuming after round {state.round} ({int(state.registered.sum())}/{n} registered)")
+        run.collection, run.encoded = _calibrated(run.collection, run.encoded, state.focal_per_diagonal)
+        return state, TrainingBufferCache(run.encoded, run.engine.buffer, config.seed)
+    if run.init_frames:
+        state = _state_from_poses(run.collection, run.init_frames, config, run.refine_only)
+        return state, TrainingBufferCache(run.encoded, run.engine.buffer, config.seed)
+    if (run.output / STATE_DIR).exists():
+        shutil.rmtree(run.output / STATE_DIR)
+    ratio, from_sweep = _calibrate(run)
+    run.collection, run.encoded = _calibrated(run.collection, run.encoded, ratio)
+    prior = depth_prior or (TwoViewPrior(matcher=run.matcher) if config.depth_prior == "two-view"
+                            else DEPTH_PRIORS[config.depth_prior]())
+    # One buffer cache for the seed trials and the rounds: a seed's entries are not sampled twice.
+    buffers = TrainingBufferCache(run.encoded, run.engine.buffer, config.seed)
+    start = time.perf_counter()
+    state = seed_reconstruction(run.encoded, config, prior, buffers, run.check)
+    run.timed("seed", start)
+    state.focal_per_diagonal, state.focal_from_sweep = ratio, from_sweep
+    state.save(run.output)
+    return state, buffers
+
+
+def _calibrate(run: _Run) -> tuple[float | None, bool]:
+    """The initial focal over the image diagonal (None: --focal or the default guess), and whether
+    it came from the multi-view sweep."""
+    if not run.config.self_calibrate or run.config.focal is not None:
+        return None, False
+    start = time.perf_counter()
+    estimate = self_calibrate(run.encoded, run.matcher, track_matcher=run.sift)
+    k = run.encoded.intrinsics(0)
+    CONSOLE.print(estimate.describe(float(np.hypot(k.width, k.height)), k.fx))
+    run.timed("calibrate", start)
+    ratio = estimate.focal_per_diagonal
+    return ratio, ratio is not None and estimate.multiview is not None
+
+
+def _mapping_settings(run: _Run, state: LoopState) -> tuple[MappingConfig, bool, bool]:
+    """The rounds' mapping config, whether the focal is refined at all, and whether during mapping."""
+    # Anchored (given) poses come with their intrinsics: both stay as given.
+    refine_focal = not run.config.fixed_focal and not state.anchored.any()
+    # A focal only the multi-view sweep could fix is weakly observed and the mapping refiner drifts
+    # with it, so only the polish refines it.
+    refine_in_mapping = refine_focal and not state.focal_from_sweep
+    if refine_focal and state.focal_from_sweep:
+        CONSOLE.print("focal: kept during mapping (image pairs could not fix it); the polish refines it on SIFT tracks")
+    refine_poses = run.refine_only if run.config.refine_poses is None else run.config.refine_poses
+    mapping = replace(run.engine.mapping, refine_poses=refine_poses and run.engine.mapping.refine_poses)
+    return mapping, refine_focal, refine_in_mapping
+
+
+def _grow(run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: MappingConfig,
+          refine_in_mapping: bool) -> None:
+    """Neural mapping and relocalization, round after round, until no more images join."""
+    config, n = run.config, len(run.collection)
+    given = replace(mapping, pose_frozen_iterations=run.engine.mapping.max_iterations // 5) if run.init_frames else mapping
+    start = time.perf_counter()
+    while not state.loop_done and state.round < config.max_rounds and not (run.refine_only and state.round >= 1):
+        round_ = state.round + 1
+        before = int(state.registered.sum())
+        cfg = replace(given if round_ == 1 else mapping, refine_focal=refine_in_mapping, seed=config.seed + round_)
+        result = _map(state, run.encoded, buffers, config, cfg, state.head, focal,
+                      f"round {round_}: mapping {before} images")
+        state.head = result.head
+        reg_start = time.perf_counter()
+        _, corrected = _register(result.head, run.encoded, state, config, focal().item(), round_,
+                                 np.flatnonzero(state.registered) if run.refine_only else None, run.check)
+        after = int(state.registered.sum())
+        state.round = round_
+        state.stats.append(RoundStats(round_, before, after, result.iterations, result.seconds, focal().item(),
+                                      corrected, time.perf_counter() - reg_start))
+        # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
+        state.loop_done = after == n or run.refine_only or after < before * 1.01
+        state.save(run.output)
+        CONSOLE.print(f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}, "
+                      f"{result.seconds:.0f} s mapping + {time.perf_counter() - reg_start:.0f} s registering")
+    run.timed("grow", start)
+
+
+def _refit(run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: MappingConfig,
+           refine_in_mapping: bool):
+    """Map the registered images once more (pose refiner frozen at first), then register all -> (head, reliable)."""
+    config, engine, n = run.config, run.engine, len(run.collection)
+    start = time.perf_counter()
+    refit_scale = engine.refit_scale if config.refit_scale is None else config.refit_scale
+    refit_mapping = scaled_schedule(mapping, refit_scale)
+    refit_cfg = replace(refit_mapping, pose_frozen_iterations=refit_mapping.max_iterations // 5,
+                        refine_focal=refine_in_mapping, seed=config.seed + 1000)
+    scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
+    head = (seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
+            else copy.deepcopy(state.head))
+    result = _map(state, run.encoded, buffers, config, refit_cfg, head, focal,
+                  "final refit" + ("" if scratch else " (warm)"))
+    head = result.head.round_to_fp16()
+    reg_start = time.perf_counter()
+    final, _ = _register(head, run.encoded, state, config, focal().item(), state.round + 1,
+                         np.flatnonzero(state.registered) if run.refine_only else None, run.check)
+    reliable = state.anchored.copy()
+    reliable[final.indices] |= final.reliable
+    if reliable.sum() < 2:
+        raise Ace0Error(f"no reliable poses ({int(state.registered.sum())} of {n} images registered, none with "
+                        f"enough inliers): the images share too little overlap; check they show one scene, "
+                        f"or try another --seed or --depth-prior")
+    state.stats.append(RefitStats(int(state.registered.sum()), int(reliable.sum()), result.iterations, result.seconds,
+                                  focal().item(), time.perf_counter() - reg_start))
+    run.timed("refit", start)
+    return head, reliable
+
+
+def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool, reliable: np.ndarray):
+    """Bundle-adjust the poses on SIFT tracks and pose the images ACE0 left out -> (focal scale, reliable)."""
+    start = time.perf_counter()
+    posed = np.flatnonzero(state.registered)
+    unposed = np.flatnonzero(~state.registered) if run.config.polish_register and not run.refine_only else []
+    polished = polish_poses(run.encoded, run.sift, state.poses, posed, focal_scale, refine_focal=refine_focal,
+                            fixed=state.anchored, unposed=unposed)
+    CONSOLE.print(polished.message)
+    state.poses = polished.poses
+    # Images the polish posed: registered, and reliable (their poses are held by the tracks).
+    joined = polished.resected
+    state.registered |= joined
+    state.joined_round[joined] = state.round + 2
+    state.stats.append(PolishStats(int(polished.polished.sum()), int(joined.sum()), polished.points,
+                                   polished.observations, finite_or_none(polished.error_before_px),
+                                   finite_or_none(polished.error_after_px), time.perf_counter() - start,
+                                   polished.focal_scale))
+    run.timed("polish", start)
+    return polished.focal_scale, reliable | joined
+
+
+def _export(run: _Run, state: LoopState, head, head_poses, head_focal_scale: float, focal_scale: float,
+            reliable: np.ndarray, cloud_images: np.ndarray, start: float) -> Reconstruction:
+    """Write the reconstruction's folder; the point cloud comes from the head at ACE0's own poses."""
+    export_start = time.perf_counter()
+    config, engine, collection, n = run.config, run.engine, run.collection, len(run.collection)
+    points, colors = scene_point_cloud(head, run.encoded, cloud_images, head_poses, head_focal_scale,
+                                       min_texture=engine.registration.min_cell_texture)
+    info = RunInfo(config.device, device_name(config.device), torch.get_num_threads(), str(config.precision),
+                   run.seconds)
+    rec = Reconstruction(
+        names=collection.names, paths=list(collection.paths), poses=state.poses,
+        intrinsics=[collection.intrinsics(i).with_focal_scale(focal_scale) for i in range(n)],
+        confidence=state.inliers.astype(float), registered=state.registered.copy(), reliable=reliable,
+        joined_round=state.joined_round.copy(), points=points, colors=colors,
+        rounds=[stats_to_dict(s) for s in state.stats], run=dataclasses.asdict(info),
+    )
+    k = run.encoded.intrinsics(0).with_focal_scale(head_focal_scale)
+    SceneModel(head, run.encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(run.output)
+    run.timed("export", export_start)
+    run.seconds["total"] = time.perf_counter() - start
+    write_reconstruction(rec, run.output)
+    run.encoded.cache.close()
+    stages = ", ".join(f"{name} {s:.0f} s" for name, s in run.seconds.items() if name != "total")
+    CONSOLE.print(f"ACE0: {int(rec.registered.sum())}/{n} registered, {int(reliable.sum())} reliable, "
+                  f"focal {rec.intrinsics[0].fx:.1f} px, {run.seconds['total']:.0f} s ({stages}); results in {run.output}")
+    return rec
 
 
 def _collection(images, config: ReconstructionConfig, init_frames) -> ImageCollection:
@@ -155,6 +409,7 @@ def _init_cameras(collection: ImageCollection, frames, focal: float | None) -> d
 
 
 def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, description) -> MappingResult:
+    """Train `head` on the registered images (map step)."""
     mapping = np.flatnonzero(state.registered)
     buffer = buffers.build(list(mapping))
     intrinsics = np.stack([images.intrinsics(int(i)).vector for i in mapping])
@@ -167,8 +422,8 @@ def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, de
 
 def _register(head, images, state: LoopState, config, focal_scale: float, round_: int,
               indices=None, check: TwoViewChecker | None = None) -> tuple[RegistrationResult, int]:
-    """Register `indices` (default: all images) and update the state; returns the registration and
-    how many new registrations the two-view check corrected."""
+    """Register `indices` (default: all images) and update the state (register step); returns the
+    registration and how many new registrations the two-view check corrected."""
     indices = np.arange(len(images)) if indices is None else np.asarray(indices)
     mapped = state.registered.copy()
     reg = register_images(head, images, indices, focal_scale, config.engine.registration,
@@ -218,9 +473,9 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
         _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int), check)
         rate = state.registered[others].mean() if len(others) else 1.0
         state.registered &= rate > 0  # a seed model that registers no other image is no seed
-        CONSOLE.print(f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others")
-        state.stats.append({"round": 0, "seed": images.names[seed], "registration_rate": float(rate),
-                            "iterations": result.iterations, "seconds": result.seconds})
+        CONSOLE.print(f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others "
+                      f"({result.seconds:.0f} s)")
+        state.stats.append(SeedTrialStats(images.names[seed], float(rate), result.iterations, result.seconds))
         if best is None or state.registered.sum() > best.registered.sum():
             best = state
         if best.registered.sum() == n:
@@ -229,142 +484,6 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
         raise Ace0Error("no seed image could be initialised: the images share too little overlap "
                         "(check they show one scene), or try --depth-prior constant or another --seed")
     return best
-
-
-def run_reconstruction(images: Path | Sequence[Path], output: Path, config: ReconstructionConfig = ReconstructionConfig(),
-                       *, init_from: Path | None = None, refine_only: bool = False, resume: bool = False,
-                       overwrite: bool = False, depth_prior: DepthPrior | None = None) -> Reconstruction:
-    """Pose the images with ACE0 and write the results into `output` (see `outputs.write_reconstruction`)."""
-    from ace0_core.cli import check_device, prepare_output_folder
-
-    check_device(config.device)
-    init_frames = read_poses(init_from) if init_from is not None else []
-    collection = _collection(images, config, init_frames)
-    output = prepare_output_folder(output, overwrite, resume)
-    encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
-    matcher, sift = KeypointMatcher(), SiftMatcher()  # each detects an image's keypoints once
-    n, engine = len(collection), config.engine
-    check = TwoViewChecker(matcher, engine.two_view) if config.two_view_check else None
-    start = time.perf_counter()
-
-    state = LoopState.latest(output) if resume else None
-    buffers: TrainingBufferCache | None = None
-    if state is not None:
-        CONSOLE.print(f"resuming after round {state.round} ({int(state.registered.sum())}/{n} registered)")
-        collection, encoded = _calibrated(collection, encoded, state.focal_per_diagonal)
-    elif init_frames:
-        state = _state_from_poses(collection, init_frames, config, refine_only)
-    else:
-        if (output / STATE_DIR).exists():
-            shutil.rmtree(output / STATE_DIR)
-        ratio, from_sweep = None, False
-        if config.self_calibrate and config.focal is None:
-            estimate = self_calibrate(encoded, matcher, track_matcher=sift)
-            k = encoded.intrinsics(0)
-            CONSOLE.print(estimate.describe(float(np.hypot(k.width, k.height)), k.fx))
-            ratio = estimate.focal_per_diagonal
-            from_sweep = ratio is not None and estimate.multiview is not None
-        collection, encoded = _calibrated(collection, encoded, ratio)
-        prior = depth_prior or (TwoViewPrior(matcher=matcher) if config.depth_prior == "two-view"
-                                else DEPTH_PRIORS[config.depth_prior]())
-        # One buffer cache for the seed trials and the rounds: a seed's entries are not sampled twice.
-        buffers = TrainingBufferCache(encoded, engine.buffer, config.seed)
-        state = seed_reconstruction(encoded, config, prior, buffers, check)
-        state.focal_per_diagonal, state.focal_from_sweep = ratio, from_sweep
-        state.save(output)
-    if buffers is None:
-        buffers = TrainingBufferCache(encoded, engine.buffer, config.seed)
-    focal = FocalRefiner(state.focal_alpha)
-    # Anchored (given) poses come with their intrinsics: both stay as given.
-    refine_focal = not config.fixed_focal and not state.anchored.any()
-    # A focal only the multi-view sweep could fix is weakly observed: the mapping refiner drifts
-    # with it (templering: x0.70 in three rounds from the true value), so only the polish refines it.
-    refine_in_mapping = refine_focal and not state.focal_from_sweep
-    if refine_focal and state.focal_from_sweep:
-        CONSOLE.print("focal: kept during mapping (image pairs could not fix it); the polish refines it on SIFT tracks")
-    frozen = engine.mapping.max_iterations // 5
-    refine_poses = refine_only if config.refine_poses is None else config.refine_poses
-    mapping = replace(engine.mapping, refine_poses=refine_poses and engine.mapping.refine_poses)
-    given = replace(mapping, pose_frozen_iterations=frozen) if init_frames else mapping
-
-    # Neural mapping and relocalization, until no more images join.
-    while not state.loop_done and state.round < config.max_rounds and not (refine_only and state.round >= 1):
-        round_ = state.round + 1
-        before = int(state.registered.sum())
-        cfg = replace(given if round_ == 1 else mapping, refine_focal=refine_in_mapping, seed=config.seed + round_)
-        result = _map(state, encoded, buffers, config, cfg, state.head, focal, f"round {round_}: mapping {before} images")
-        state.head = result.head
-        _, corrected = _register(result.head, encoded, state, config, focal().item(), round_,
-                                 np.flatnonzero(state.registered) if refine_only else None, check)
-        after = int(state.registered.sum())
-        state.round = round_
-        state.stats.append({"round": round_, "mapped": before, "registered": after, "iterations": result.iterations,
-                            "seconds": result.seconds, "focal_scale": focal().item(), "two_view_corrected": corrected})
-        # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
-        state.loop_done = after == n or refine_only or after < before * 1.01
-        state.save(output)
-        CONSOLE.print(f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}")
-
-    # Final refit with the standard schedule, pose refiner frozen at first.
-    refit_scale = engine.refit_scale if config.refit_scale is None else config.refit_scale
-    refit_mapping = scaled_schedule(mapping, refit_scale)
-    refit_cfg = replace(refit_mapping, pose_frozen_iterations=refit_mapping.max_iterations // 5, refine_focal=refine_in_mapping, seed=config.seed + 1000)
-    scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
-    head = (seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
-            else copy.deepcopy(state.head))
-    result = _map(state, encoded, buffers, config, refit_cfg, head, focal, "final refit" + ("" if scratch else " (warm)"))
-    head = result.head.round_to_fp16()
-    final, _ = _register(head, encoded, state, config, focal().item(), state.round + 1,
-                         np.flatnonzero(state.registered) if refine_only else None, check)
-    reliable = state.anchored.copy()
-    reliable[final.indices] |= final.reliable
-    if reliable.sum() < 2:
-        raise Ace0Error(f"no reliable poses ({int(state.registered.sum())} of {n} images registered, none with "
-                        f"enough inliers): the images share too little overlap; check they show one scene, "
-                        f"or try another --seed or --depth-prior")
-    state.stats.append({"round": "refit", "registered": int(state.registered.sum()), "reliable": int(reliable.sum()),
-                        "iterations": result.iterations, "seconds": result.seconds, "focal_scale": focal().item()})
-    # The head agrees with ACE0's own poses and focal: its point cloud and relocalizer use them.
-    focal_scale = head_focal_scale = focal().item()
-    head_poses = state.poses.copy()
-    if config.polish:
-        polish_start = time.perf_counter()
-        posed = np.flatnonzero(state.registered)
-        unposed = np.flatnonzero(~state.registered) if config.polish_register and not refine_only else []
-        polished = polish_poses(encoded, sift, state.poses, posed, focal_scale, refine_focal=refine_focal,
-                                fixed=state.anchored, unposed=unposed)
-        CONSOLE.print(polished.message)
-        state.poses, focal_scale = polished.poses, polished.focal_scale
-        # Images the polish posed: registered, and reliable (their poses are held by the tracks).
-        joined = polished.resected
-        state.registered |= joined
-        state.joined_round[joined] = state.round + 2
-        cloud_images = np.flatnonzero(reliable)
-        reliable = reliable | joined
-        state.stats.append({"round": "polish", "polished": int(polished.polished.sum()), "joined": int(joined.sum()),
-                            "points": polished.points,
-                            "observations": polished.observations,
-                            "error_before_px": finite_or_none(polished.error_before_px),
-                            "error_after_px": finite_or_none(polished.error_after_px), "seconds": time.perf_counter() - polish_start,
-                            "focal_scale": focal_scale})
-    else:
-        cloud_images = np.flatnonzero(reliable)
-    # The point cloud comes from the head, at ACE0's own poses: only images ACE0 posed reliably.
-    points, colors = scene_point_cloud(head, encoded, cloud_images, head_poses, head_focal_scale,
-                                       min_texture=engine.registration.min_cell_texture)
-    rec = Reconstruction(
-        names=collection.names, paths=list(collection.paths), poses=state.poses,
-        intrinsics=[collection.intrinsics(i).with_focal_scale(focal_scale) for i in range(n)],
-        confidence=state.inliers.astype(float), registered=state.registered.copy(), reliable=reliable,
-        joined_round=state.joined_round.copy(), points=points, colors=colors, rounds=state.stats,
-    )
-    k = encoded.intrinsics(0).with_focal_scale(head_focal_scale)
-    SceneModel(head, encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(output)
-    write_reconstruction(rec, output)
-    encoded.cache.close()
-    CONSOLE.print(f"ACE0: {int(rec.registered.sum())}/{n} registered, {int(reliable.sum())} reliable, "
-                  f"focal {rec.intrinsics[0].fx:.1f} px, {time.perf_counter() - start:.0f} s; results in {output}")
-    return rec
 
 
 def _state_from_poses(collection: ImageCollection, frames, config: ReconstructionConfig,

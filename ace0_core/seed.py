@@ -21,10 +21,11 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ace0_core.console import CONSOLE
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import Intrinsics, invert_pose
-from ace0_core.matching import KeypointMatcher, global_descriptors, relative_pose
+from ace0_core.common.console import CONSOLE
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import invert_pose
+from ace0_core.sfm.triangulation import triangulate_pair
+from ace0_core.sfm.matching import KeypointMatcher, global_descriptors, relative_pose
 
 # The seed's depths are scaled to this median (scene units), so the mapping's absolute
 # thresholds (0.1 minimum depth) mean the same in every reconstruction.
@@ -85,19 +86,6 @@ class MonocularDepthPrior(DepthPrior):
         return SeedPrior([seed], np.eye(4)[None], {seed: depth})
 
 
-def triangulate(x1: np.ndarray, x2: np.ndarray, k1: Intrinsics, k2: Intrinsics, w2c2: np.ndarray) -> np.ndarray:
-    """Linear triangulation of pixel pairs (M, 2) with camera 1 at the origin -> points (M, 3)."""
-    p1 = k1.matrix @ np.eye(4)[:3]
-    p2 = k2.matrix @ w2c2[:3]
-    a = np.stack([
-        x1[:, 0:1] * p1[2] - p1[0], x1[:, 1:2] * p1[2] - p1[1],
-        x2[:, 0:1] * p2[2] - p2[0], x2[:, 1:2] * p2[2] - p2[1],
-    ], axis=1)  # (M, 4, 4)
-    _, _, vt = np.linalg.svd(a)
-    h = vt[:, -1]
-    return h[:, :3] / h[:, 3:4]
-
-
 def _splat_depth(shape: tuple[int, int], pixels: np.ndarray, depths: np.ndarray, radius: int) -> np.ndarray:
     """Sparse depths at pixels -> (H, W) map with each depth on a small disc, NaN elsewhere."""
     depth = np.full(shape, np.nan, dtype=np.float32)
@@ -128,7 +116,7 @@ class TwoViewPrior(DepthPrior):
         w2c2, inl, i1, i2 = got
         x1, x2 = self.matcher.pixels(images, seed, i1), self.matcher.pixels(images, other, i2)
         k1, k2 = images.intrinsics(seed), images.intrinsics(other)
-        pts = triangulate(x1[inl], x2[inl], k1, k2, w2c2)
+        pts = triangulate_pair(x1[inl], x2[inl], k1, k2, w2c2)
         z1 = pts[:, 2]
         z2 = (pts @ w2c2[:3, :3].T + w2c2[:3, 3])[:, 2]
         c2 = invert_pose(w2c2)[:3, 3]

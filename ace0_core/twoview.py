@@ -2,11 +2,10 @@
 
 An image the map has not been trained on is registered from the head's predictions for its
 pixels: where it sees the scene from a new side, those are extrapolations, and RANSAC-PnP can
-place it near the mapped views with many inliers. On templering (an orbit, narrow field of view)
-the seed model registered views 2-4 frames from the seed pair 7-25 deg off with 570-1380
-inliers, and mapping baked that in: the arc came out compressed towards the seed. The relative
-rotation of a calibrated two-view pose (keypoint matches, poselib RANSAC) to the most similar
-mapped image was 0.5-2.3 deg off for the same views (240-1180 inliers).
+place it near the mapped views with many inliers; mapping then bakes that in (on an orbit, the
+arc comes out compressed towards the seed). The relative rotation of a calibrated two-view pose
+(keypoint matches, poselib RANSAC) to the most similar mapped image extrapolates nothing, so it
+stays accurate for such views.
 
 So each new registration is compared with that two-view rotation. Where they disagree by more
 than `max_rotation_deg` and the pair has `min_inliers` verified matches, the two-view rotation
@@ -21,10 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import Intrinsics, invert_pose, make_pose, project, rotation_angle_deg
-from ace0_core.head import SceneCoordinateHead
-from ace0_core.matching import KeypointMatcher, descriptor_similarity, relative_pose
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import Intrinsics, invert_pose, make_pose, project, rotation_angle_deg
+from ace0_core.scr.head import SceneCoordinateHead
+from ace0_core.sfm.matching import KeypointMatcher, descriptor_similarity, relative_pose
 
 
 @dataclass(frozen=True)
@@ -34,8 +33,8 @@ class TwoViewCheckConfig:
     min_inliers: int = 200
     """The pair needs this many verified keypoint matches (of 2048 keypoints) to overrule ACE0."""
     max_rotation_deg: float = 3.0
-    """A larger disagreement between ACE0's and the two-view relative rotation is corrected (the
-    two-view rotations of templering's views above were within 2.3 deg)."""
+    """A larger disagreement between ACE0's and the two-view relative rotation is corrected (a margin
+    over the two-view rotation's own error)."""
     epipolar_px: float = 2.0
     """Epipolar threshold of the two-view RANSAC (network pixels)."""
     reprojection_px: float = 10.0

@@ -21,12 +21,13 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from ace0_core.console import progress_bar
-from ace0_core.errors import Ace0Error
-from ace0_core.geometry import Intrinsics
-from ace0_core.images import read_image
-from ace0_core.io import PosedFrame, atomic_write_bytes, write_colmap_model, write_transforms
-from ace0_core.result import TRANSFORMS_FILE, Reconstruction
+from ace0_core.common.console import progress_bar
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.geometry import Intrinsics
+from ace0_core.io.images import read_image
+from ace0_core.io.poses import PosedFrame, write_colmap_model, write_transforms
+from ace0_core.io.files import atomic_write_bytes
+from ace0_core.io.result import TRANSFORMS_FILE, Reconstruction
 
 IMAGES_FOLDER = "images"
 COLMAP_MODEL_FOLDER = Path("colmap") / "sparse" / "0"

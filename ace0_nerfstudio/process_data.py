@@ -9,6 +9,7 @@ run exactly as nerfstudio runs them, plus `ace0`. The same entry point is instal
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -16,20 +17,20 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Optional, Union
+from typing import Union
 
 import numpy as np
-import torch
 import tyro
 from nerfstudio.scripts import process_data as nerfstudio_process_data
 from nerfstudio.utils.rich_utils import CONSOLE as NERFSTUDIO_CONSOLE
 from typing_extensions import Annotated
 
-from ace0_core.console import CONSOLE
-from ace0_core.errors import Ace0Error, exit_on_user_error
-from ace0_core.images import list_images, load_image_collection
-from ace0_core.io import read_poses
-from ace0_core.result import POINT_CLOUD_FILE, Reconstruction
+from ace0_core.common.console import CONSOLE
+from ace0_core.common.errors import Ace0Error, exit_on_user_error
+from ace0_core.io.images import list_images, load_image_collection
+from ace0_core.io.poses import read_poses
+from ace0_core.io.result import POINT_CLOUD_FILE, Reconstruction
+from ace0_core.reconstruct import ReconstructionConfig, StartOptions, run_reconstruction
 from ace0_nerfstudio.dataset import COLMAP_MODEL_FOLDER, training_frames, write_colmap_export, write_nerfstudio_dataset
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mts")
@@ -40,10 +41,6 @@ ENGINE_FOLDER = "ace0"
 
 VIDEO_FRAMES_FOLDER = "video_frames"
 """Frames extracted from a video, inside the output folder."""
-
-
-def _default_device() -> str:
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 @dataclass
@@ -59,42 +56,14 @@ class ProcessAce0:
     """Folder of images (not searched recursively), or a video file to extract frames from at --fps."""
     output_dir: Path
     """New or empty folder for the dataset; train on it with `ns-train nerfacto --data OUTPUT_DIR`."""
-    preset: Optional[Literal["cpu", "paper"]] = None
-    """Training budget: "paper" follows the ACE0 paper (for a GPU), "cpu" is shorter; default: paper on cuda, else cpu."""
-    focal: Optional[float] = None
-    """Initial focal length in pixels of the original images; default: estimated from image pairs, or 70% of the image diagonal where they disagree."""
-    fixed_focal: bool = False
-    """Keep the focal length as given (or the default) instead of refining it."""
-    polish: bool = True
-    """After ACE0, bundle-adjust the poses and focal on SIFT keypoint tracks (not in the paper; --no-polish keeps ACE0's own poses)."""
-    polish_register: bool = True
-    """The polish also poses the images ACE0 left unregistered, by PnP on its tracks' points, adjusted with the rest (not in the paper; --no-polish-register leaves them out)."""
-    refine_poses: Optional[bool] = None
-    """Train ACE0's pose refiner MLP jointly with the map (default: only with --refine-only; elsewhere it bent the two-view-checked registrations of an orbit)."""
-    two_view_check: bool = True
-    """Compare each new registration with a two-view relative pose (keypoint matches) to its most similar mapped image and take the two-view rotation where they disagree by more than 3 deg (not in the paper; --no-two-view-check keeps ACE0's registrations)."""
-    max_num_images: Optional[int] = None
-    """Reconstruct at most this many of the images; default: all."""
-    device: str = field(default_factory=_default_device)
-    """Torch device for the reconstruction, e.g. cuda, cuda:1 or cpu."""
-    seed: int = 0
-    """Random seed; a run is repeatable for one seed and device."""
-    resume: bool = False
-    """Continue an interrupted run in OUTPUT_DIR (which may then be non-empty)."""
-    overwrite: bool = False
-    """Write into a non-empty OUTPUT_DIR, replacing the files of an earlier run; other files are kept."""
+    engine: Annotated[ReconstructionConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=ReconstructionConfig)
+    start: Annotated[StartOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=StartOptions)
     num_downscales: int = 3
     """Number of halved copies of the images: 3 writes images_2, images_4 and images_8."""
     keep_unreliable: bool = False
     """Also train on registered frames below the reliable confidence (left out by default)."""
-    init_from: Optional[Path] = None
-    """Given poses and intrinsics: a COLMAP sparse model folder (e.g. sparse/0) or a transforms.json. They are kept as given (the map's anchors) and the images it lacks are registered onto them."""
-    refine_only: bool = False
-    """With --init-from: refine its poses and focal instead of keeping them, adding no other images."""
     colmap_export: bool = False
     """Also write the result as a COLMAP sparse model in OUTPUT_DIR/colmap/sparse/0."""
-    skip_corrupt: bool = False
-    """Leave out images that cannot be decoded, with a warning, instead of stopping."""
     fps: float = 2.0
     """Frames per second extracted from a video --data."""
 
@@ -102,34 +71,19 @@ class ProcessAce0:
         """Validate every input, reconstruct, then write the dataset and print a summary."""
         start = time.perf_counter()
         is_video, posed_names = self._check_inputs()
-        from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
-
         output_dir = self.output_dir
         images: Path | list[Path] = (
             extract_video_frames(self.data, output_dir / VIDEO_FRAMES_FOLDER, self.fps) if is_video else self.data
         )
         image_names = {path.name for path in list_images(images)}
         if posed_names is not None and not posed_names & image_names:
-            raise Ace0Error(f"--init-from {self.init_from} poses none of the {len(image_names)} images of --data: image file names must match")
-        if self.skip_corrupt:
+            raise Ace0Error(f"--init-from {self.start.init_from} poses none of the {len(image_names)} images of --data: image file names must match")
+        if self.engine.skip_corrupt:
             images = list(load_image_collection(images, skip_corrupt=True).paths)
 
-        config = ReconstructionConfig(
-            preset=self.preset or ("paper" if self.device.startswith("cuda") else "cpu"),
-            focal=self.focal,
-            fixed_focal=self.fixed_focal,
-            polish=self.polish,
-            polish_register=self.polish_register,
-            two_view_check=self.two_view_check,
-            refine_poses=self.refine_poses,
-            max_images=self.max_num_images,
-            device=self.device,
-            seed=self.seed,
-        )
         engine_dir = output_dir / ENGINE_FOLDER
         reconstruction = run_reconstruction(
-            images, engine_dir, config, init_from=self.init_from, refine_only=self.refine_only,
-            resume=self.resume, overwrite=self.overwrite,
+            images, engine_dir, self.engine, **dataclasses.asdict(self.start),
         )
 
         ply = engine_dir / POINT_CLOUD_FILE
@@ -144,16 +98,13 @@ class ProcessAce0:
 
         Returns whether --data is a video, and the image names --init-from poses (if given).
         """
-        if self.resume and self.overwrite:
-            raise Ace0Error("--resume and --overwrite exclude each other: resume continues the run in OUTPUT_DIR, overwrite starts it again")
-        if self.refine_only and self.init_from is None:
-            raise Ace0Error("--refine-only needs --init-from: pass the COLMAP model or transforms.json whose poses to refine")
+        self.start.check()
         if self.num_downscales < 0:
             raise Ace0Error(f"--num-downscales {self.num_downscales} is negative: pass 0 for no downscaled copies")
-        if self.max_num_images is not None and self.max_num_images < 2:
-            raise Ace0Error(f"--max-num-images {self.max_num_images} is below 2: a reconstruction needs at least two images")
-        if self.focal is not None and not self.focal > 0:
-            raise Ace0Error(f"--focal {self.focal} is not positive: pass a focal length in pixels, or leave it out")
+        if self.engine.max_images is not None and self.engine.max_images < 2:
+            raise Ace0Error(f"--max-images {self.engine.max_images} is below 2: a reconstruction needs at least two images")
+        if self.engine.focal is not None and not self.engine.focal > 0:
+            raise Ace0Error(f"--focal {self.engine.focal} is not positive: pass a focal length in pixels, or leave it out")
         if not self.fps > 0:
             raise Ace0Error(f"--fps {self.fps} is not positive: pass the number of frames to extract per second of video")
 
@@ -164,12 +115,12 @@ class ProcessAce0:
             raise Ace0Error(f"--data {self.data} is neither a folder of images nor a video ({', '.join(VIDEO_EXTENSIONS)})")
         if not is_video:
             list_images(self.data)
-        posed_names = None if self.init_from is None else {frame.name for frame in read_poses(self.init_from)}
+        posed_names = None if self.start.init_from is None else {frame.name for frame in read_poses(self.start.init_from)}
 
         out = self.output_dir
         if out.exists() and not out.is_dir():
             raise Ace0Error(f"--output-dir {out} is a file: pass a new or empty folder")
-        if out.is_dir() and any(out.iterdir()) and not (self.resume or self.overwrite):
+        if out.is_dir() and any(out.iterdir()) and not (self.start.resume or self.start.overwrite):
             raise Ace0Error(f"--output-dir {out} is not empty: pass a new or empty folder, --overwrite to write over it, or --resume to continue its run")
         return is_video, posed_names
 
@@ -180,7 +131,7 @@ class ProcessAce0:
         focal = f"{focals[0]} px" if len(focals) == 1 else f"{focals[0]} to {focals[-1]} px"
         out = self.output_dir
         downscales = ", ".join(f"images_{2**level}" for level in range(1, self.num_downscales + 1))
-        cpu_flag = "" if self.device.startswith("cuda") else " --machine.device-type cpu"
+        cpu_flag = "" if self.engine.device.startswith("cuda") else " --machine.device-type cpu"
 
         CONSOLE.rule("[bold green]:tada: ACE0 reconstruction done :tada:")
         CONSOLE.print(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ace0_core.evaluation import PoseMetrics, Similarity, evaluate_poses
+from ace0_core.common.evaluation import PoseMetrics, Similarity, evaluate_poses
 
 
 def pose_accuracy(estimate: dict[str, np.ndarray], reference: dict[str, np.ndarray],

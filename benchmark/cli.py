@@ -20,13 +20,14 @@ import torch
 import tyro
 from rich.table import Table
 
-from ace0_core.cli import default_device
-from ace0_core.console import CONSOLE, progress_bar
-from ace0_core.errors import Ace0Error, exit_on_user_error
-from ace0_core.io import atomic_write_text
+from ace0_core.common.device import default_device
+from ace0_core.common.console import CONSOLE, progress_bar
+from ace0_core.common.errors import Ace0Error, exit_on_user_error
+from ace0_core.io.files import atomic_write_text
 
 from benchmark.accuracy import pose_accuracy
-from benchmark.methods import Method, make_methods, run_method
+from benchmark.methods import Method, run_method
+from benchmark.registry import make_methods
 from benchmark.nerf import PRESETS, NerfPreset, run_view_synthesis
 from benchmark.report import PLOTS, RESULTS_MD, plot_trajectory, write_report
 from benchmark.scenes import Scene, load_scene

@@ -12,7 +12,9 @@ observes; every registered image is reliable.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,9 +22,10 @@ from typing import Iterator
 
 import pycolmap
 
-from ace0_core.io import read_colmap_model
+from ace0_core.common.errors import Ace0Error
+from ace0_core.io.poses import read_colmap_model
 
-from benchmark.methods import MethodResult
+from benchmark.methods import MethodResult, reconstruction_result
 from benchmark.scenes import Scene
 
 SEED = 0
@@ -92,3 +95,37 @@ def _quiet_colmap() -> Iterator[None]:
         yield
     finally:
         pycolmap.logging.minloglevel = before
+
+
+@dataclass
+class SparseColmapAce0Method:
+    """The paper's "Sparse COLMAP + ACE0": COLMAP on every `every`-th image (by sorted name), then
+    ACE0 `--init-from` that model with all images (the model's poses and focal kept as anchors)."""
+
+    device: str
+    """Torch device of the engine."""
+    every: int = 3
+    """COLMAP sees every this-many-th image."""
+    name: str = "sparse-colmap-ace0"
+
+    def settings(self) -> dict:
+        return {"device": self.device, "every": self.every}
+
+    def run(self, scene: Scene, workdir: Path) -> MethodResult:
+        from ace0_core.checkpoint import STATE_DIR
+        from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
+
+        subset = dataclasses.replace(scene, images=scene.images[:: self.every])
+        start = time.perf_counter()
+        sparse = ColmapMethod("colmap", fast=False).run(subset, workdir / "sparse_colmap")
+        colmap_s = time.perf_counter() - start
+        if len(sparse.poses) < 2:
+            raise Ace0Error(f"scene {scene.name}: COLMAP posed {len(sparse.poses)} of its {len(subset.images)} "
+                            f"images (every {self.every}th), too few to start ACE0 from")
+        output = workdir / "reconstruction"
+        resumed = (output / STATE_DIR).is_dir()
+        rec = run_reconstruction(scene.images, output, ReconstructionConfig(device=self.device),
+                                 init_from=Path(sparse.details["model"]), resume=True)
+        return reconstruction_result(self.name, rec, {
+            "resumed": resumed, "colmap_images": len(subset.images), "colmap_posed": len(sparse.poses),
+            "colmap_seconds": colmap_s})

@@ -9,18 +9,17 @@ writes lives beside it in that folder.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from ace0_core.errors import Ace0Error
-from ace0_core.geometry import Intrinsics
-from ace0_core.io import atomic_write_text
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.geometry import Intrinsics
+from ace0_core.io.files import atomic_write_text
 
 from benchmark.scenes import Scene
 
@@ -144,44 +143,10 @@ class Ace0Method:
         resumed = (output / STATE_DIR).is_dir()
         config = ReconstructionConfig(device=self.device, depth_prior=self.depth_prior, polish=self.polish)
         rec = run_reconstruction(scene.images, output, config, resume=True)
-        return _reconstruction_result(self.name, rec, {"resumed": resumed})
+        return reconstruction_result(self.name, rec, {"resumed": resumed})
 
 
-@dataclass
-class SparseColmapAce0Method:
-    """The paper's "Sparse COLMAP + ACE0": COLMAP on every `every`-th image (by sorted name), then
-    ACE0 `--init-from` that model with all images (the model's poses and focal kept as anchors)."""
-
-    device: str
-    """Torch device of the engine."""
-    every: int = 3
-    """COLMAP sees every this-many-th image."""
-    name: str = "sparse-colmap-ace0"
-
-    def settings(self) -> dict:
-        return {"device": self.device, "every": self.every}
-
-    def run(self, scene: Scene, workdir: Path) -> MethodResult:
-        from ace0_core.checkpoint import STATE_DIR
-        from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
-
-        subset = dataclasses.replace(scene, images=scene.images[:: self.every])
-        start = time.perf_counter()
-        sparse = _colmap("colmap", fast=False).run(subset, workdir / "sparse_colmap")
-        colmap_s = time.perf_counter() - start
-        if len(sparse.poses) < 2:
-            raise Ace0Error(f"scene {scene.name}: COLMAP posed {len(sparse.poses)} of its {len(subset.images)} "
-                            f"images (every {self.every}th), too few to start ACE0 from")
-        output = workdir / "reconstruction"
-        resumed = (output / STATE_DIR).is_dir()
-        rec = run_reconstruction(scene.images, output, ReconstructionConfig(device=self.device),
-                                 init_from=Path(sparse.details["model"]), resume=True)
-        return _reconstruction_result(self.name, rec, {
-            "resumed": resumed, "colmap_images": len(subset.images), "colmap_posed": len(sparse.poses),
-            "colmap_seconds": colmap_s})
-
-
-def _reconstruction_result(name: str, rec, details: dict) -> MethodResult:
+def reconstruction_result(name: str, rec, details: dict) -> MethodResult:
     """An ACE0 `Reconstruction` as a method result."""
     posed = [i for i in range(len(rec)) if rec.registered[i]]
     return MethodResult(
@@ -192,31 +157,3 @@ def _reconstruction_result(name: str, rec, details: dict) -> MethodResult:
         confidence={rec.names[i]: float(rec.confidence[i]) for i in posed},
         details={"reliable": int(rec.reliable.sum()), "rounds": len(rec.rounds), **details},
     )
-
-
-def _colmap(name: str, fast: bool) -> Method:
-    from benchmark.colmap import ColmapMethod  # colmap.py builds on this module
-
-    return ColmapMethod(name, fast)
-
-
-METHODS: dict[str, Callable[[str], Method]] = {
-    "ace0": lambda device: Ace0Method(device),
-    "ace0-constant-depth": lambda device: Ace0Method(device, "ace0-constant-depth", "constant"),
-    "ace0-no-polish": lambda device: Ace0Method(device, "ace0-no-polish", polish=False),
-    "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
-    "colmap": lambda device: _colmap("colmap", fast=False),
-    "colmap-fast": lambda device: _colmap("colmap-fast", fast=True),
-    "reference": lambda device: ReferenceMethod(),
-}
-"""Method name -> its constructor, given the torch device for the methods that use one."""
-
-
-def make_methods(names: list[str] | tuple[str, ...], device: str) -> list[Method]:
-    """The methods of `names`, in that order; an unknown name is a one-line error."""
-    unknown = [name for name in names if name not in METHODS]
-    if unknown:
-        raise Ace0Error(f"unknown method {unknown[0]!r}: choose from {', '.join(METHODS)}")
-    if len(set(names)) != len(names):
-        raise Ace0Error("a method is named twice in --methods: name each once")
-    return [METHODS[name](device) for name in names]

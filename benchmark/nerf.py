@@ -42,9 +42,10 @@ import numpy as np
 import torch
 from PIL import Image
 
-from ace0_core.geometry import Intrinsics, c2w_to_nerfstudio
-from ace0_core.images import read_image
-from ace0_core.io import PosedFrame, atomic_write_bytes, atomic_write_text, write_transforms
+from ace0_core.common.geometry import Intrinsics, c2w_to_nerfstudio
+from ace0_core.io.images import read_image
+from ace0_core.io.poses import PosedFrame, write_transforms
+from ace0_core.io.files import atomic_write_bytes, atomic_write_text
 
 from benchmark.methods import RESULT_FILE, MethodResult
 from benchmark.scenes import Scene
@@ -79,10 +80,9 @@ PRESETS: dict[str, NerfPreset | None] = {
     "none": None,
     "paper": NerfPreset("paper", iterations=30000, rays_per_batch=4096, max_side=640, device="cuda"),
     # Nerfacto with a quarter of its samples per ray (64/32 proposal, 24 NeRF) and an 8-level
-    # 2^15 hash grid up to 512, at 1024 rays per batch and 320 px, on one thread: 2.5 it/s on
-    # the 2-core dev machine (fox), so 3000 iterations take 20 min and fox's 7 test renders 2 min.
-    # One thread: two gained 10% on idle cores (0.43 -> 0.39 s/it) but, with other jobs on
-    # the cores, spun: 0.54 -> 4.1 s/it at load 7.
+    # 2^15 hash grid up to 512, at 1024 rays per batch and 320 px, on one thread: sized for a
+    # 2-core machine. One thread: a second gains little on idle cores and, with other jobs on
+    # the cores, slows training many times over.
     "cpu-quick": NerfPreset(
         "cpu-quick", iterations=3000, rays_per_batch=1024, max_side=320, device="cpu",
         model={"num_proposal_samples_per_ray": (64, 32), "num_nerf_samples_per_ray": 24,

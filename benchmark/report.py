@@ -20,9 +20,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 import numpy as np  # noqa: E402
 
-from ace0_core.evaluation import PoseMetrics  # noqa: E402
-from ace0_core.geometry import camera_centers  # noqa: E402
-from ace0_core.io import atomic_write_bytes, atomic_write_text  # noqa: E402
+from ace0_core.common.evaluation import PoseMetrics  # noqa: E402
+from ace0_core.common.geometry import camera_centers  # noqa: E402
+from ace0_core.io.files import atomic_write_bytes, atomic_write_text  # noqa: E402
 
 RESULTS_JSON = "results.json"
 RESULTS_MD = "results.md"

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ace0_core.errors import Ace0Error
-from ace0_core.images import list_images
-from ace0_core.io import PosedFrame, read_transforms
+from ace0_core.common.errors import Ace0Error
+from ace0_core.io.images import list_images
+from ace0_core.io.poses import PosedFrame, read_transforms
 
 REFERENCE_FILE = "reference.json"
 SPLIT_FILE = "split.json"

@@ -18,13 +18,13 @@ from typing import Literal
 
 import tyro
 
-from ace0_core.console import CONSOLE
-from ace0_core.errors import exit_on_user_error
-from ace0_core.evaluation import evaluate_poses
-from ace0_core.images import load_image_collection, with_cameras
-from ace0_core.io import read_transforms
+from ace0_core.common.console import CONSOLE
+from ace0_core.common.errors import exit_on_user_error
+from ace0_core.common.evaluation import evaluate_poses
+from ace0_core.io.images import load_image_collection, with_cameras
+from ace0_core.io.poses import read_transforms
 from ace0_core.presets import PRESETS
-from ace0_core.relocalizer import map_scene, relocalize
+from ace0_core.scr.relocalizer import map_scene, relocalize
 
 
 def run_scene(scene: Path, preset: str, device: str = "cpu") -> dict:

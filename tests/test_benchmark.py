@@ -19,13 +19,13 @@ import pytest
 import torch
 from PIL import Image
 
-from ace0_core.errors import Ace0Error
-from ace0_core.evaluation import Similarity
-from ace0_core.geometry import c2w_to_nerfstudio, make_pose, quaternion_to_rotation
-from ace0_core.io import PosedFrame, write_transforms
-from ace0_core.synthetic import make_scene, write_scene_folder
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.evaluation import Similarity
+from ace0_core.common.geometry import c2w_to_nerfstudio, make_pose, quaternion_to_rotation
+from ace0_core.io.poses import PosedFrame, write_transforms
+from benchmark.synthetic import make_scene, write_scene_folder
 
-from benchmark import cli, methods
+from benchmark import cli, registry
 from benchmark.accuracy import pose_accuracy
 from benchmark.methods import MethodResult, ReferenceMethod, run_method
 from benchmark.nerf import PRESETS, nerf_frames, normalisation, resized_images, run_view_synthesis
@@ -213,7 +213,7 @@ def test_too_few_posed_frames_count_as_all_failed(scene):
 def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_path, monkeypatch):
     """The ace0 plug-in against a stand-in engine: only registered images are posed."""
     import ace0_core.reconstruct as reconstruct
-    from ace0_core.result import Reconstruction
+    from ace0_core.io.result import Reconstruction
 
     calls = []
     truth = scene.reference_poses
@@ -228,7 +228,7 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
             registered=registered, reliable=registered & (np.arange(n) > 4), joined_round=np.zeros(n, int))
 
     monkeypatch.setattr(reconstruct, "run_reconstruction", run_reconstruction)
-    result, _ = run_method(methods.METHODS["ace0"]("cpu"), scene, tmp_path / "ace0")
+    result, _ = run_method(registry.METHODS["ace0"]("cpu"), scene, tmp_path / "ace0")
     ((images, output, config, resume),) = calls
     assert images == scene.images and output == tmp_path / "ace0" / "reconstruction" and resume
     assert config == reconstruct.ReconstructionConfig(device="cpu")
@@ -236,10 +236,10 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     assert [n for n, ok in result.reliable.items() if ok] == names(range(5, NUM_IMAGES))
     assert result.confidence["frame_003.png"] == 300.0 and result.details["reliable"] == NUM_IMAGES - 5
 
-    constant, _ = run_method(methods.METHODS["ace0-constant-depth"]("cpu"), scene, tmp_path / "constant")
+    constant, _ = run_method(registry.METHODS["ace0-constant-depth"]("cpu"), scene, tmp_path / "constant")
     assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", depth_prior="constant")
     assert constant.method == "ace0-constant-depth" and sorted(constant.poses) == sorted(result.poses)
-    unpolished, _ = run_method(methods.METHODS["ace0-no-polish"]("cpu"), scene, tmp_path / "unpolished")
+    unpolished, _ = run_method(registry.METHODS["ace0-no-polish"]("cpu"), scene, tmp_path / "unpolished")
     assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", polish=False)
     assert unpolished.method == "ace0-no-polish"
 
@@ -247,8 +247,8 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
 def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, tmp_path, monkeypatch):
     """COLMAP runs on the subset only; ACE0 (a stand-in here) gets all images and that model."""
     import ace0_core.reconstruct as reconstruct
-    from ace0_core.io import read_poses
-    from ace0_core.result import Reconstruction
+    from ace0_core.io.poses import read_poses
+    from ace0_core.io.result import Reconstruction
 
     calls = []
     truth = scene.reference_poses
@@ -262,7 +262,7 @@ def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, 
                               registered=np.ones(n, bool), reliable=np.ones(n, bool), joined_round=np.zeros(n, int))
 
     monkeypatch.setattr(reconstruct, "run_reconstruction", run_reconstruction)
-    result, _ = run_method(methods.METHODS["sparse-colmap-ace0"]("cpu"), scene, tmp_path / "sparse")
+    result, _ = run_method(registry.METHODS["sparse-colmap-ace0"]("cpu"), scene, tmp_path / "sparse")
     ((images, init_from, given),) = calls
     assert images == scene.images
     assert {f.name for f in given} <= set(scene.names[::3]) and len(given) >= 2
@@ -274,7 +274,7 @@ def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, 
 
 
 def test_colmap_poses_the_scene(scene, tmp_path):
-    result, _ = run_method(methods.METHODS["colmap-fast"]("cpu"), scene, tmp_path / "colmap-fast")
+    result, _ = run_method(registry.METHODS["colmap-fast"]("cpu"), scene, tmp_path / "colmap-fast")
     assert len(result.poses) >= NUM_IMAGES - 2 and all(result.reliable.values())
     assert result.details["models"] >= 1 and result.details["model_sizes"][0] == len(result.poses)
     assert min(result.confidence.values()) > 0  # observed 3D points per image
@@ -286,7 +286,7 @@ def test_colmap_poses_the_scene(scene, tmp_path):
 # --- the command ------------------------------------------------------------------------------
 
 def test_benchmark_writes_the_report_and_skips_finished_work(scene_folder, tmp_path, monkeypatch):
-    monkeypatch.setitem(methods.METHODS, "perturbed", lambda device: PerturbedMethod())
+    monkeypatch.setitem(registry.METHODS, "perturbed", lambda device: PerturbedMethod())
     PerturbedMethod.calls.clear()
     config = cli.BenchmarkConfig(scenes=(scene_folder,), output=tmp_path / "out", methods=("reference", "perturbed"))
     results = cli.run_benchmark(config)

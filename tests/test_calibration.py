@@ -1,17 +1,17 @@
-"""Focal self-calibration from image pairs (ace0_core.calibration)."""
+"""Focal self-calibration from image pairs (ace0_core.sfm.calibration)."""
 
 import itertools
 
 import numpy as np
 import pytest
 
-from ace0_core.calibration import CalibrationConfig, MultiViewConfig, cluster_focal, pair_focal, self_calibrate
-from ace0_core.encoder import make_encoder
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import Intrinsics, default_focal, project
-from ace0_core.images import load_image_collection
-from ace0_core.matching import KeypointMatcher, SiftMatcher
-from ace0_core.synthetic import look_at, make_scene, write_scene_folder
+from ace0_core.sfm.calibration import CalibrationConfig, MultiViewConfig, cluster_focal, pair_focal, self_calibrate
+from ace0_core.common.encoder import make_encoder
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import Intrinsics, default_focal, project
+from ace0_core.io.images import load_image_collection
+from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
+from benchmark.synthetic import look_at, make_scene, write_scene_folder
 
 
 def _two_views(focal: float, rng: np.random.Generator, noise_px: float = 0.3, outliers: float = 0.3):
@@ -63,7 +63,7 @@ def orbit_images(tmp_path_factory):
 
 
 def _disagreeing_pairs(monkeypatch):
-    import ace0_core.calibration as calibration
+    import ace0_core.sfm.calibration as calibration
 
     focals = itertools.cycle([150.0, 400.0, 900.0, 250.0, 1500.0])
     monkeypatch.setattr(calibration, "pair_focal", lambda *args: next(focals))
@@ -98,7 +98,7 @@ def test_the_sweep_scores_the_true_focal_best(orbit_images):
 
 @pytest.mark.parametrize("depth, expected", [(1.0, 600.0), (0.01, None)])
 def test_the_sweep_interpolates_a_clear_minimum_and_rejects_a_flat_score(orbit_images, monkeypatch, depth, expected):
-    import ace0_core.calibration as calibration
+    import ace0_core.sfm.calibration as calibration
 
     # Score of each grid focal: a bowl in log focal around 600 px, deep or nearly flat.
     monkeypatch.setattr(calibration, "_reconstruct_at",

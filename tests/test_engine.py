@@ -6,19 +6,19 @@ import numpy as np
 import pytest
 import torch
 
-from ace0_core.encoder import make_encoder
-from ace0_core.errors import Ace0Error
-from ace0_core.evaluation import evaluate_poses
-from ace0_core.images import load_image_collection, with_cameras
+from ace0_core.common.encoder import make_encoder
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.evaluation import evaluate_poses
+from ace0_core.io.images import load_image_collection, with_cameras
 from ace0_core.presets import PRESETS
-from ace0_core.relocalizer import SceneModel, map_scene, relocalize
-from ace0_core.synthetic import make_scene, write_scene_folder
+from ace0_core.scr.relocalizer import SceneModel, map_scene, relocalize
+from benchmark.synthetic import make_scene, write_scene_folder
 
 
 @pytest.fixture(scope="module")
 def scene_dir(tmp_path_factory):
-    # 640 x 480: the spec's network resolution (4800 feature cells per image). At 320 x 240 the
-    # same mapping registers the held-out views with centre errors of 2-3% (30% within 2deg/2%).
+    # 640 x 480: the spec's network resolution (4800 feature cells per image); at a smaller size
+    # the held-out views' centre errors miss the 2deg/2% bar below.
     scene = make_scene(40, 640, 480, trajectory="orbit", seed=0, arc_deg=180)
     folder = write_scene_folder(scene, tmp_path_factory.mktemp("engine") / "scene")
     return scene, folder
@@ -44,8 +44,7 @@ def test_supervised_relocalization_of_held_out_frames(trained):
     metrics = evaluate_poses({n: reg.poses[i] for i, n in enumerate(query.names)},
                              {n: poses[n] for n in query.names})
     print(metrics.summary())
-    # Measured (seed 0, 1 and 2 threads): 20/20 registered, median 0.13-0.14 deg, centre 0.51-0.52%,
-    # 95-100% within 2deg/2%.
+    # The bars leave a margin for other seeds and thread counts.
     assert reg.registered.mean() >= 0.9
     assert metrics.share_2deg_2pct >= 0.9
     assert metrics.median_rotation_deg < 1.0
@@ -102,8 +101,8 @@ def test_encoder_is_frozen_and_gives_unit_features():
 
 @pytest.mark.parametrize("max_points", [100_000, 1000])
 def test_ransac_on_a_subset_counts_inliers_over_all_correspondences(max_points):
-    from ace0_core.geometry import Intrinsics, make_pose, project, rotation_angle_deg
-    from ace0_core.registration import RegistrationConfig, solve_pose
+    from ace0_core.common.geometry import Intrinsics, make_pose, project, rotation_angle_deg
+    from ace0_core.scr.registration import RegistrationConfig, solve_pose
 
     rng = np.random.default_rng(3)
     k = Intrinsics.centered(500.0, 640, 480)
@@ -128,7 +127,7 @@ def test_ransac_on_a_subset_counts_inliers_over_all_correspondences(max_points):
 
 
 def test_cell_texture_is_zero_on_flat_cells_and_large_on_edges():
-    from ace0_core.encoder import cell_texture
+    from ace0_core.common.encoder import cell_texture
 
     image = np.full((16, 24, 3), 20, np.uint8)
     image[:8, 12:, :] = 200  # cell (row 0, col 1) holds a vertical edge at x = 12
@@ -142,8 +141,8 @@ def test_flat_cells_stay_out_of_ransac(trained, tmp_path, monkeypatch):
     """A view whose left half is flat black registers on its textured half; RANSAC never sees the rest."""
     from PIL import Image
 
-    import ace0_core.registration as registration
-    from ace0_core.geometry import rotation_angle_deg
+    import ace0_core.scr.registration as registration
+    from ace0_core.common.geometry import rotation_angle_deg
 
     scene, train, query, model, result, poses = trained
     name = query.names[3]

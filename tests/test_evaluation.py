@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from ace0_core.evaluation import (
+from ace0_core.common.evaluation import (
     Similarity,
     align_similarity,
     evaluate_poses,
@@ -15,7 +15,7 @@ from ace0_core.evaluation import (
     pose_errors,
     scene_size,
 )
-from ace0_core.geometry import camera_centers, make_pose, quaternion_to_rotation, rotation_angle_deg
+from ace0_core.common.geometry import camera_centers, make_pose, quaternion_to_rotation, rotation_angle_deg
 
 # rotation_angle_deg goes through arccos, whose slope at 0 turns round-off of 1e-16 into ~1e-6 deg.
 ROT_EXACT_DEG = 1e-5

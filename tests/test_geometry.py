@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ace0_core import geometry as g
+from ace0_core.common import geometry as g
 
 
 def random_poses(n, seed=0):

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from ace0_core.errors import Ace0Error
-from ace0_core.geometry import default_focal
-from ace0_core.images import list_images, load_image_collection, read_image
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.geometry import default_focal
+from ace0_core.io.images import list_images, load_image_collection, read_image
 
 EXIF_ORIENTATION = 0x0112
 
@@ -169,7 +169,7 @@ def test_corrupt_file_stops_the_scan_or_is_skipped(tmp_path, caplog):
     with pytest.raises(Ace0Error, match="c.png"):
         load_image_collection(tmp_path)
 
-    with caplog.at_level(logging.WARNING, logger="ace0_core.images"):
+    with caplog.at_level(logging.WARNING, logger="ace0_core.io.images"):
         collection = load_image_collection(tmp_path, skip_corrupt=True)
     assert collection.names == ["a.png", "b.png", "d.png"]
     assert [p.name for p in collection.skipped] == ["c.png"]

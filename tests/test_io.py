@@ -12,17 +12,10 @@ import numpy as np
 import pycolmap
 import pytest
 
-from ace0_core.errors import Ace0Error
-from ace0_core.geometry import Intrinsics, c2w_to_nerfstudio, make_pose
-from ace0_core.io import (
-    PosedFrame,
-    atomic_write_text,
-    read_colmap_model,
-    read_poses,
-    read_transforms,
-    write_colmap_model,
-    write_transforms,
-)
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.geometry import Intrinsics, c2w_to_nerfstudio, make_pose
+from ace0_core.io.poses import PosedFrame, read_colmap_model, read_poses, read_transforms, write_colmap_model, write_transforms
+from ace0_core.io.files import atomic_write_text
 
 
 def random_c2w(rng: np.random.Generator) -> np.ndarray:
@@ -145,7 +138,7 @@ def test_per_frame_intrinsics_override_the_top_level(tmp_path, caplog):
             {"file_path": "images/c.jpg", "transform_matrix": identity, "camera_angle_x": math.pi / 2},
         ],
     })
-    with caplog.at_level(logging.WARNING, logger="ace0_core.io"):
+    with caplog.at_level(logging.WARNING, logger="ace0_core.io.poses"):
         a, b, c = read_transforms(path)
     assert a.intrinsics == Intrinsics(500.0, 510.0, 320.0, 240.0, 640, 480)
     assert b.intrinsics == Intrinsics(900.0, 901.0, 641.0, 479.0, 1280, 960)
@@ -241,7 +234,7 @@ def test_colmap_text_model_with_distortion(tmp_path, caplog):
     camera = pycolmap.Camera(camera_id=1, model="OPENCV", width=640, height=480,
                              params=[500.0, 505.0, 330.0, 250.0, 0.1, -0.01, 0.001, 0.002])
     build_model(tmp_path / "text", camera, text=True)
-    with caplog.at_level(logging.WARNING, logger="ace0_core.io"):
+    with caplog.at_level(logging.WARNING, logger="ace0_core.io.poses"):
         (frame,) = read_colmap_model(tmp_path / "text")
     assert caplog.text.count("distortion") == 1
     assert frame.intrinsics == Intrinsics(500.0, 505.0, 330.0, 250.0, 640, 480)

@@ -11,7 +11,6 @@ import json
 import os
 import subprocess
 import sys
-import types
 from pathlib import Path
 
 import cv2
@@ -20,12 +19,14 @@ import pycolmap
 import pytest
 from PIL import Image
 
-from ace0_core.geometry import c2w_to_nerfstudio
-from ace0_core.images import read_image
-from ace0_core.io import read_colmap_model
-from ace0_core.result import POINT_CLOUD_FILE, Reconstruction
-from ace0_core.synthetic import make_scene
+from ace0_core.common.geometry import c2w_to_nerfstudio
+from ace0_core.io.images import read_image
+from ace0_core.io.poses import read_colmap_model
+from ace0_core.io.result import POINT_CLOUD_FILE, Reconstruction
+from benchmark.synthetic import make_scene
 from ace0_nerfstudio.dataset import write_nerfstudio_dataset
+from ace0_core.reconstruct import ReconstructionConfig
+from ace0_nerfstudio import process_data
 from ace0_nerfstudio.process_data import ProcessAce0, extract_video_frames
 
 REPO = Path(__file__).resolve().parents[1]
@@ -173,10 +174,8 @@ def test_ns_process_data_keeps_nerfstudio_subcommands():
 
 @pytest.fixture
 def fake_engine(monkeypatch, scene):
-    """A stand-in `ace0_core.reconstruct` that returns the ground truth and records its call."""
+    """A stand-in for the engine's `run_reconstruction` that returns the ground truth and records its call."""
     calls = []
-
-    from ace0_core.reconstruct import ReconstructionConfig  # the real one: the adapter's options must exist there
 
     def run_reconstruction(images, output, config, *, init_from=None, refine_only=False, resume=False, overwrite=False):
         calls.append(dict(images=images, output=output, config=config, init_from=init_from, resume=resume))
@@ -185,18 +184,17 @@ def fake_engine(monkeypatch, scene):
         write_ply(output / POINT_CLOUD_FILE, reconstruction.points, reconstruction.colors)
         return reconstruction
 
-    module = types.ModuleType("ace0_core.reconstruct")
-    module.ReconstructionConfig, module.run_reconstruction = ReconstructionConfig, run_reconstruction
-    monkeypatch.setitem(sys.modules, "ace0_core.reconstruct", module)
+    monkeypatch.setattr(process_data, "run_reconstruction", run_reconstruction)
     return calls
 
 
 def test_ace0_command_writes_dataset_and_colmap_export(scene, images_dir, tmp_path, fake_engine):
     out = tmp_path / "out"
-    ProcessAce0(data=images_dir, output_dir=out, device="cpu", max_num_images=8, colmap_export=True, polish=False).main()
+    engine = ReconstructionConfig(device="cpu", max_images=8, polish=False)
+    ProcessAce0(data=images_dir, output_dir=out, engine=engine, colmap_export=True).main()
 
     (call,) = fake_engine
-    assert call["output"] == out / "ace0" and call["config"].max_images == 8 and call["config"].preset == "cpu"
+    assert call["output"] == out / "ace0" and call["config"].max_images == 8 and call["config"].preset_name == "cpu"
     assert call["config"].polish is False
     meta = json.loads((out / "transforms.json").read_text())
     assert meta["ply_file_path"] == "ace0/point_cloud.ply", "the engine's point cloud is linked, not copied"

@@ -1,17 +1,17 @@
-"""Bundle-adjustment polish of the final poses on keypoint tracks (ace0_core.polish)."""
+"""Bundle-adjustment polish of the final poses on keypoint tracks (ace0_core.sfm.polish)."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ace0_core.encoder import make_encoder
-from ace0_core.evaluation import evaluate_poses
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import make_pose, project
-from ace0_core.images import load_image_collection
-from ace0_core.matching import SiftMatcher
-from ace0_core.polish import bundle_adjust, polish_poses
-from ace0_core.synthetic import make_scene, write_scene_folder
+from ace0_core.common.encoder import make_encoder
+from ace0_core.common.evaluation import evaluate_poses
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import make_pose, project
+from ace0_core.io.images import load_image_collection
+from ace0_core.sfm.matching import SiftMatcher
+from ace0_core.sfm.polish import bundle_adjust, polish_poses
+from benchmark.synthetic import make_scene, write_scene_folder
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +48,7 @@ def test_polish_undoes_a_smooth_distortion_of_the_poses_and_the_focal(orbit):
     print(result.message, "|", before.summary(), "->", after.summary())
     assert result.polished.all()
     assert before.median_rotation_deg > 1.5 and before.median_centre_error > 0.06
-    # Measured with SIFT tracks: 1.79 -> 0.05 deg, 8.5% -> 0.45%, focal 1.04 -> 1.0015 (XFeat's
-    # tracks: 0.25 deg, 2.5%; its keypoints sit on whole pixels).
+    # SIFT tracks, as the engine's polish uses: XFeat's keypoints sit on whole pixels.
     assert after.median_rotation_deg < before.median_rotation_deg / 3
     assert after.median_centre_error < before.median_centre_error / 2
     assert result.error_after_px < result.error_before_px / 3
@@ -74,7 +73,6 @@ def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit):
     result = bundle_adjust(start, intrinsics, track, np.array(image), np.concatenate(uv), focal_scale=1.04)
     after = _metrics(result.poses, scene)
     print(result.message, "|", after.summary())
-    # Measured: 0.19 deg, 0.66%, focal 1.003 (from 1.79 deg, 8.5%, 1.04).
     assert after.median_rotation_deg < 0.4 and after.median_centre_error < 0.015
     assert result.focal_scale == pytest.approx(1.0, abs=0.01)
 

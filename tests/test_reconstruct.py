@@ -7,15 +7,15 @@ import sys
 import numpy as np
 import pytest
 
-import ace0_core.buffer as buffer_module
+import ace0_core.scr.buffer as buffer_module
 import ace0_core.reconstruct as reconstruct_module
 from ace0_core.checkpoint import LoopState
-from ace0_core.errors import Ace0Error
-from ace0_core.evaluation import evaluate_poses
-from ace0_core.geometry import parse_pose_line
-from ace0_core.io import read_transforms
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.evaluation import evaluate_poses
+from ace0_core.common.geometry import parse_pose_line
+from ace0_core.io.poses import read_transforms
 from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
-from ace0_core.synthetic import make_scene, write_scene_folder
+from benchmark.synthetic import make_scene, write_scene_folder
 
 # Small and short: CI runs this on two CPU cores.
 QUICK = ReconstructionConfig(short_side=240, schedule_scale=0.3, buffer_passes=4, num_seeds=2, max_rounds=6)
@@ -65,8 +65,7 @@ def test_seed_trials_use_their_batch_and_share_the_buffer(reconstruction, mappin
 
 
 def test_most_frames_register_with_accurate_poses(scene, reconstruction):
-    # The issue's bar. Measured with the bundle-adjustment polish: 23/24 registered, median
-    # rotation 0.6 deg, centre 1.5% (ACE0's own poses before the polish: 3.1 deg, 23%).
+    # The issue's bar, which needs the bundle-adjustment polish (ACE0's own poses fall short).
     truth, _ = scene
     rec, _ = reconstruction
     est = {n: rec.poses[i] for i, n in enumerate(rec.names) if rec.registered[i]}
@@ -138,7 +137,7 @@ def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, mo
 @pytest.mark.parametrize("from_sweep", [False, True])
 def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_path, monkeypatch, from_sweep):
     """Pairs' focal: refined while mapping; the sweep's (weakly observed): kept, the polish refines it."""
-    from ace0_core.calibration import FocalEstimate
+    from ace0_core.sfm.calibration import FocalEstimate
 
     _, folder = scene
     ratio = 0.7
@@ -229,8 +228,8 @@ def test_cli_prints_one_line_without_traceback(tmp_path):
 
 def test_images_the_init_model_lacks_get_its_camera(scene):
     # Not the default 70%-of-diagonal guess: a new frame must be registered with the model's focal.
-    from ace0_core.geometry import Intrinsics
-    from ace0_core.io import PosedFrame
+    from ace0_core.common.geometry import Intrinsics
+    from ace0_core.io.poses import PosedFrame
     from ace0_core.reconstruct import _collection
 
     truth, folder = scene
@@ -248,7 +247,7 @@ def test_images_the_init_model_lacks_get_its_camera(scene):
 def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, tmp_path):
     # "Sparse COLMAP + ACE0": a model with the exact poses of every other frame along the path;
     # the frames it lacks are registered onto it and the loop continues.
-    from ace0_core.io import PosedFrame, write_colmap_model
+    from ace0_core.io.poses import PosedFrame, write_colmap_model
 
     truth, folder = scene
     order = np.argsort(truth.trajectory_index)
@@ -263,8 +262,8 @@ def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, t
     metrics = evaluate_poses(est, {n: truth.c2w[truth.names.index(n)] for n in new})
     print(metrics.summary())
     # The given poses are the map's anchors; the new frames are registered against a head trained
-    # on them. Measured at this scale: 12/12 registered, median 0.55 deg, 75% within 5 deg / 5%
-    # (centre errors of 2-4%: the short schedule's head is the limit, not the loop).
+    # on them. The bar is 5 deg / 5%, not 2/2: at this scale the short schedule's head, not the
+    # loop, limits the centre errors.
     assert metrics.registration_rate >= 0.9
     assert metrics.median_rotation_deg < 1.5
     assert metrics.share_5deg_5pct >= 0.5

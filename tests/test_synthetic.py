@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from ace0_core.errors import Ace0Error
-from ace0_core.geometry import camera_centers, nerfstudio_to_c2w, project
-from ace0_core.synthetic import make_scene, make_world, write_scene_folder, main
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.geometry import camera_centers, nerfstudio_to_c2w, project
+from benchmark.synthetic import make_scene, make_world, write_scene_folder, main
 
 SMALL = {"walk": dict(num_images=10, width=160, height=120, seed=1),
          "random": dict(num_images=12, width=160, height=120, seed=2)}

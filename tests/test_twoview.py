@@ -7,12 +7,12 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from ace0_core.encoder import cell_centers, make_encoder
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import Intrinsics, camera_centers, invert_pose, rotation_angle_deg
-from ace0_core.images import load_image_collection, with_cameras
-from ace0_core.matching import KeypointMatcher
-from ace0_core.synthetic import make_scene, write_scene_folder
+from ace0_core.common.encoder import cell_centers, make_encoder
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import Intrinsics, camera_centers, invert_pose, rotation_angle_deg
+from ace0_core.io.images import load_image_collection, with_cameras
+from ace0_core.sfm.matching import KeypointMatcher
+from benchmark.synthetic import make_scene, write_scene_folder
 from ace0_core.twoview import TwoViewCheckConfig, TwoViewChecker, translation_for_rotation
 
 

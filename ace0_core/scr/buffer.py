@@ -17,9 +17,9 @@ import cv2
 import numpy as np
 import torch
 
-from ace0_core.console import progress_bar
-from ace0_core.encoder import cell_centers
-from ace0_core.features import EncodedImages
+from ace0_core.common.console import progress_bar
+from ace0_core.common.encoder import cell_centers
+from ace0_core.common.features import EncodedImages
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ace0_core.geometry import Intrinsics
+from ace0_core.common.geometry import Intrinsics
 
 TRANSFORMS_FILE = "transforms.json"
 POSES_FILE = "poses.txt"
@@ -47,7 +47,9 @@ class Reconstruction:
     colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.uint8))
     """(P, 3) uint8 RGB of the points."""
     rounds: list[dict] = field(default_factory=list)
-    """Per-round statistics (registered count, iterations, seconds, focal)."""
+    """Per-stage statistics: seed trials (round 0), rounds, the refit and the polish."""
+    run: dict = field(default_factory=dict)
+    """Where it ran (device, CPU or GPU, threads, precision) and seconds per stage."""
 
     def __len__(self) -> int:
         return len(self.names)

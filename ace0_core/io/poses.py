@@ -1,7 +1,7 @@
 """Pose files in and out: nerfstudio/instant-ngp transforms.json and COLMAP sparse models.
 
 Every reader returns `PosedFrame`s in the engine's convention (camera-to-world, OpenCV axes,
-see `ace0_core.geometry`) and every writer takes them; the conversions are geometry's.
+see `ace0_core.common.geometry`) and every writer takes them; the conversions are geometry's.
 All writes are atomic (a temporary file in the same folder, then a rename), so a run that is
 interrupted never leaves a half-written pose file behind.
 """
@@ -13,15 +13,15 @@ import logging
 import math
 import os
 import shutil
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any, Sequence
 
 import numpy as np
 
-from ace0_core.errors import Ace0Error
-from ace0_core.geometry import Intrinsics, c2w_to_nerfstudio, invert_pose, nerfstudio_to_c2w, w2c_matrix_to_c2w
+from ace0_core.common.errors import Ace0Error
+from ace0_core.io.files import atomic_write_text, temporary_sibling
+from ace0_core.common.geometry import Intrinsics, c2w_to_nerfstudio, invert_pose, nerfstudio_to_c2w, w2c_matrix_to_c2w
 
 LOGGER = logging.getLogger(__name__)
 
@@ -52,34 +52,6 @@ class PosedFrame:
 def image_name(file_path: str) -> str:
     """The file name of an image path written with / or \\ separators."""
     return PurePosixPath(file_path.replace("\\", "/")).name
-
-
-# --- atomic writes --------------------------------------------------------------------------
-
-def _temporary_sibling(path: Path) -> Path:
-    """A fresh hidden name next to `path`, so that renaming it onto `path` is atomic."""
-    return path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
-
-
-def atomic_write_bytes(path: Path | str, data: bytes) -> None:
-    """Write `data` to `path` so that readers see the old file or the new one, never a part."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = _temporary_sibling(path)
-    try:
-        # os.open's mode passes through the umask, giving the permissions of a plain open().
-        with os.fdopen(os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), "wb") as file:
-            file.write(data)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
-
-
-def atomic_write_text(path: Path | str, text: str) -> None:
-    """`atomic_write_bytes` for UTF-8 text."""
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 # --- transforms.json (nerfstudio / instant-ngp) ---------------------------------------------
@@ -301,7 +273,7 @@ def write_colmap_model(
             reconstruction.add_point3D(point, pycolmap.Track(), colour)
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = _temporary_sibling(path)
+    temporary = temporary_sibling(path)
     temporary.mkdir()
     try:
         reconstruction.write(temporary)

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ace0_core.errors import Ace0Error
+from ace0_core.common.errors import Ace0Error
 
 
 class Encoder(torch.nn.Module, abc.ABC):

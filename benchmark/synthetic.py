@@ -30,8 +30,8 @@ from typing import Iterable, Optional
 import numpy as np
 from PIL import Image, ImageDraw
 
-from ace0_core.errors import Ace0Error, exit_on_user_error
-from ace0_core.geometry import Intrinsics, c2w_to_nerfstudio, default_focal, make_pose
+from ace0_core.common.errors import Ace0Error, exit_on_user_error
+from ace0_core.common.geometry import Intrinsics, c2w_to_nerfstudio, default_focal, make_pose
 
 ROOM = np.array([[-3.5, -2.8, 0.0], [3.5, 2.8, 2.8]])
 """The room's inner bounds (min, max) in metres, world z up."""
@@ -480,7 +480,7 @@ def write_scene_folder(scene: SyntheticScene, path: Path | str, subset: Optional
 
 @exit_on_user_error
 def main(argv: Optional[list[str]] = None) -> None:
-    """`python -m ace0_core.synthetic OUT ...`: render a synthetic scene into a folder."""
+    """`python -m benchmark.synthetic OUT ...`: render a synthetic scene into a folder."""
     parser = argparse.ArgumentParser(description="Render a synthetic scene with exact poses into a folder.")
     parser.add_argument("out", type=Path, help="new or empty folder to write images/ and reference.json into")
     parser.add_argument("--num-images", type=int, default=30, help="number of views")

@@ -18,10 +18,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from ace0_core.buffer import TrainingBuffer
-from ace0_core.console import progress_bar
-from ace0_core.head import SceneCoordinateHead
-from ace0_core.refiners import FocalRefiner, PoseRefiner
+from ace0_core.scr.buffer import TrainingBuffer
+from ace0_core.common.console import progress_bar
+from ace0_core.common.precision import Precision, autocast
+from ace0_core.scr.head import SceneCoordinateHead
+from ace0_core.scr.refiners import FocalRefiner, PoseRefiner
 
 
 @dataclass(frozen=True)
@@ -70,8 +71,8 @@ class MappingConfig:
     """Train the shared focal scale jointly with the head."""
     focal_lr: float = 1e-3
     """AdamW learning rate of the focal refiner."""
-    mixed_precision: bool = True
-    """bfloat16 autocast for the head (AMX/AVX-512 on CPU, tensor cores on CUDA)."""
+    precision: Precision = "fp32"
+    """The head's precision: bf16 autocast or fp32 (the loop sets it from --precision)."""
     seed: int = 0
     """Random seed of batch sampling and initialisation."""
 
@@ -79,11 +80,8 @@ class MappingConfig:
 MAPPING_PRESETS = {
     # The paper's schedule.
     "paper": MappingConfig(),
-    # A CPU schedule: same shape, 10x shorter cap (a round is 1200-2500 iterations), with a
-    # higher peak learning rate. With 3e-3, supervised mapping of a synthetic orbit (20 views,
-    # 320x240, 750 iterations) left predicted depths 33% short of the truth (triangulation
-    # through the network is slow) and registered held-out views with 65-75% within 5deg/5%
-    # over three seeds; with 1e-2, 90-100% (median rotation 1.2 -> 0.75 deg).
+    # A CPU schedule: the paper's shape with a 10x shorter cap and a higher peak learning rate,
+    # since at the paper's rate a short schedule leaves the predicted depths short of the truth.
     "cpu": MappingConfig(lr_max=1e-2, warmup_iterations=300, max_iterations=2500, cooldown_iterations=700,
                          min_iterations=500, early_stop_patience=50),
 }
@@ -163,7 +161,7 @@ def train_scene_model(
     generator = torch.Generator().manual_seed(config.seed)
     poses0 = torch.as_tensor(initial_poses, dtype=torch.float32, device=device)
     if head is None:
-        from ace0_core.head import HeadConfig, seeded_head
+        from ace0_core.scr.head import HeadConfig, seeded_head
 
         head = seeded_head(HeadConfig(in_dim=buffer.features.shape[1]), config.seed, poses0[:, :3, 3].mean(0).cpu())
     head = head.to(device).train()
@@ -180,8 +178,7 @@ def train_scene_model(
     opt = torch.optim.AdamW(head.parameters(), lr=config.lr_min, weight_decay=config.weight_decay, foreach=True)
     pose_opt = torch.optim.AdamW(pose_refiner.parameters(), lr=config.pose_lr, weight_decay=config.pose_weight_decay)
     focal_opt = torch.optim.AdamW(focal_refiner.parameters(), lr=config.focal_lr, weight_decay=config.pose_weight_decay)
-    autocast = (torch.autocast(device.type, dtype=torch.bfloat16) if config.mixed_precision
-                else contextlib.nullcontext())
+    head_precision = autocast(device, config.precision)
 
     feats_all = buffer.features.to(device)
     pixels_all = buffer.pixels.to(device)
@@ -209,7 +206,7 @@ def train_scene_model(
             poses = refined_poses() if pose_active else poses0
             scale = focal_refiner() if config.refine_focal else torch.ones((), device=device)
             owner = owner_all[idx]
-            with autocast:
+            with head_precision:
                 points = head(feats_all[idx].float())
             focal = k[owner, :2] * scale
             principal = k[owner, 2:]

@@ -15,11 +15,12 @@ import numpy as np
 import poselib
 import torch
 
-from ace0_core.console import progress_bar
-from ace0_core.encoder import cell_centers
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import Intrinsics, invert_pose, make_pose, project
-from ace0_core.head import SceneCoordinateHead
+from ace0_core.common.console import progress_bar
+from ace0_core.common.precision import Precision, autocast
+from ace0_core.common.encoder import cell_centers
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import Intrinsics, invert_pose, make_pose, project
+from ace0_core.scr.head import SceneCoordinateHead
 
 # The paper's inlier thresholds are counts for 640x480 images at 1/8: 80 x 60 = 4800 cells.
 REFERENCE_CELLS = 4800
@@ -39,31 +40,22 @@ class RegistrationConfig:
     ransac_max_points: int = 2500
     """RANSAC draws and scores its hypotheses on at most this many evenly spaced correspondences;
     the winner is then refined on, and its inliers counted over, all of them, so the confidence
-    keeps its meaning. On fox's 6360 cells (supervised cpu model, 25 queries) this took RANSAC
-    from 43 to 17 ms per image; poses moved 0.04 deg (median) and their error against the
-    reference stayed 0.39 deg median."""
+    keeps its meaning."""
     register_inliers: float = 500
     """An image with more inliers is registered (joins mapping), for 4800 cells."""
     reliable_inliers: float = 1000
     """An image with more inliers has a reliable pose (used for NeRF training), for 4800 cells."""
     min_cell_texture: float = 0.5
     """Cells whose mean intensity gradient is below this (grey levels per pixel) stay out of RANSAC:
-    a flat background says nothing about the pose, yet the head gives it coordinates. On
-    templering (a temple on black cloth, 75% dark cells) a seed model "registered" views 26-47 deg
-    off with 500-1050 inliers, about 60% of them on the background. 0.5 leaves out 48% of
-    templering's cells, 6% of kitti_seq00_f100's (sky), 0-3% of the other shared scenes'."""
+    a flat background (a uniform backdrop, a clear sky) says nothing about the pose, yet the head
+    gives it coordinates that can out-vote the object's."""
     scale_thresholds_with_resolution: bool = True
-    """Scale both thresholds by sqrt(image cells / 4800), i.e. with the image side.
+    """Scale both inlier-count thresholds by sqrt(image cells / 4800), i.e. with the image side, and
+    the pixel threshold with the short side / 480: the paper's numbers hold at 640x480, and a small
+    image must explain a larger share of its cells (a linear scaling let wrong poses register)."""
 
-    Linear scaling with the cell count was too permissive for small images: on 320x240
-    synthetic views (1200 cells, threshold 125) a two-image seed model "registered" unseen
-    views 65-84 degrees off with 100-150 inliers, while correct poses had 260-1000. Scaling
-    with the side keeps the paper's numbers at 640x480 and asks small images for a larger
-    inlier share (250 of 1200), large ones for a smaller share (576 of fox's 6360 cells).
-    The pixel threshold scales with the image's short side / 480, so that it keeps its angular
-    meaning: at 10 px on 320x240 views, an ACE0 seed model registered frames 5-25 deg off with
-    290-490 inliers (threshold 250), and the loop ended at a median error of 7.8 deg; at 5 px
-    those frames fell below the threshold and the loop ended at 3.1 deg."""
+    precision: Precision = "fp32"
+    """The head's precision when predicting: bf16 autocast or fp32 (the loop sets it from --precision)."""
 
     def pixel_threshold(self, width: int, height: int) -> float:
         """The inlier threshold in pixels for a `width` x `height` image."""
@@ -160,7 +152,7 @@ def register_images(
         for q, index in enumerate(indices):
             feats = images.features(int(index))  # (C, h, w)
             start = time.perf_counter()
-            with torch.no_grad(), torch.autocast(param.device.type, dtype=torch.bfloat16):
+            with torch.no_grad(), autocast(param.device, config.precision):
                 points = head.predict_map(feats).float().cpu().numpy()  # (h*w, 3)
             pixels = cell_centers(feats.shape[1], feats.shape[2], images.encoder.stride)
             k = images.intrinsics(int(index)).with_focal_scale(focal_scale)

@@ -9,16 +9,16 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from ace0_core.buffer import build_training_buffer
-from ace0_core.encoder import make_encoder
-from ace0_core.errors import Ace0Error
-from ace0_core.features import EncodedImages
-from ace0_core.head import SceneCoordinateHead, seeded_head
-from ace0_core.images import ImageCollection
-from ace0_core.mapping import MappingResult, train_scene_model
-from ace0_core.presets import EnginePreset
-from ace0_core.registration import RegistrationConfig, RegistrationResult, register_images
-from ace0_core.result import MODEL_FILE
+from ace0_core.scr.buffer import build_training_buffer
+from ace0_core.scr.config import ScrConfig
+from ace0_core.common.encoder import make_encoder
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.features import EncodedImages
+from ace0_core.scr.head import SceneCoordinateHead, seeded_head
+from ace0_core.io.images import ImageCollection
+from ace0_core.scr.mapping import MappingResult, train_scene_model
+from ace0_core.scr.registration import RegistrationConfig, RegistrationResult, register_images
+from ace0_core.io.result import MODEL_FILE
 
 
 @dataclass
@@ -68,7 +68,7 @@ def mapping_prior_depth(poses: np.ndarray) -> float:
 def map_scene(
     collection: ImageCollection,
     poses: Mapping[str, np.ndarray],
-    preset: EnginePreset,
+    preset: ScrConfig,
     device: str = "cpu",
     seed: int = 0,
 ) -> tuple[SceneModel, MappingResult]:

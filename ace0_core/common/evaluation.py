@@ -16,45 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ace0_core.geometry import camera_centers, make_pose, rotation_angle_deg
-
-
-@dataclass(frozen=True, eq=False)
-class Similarity:
-    """The map x -> s R x + t from the estimate's world to the reference world."""
-
-    scale: float
-    """s > 0."""
-    rotation: np.ndarray
-    """R, a rotation matrix (3, 3)."""
-    translation: np.ndarray
-    """t, (3,)."""
-
-    def apply_to_points(self, points: np.ndarray) -> np.ndarray:
-        """World points (..., 3) -> s R x + t (..., 3)."""
-        return self.scale * np.asarray(points, dtype=np.float64) @ self.rotation.T + self.translation
-
-    def apply_to_poses(self, c2w: np.ndarray) -> np.ndarray:
-        """Camera-to-world poses (..., 4, 4) -> the same cameras in the new world (..., 4, 4).
-
-        The camera rotates with the world (R @ R_cam) and its centre moves as a point; the
-        scale touches only the centre, so the result is still a rigid camera-to-world pose.
-        """
-        c2w = np.asarray(c2w, dtype=np.float64)
-        return make_pose(self.rotation @ c2w[..., :3, :3], self.apply_to_points(camera_centers(c2w)))
-
-    def inverse(self) -> "Similarity":
-        """The map back: x = R^T (x' - t) / s."""
-        rot_t = self.rotation.T
-        return Similarity(1.0 / self.scale, rot_t, -rot_t @ self.translation / self.scale)
-
-    def to_dict(self) -> dict:
-        """JSON-serialisable form: scale, rotation as nested lists, translation as a list."""
-        return {
-            "scale": float(self.scale),
-            "rotation": self.rotation.tolist(),
-            "translation": self.translation.tolist(),
-        }
+from ace0_core.common.geometry import Similarity, camera_centers, fit_similarity, rotation_angle_deg
 
 
 def scene_size(c2w: np.ndarray) -> float:
@@ -72,35 +34,6 @@ def pose_errors(est_c2w: np.ndarray, ref_c2w: np.ndarray, similarity: Similarity
     rot_deg = rotation_angle_deg(aligned[:, :3, :3], np.asarray(ref_c2w)[:, :3, :3])
     centre_dist = np.linalg.norm(camera_centers(aligned) - camera_centers(ref_c2w), axis=1)
     return rot_deg, centre_dist
-
-
-def _nearest_rotation(m: np.ndarray) -> np.ndarray:
-    """Projection of a 3x3 matrix onto SO(3) (the rotation closest in Frobenius norm)."""
-    u, _, vt = np.linalg.svd(m)
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
-
-
-def _fit_similarity(est_c2w: np.ndarray, ref_c2w: np.ndarray) -> Similarity | None:
-    """Least-squares similarity of poses (N, 4, 4), N >= 2; None if the centres cannot fix it.
-
-    R maximises sum_i tr(R_ref_i^T R R_est_i), i.e. the projection onto SO(3) of
-    sum_i R_ref_i R_est_i^T; given R, s and t minimise sum_i |s R c_est_i + t - c_ref_i|^2.
-    """
-    rotation = _nearest_rotation(np.einsum("nij,nkj->ik", ref_c2w[:, :3, :3], est_c2w[:, :3, :3]))
-    est_c, ref_c = camera_centers(est_c2w), camera_centers(ref_c2w)
-    est_mean, ref_mean = est_c.mean(axis=0), ref_c.mean(axis=0)
-    est_spread = (est_c - est_mean) @ rotation.T
-    ref_spread = ref_c - ref_mean
-    denominator = np.sum(est_spread**2)
-    if denominator <= 1e-24 * max(1.0, float(np.sum(est_c**2))):
-        return None
-    scale = float(np.sum(est_spread * ref_spread) / denominator)
-    # A non-positive scale mirrors the centres through their mean, which no camera motion
-    # can do: the frames disagree, so this is no hypothesis at all.
-    if scale <= 0.0:
-        return None
-    return Similarity(scale, rotation, ref_mean - scale * rotation @ est_mean)
 
 
 def align_similarity(
@@ -160,7 +93,7 @@ def align_similarity(
 
     best, best_inliers = None, None
     for i, j in zip(first, second):
-        sim = _fit_similarity(est_c2w[[i, j]], ref_c2w[[i, j]])
+        sim = fit_similarity(est_c2w[[i, j]], ref_c2w[[i, j]])
         if sim is None:
             continue
         inliers = inliers_of(sim)
@@ -175,7 +108,7 @@ def align_similarity(
     # Always keep the least-squares refit, even when it drops frames: a 2-frame hypothesis
     # can split a bad frame's error until it passes, and only the refit exposes it.
     for _ in range(refits):
-        refit = _fit_similarity(est_c2w[best_inliers], ref_c2w[best_inliers]) if best_inliers.sum() >= 2 else None
+        refit = fit_similarity(est_c2w[best_inliers], ref_c2w[best_inliers]) if best_inliers.sum() >= 2 else None
         if refit is None:
             break
         inliers = inliers_of(refit)

@@ -1,16 +1,14 @@
 """Bundle-adjustment polish of ACE0's final poses on keypoint tracks (an addition, not in the paper).
 
 ACE0's poses come from PnP on one network's predictions, so what the map learned early stays in
-it: a smooth distortion of the camera path of a few percent (fox: 6-11% centre error on the
-frames the seed model registered). Classic feature tracks do not share that error. This step:
+it: a smooth distortion of the camera path of a few percent. Classic feature tracks do not
+share that error. This step:
 
 1. pairs each posed image with its nearest posed images (viewing direction and position),
 2. matches SIFT keypoints (`matching.SiftMatcher`: OpenCV, RootSIFT, mutual nearest neighbours
    and the ratio test) and keeps the matches of a calibrated relative pose (poselib RANSAC),
    independently of ACE0's poses. SIFT, not the XFeat keypoints the rest of the engine uses:
-   XFeat's sit on whole pixels, and on templering their tracks left 0.6 px at the reference
-   poses and pulled the focal to x0.90 of the true one; SIFT's left 0.14 px and kept it
-   (x1.005), the same bundle adjustment,
+   XFeat's sit on whole pixels, which biases the refined focal; SIFT's are sub-pixel,
 3. joins the matches into tracks (connected components; a track that sees one image twice is
    dropped) and triangulates each track with ACE0's poses,
 4. refines all poses, the points and the shared focal length by robust least squares
@@ -33,14 +31,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import poselib
-from scipy.sparse import bsr_matrix, coo_matrix
 from scipy.spatial.transform import Rotation
 
-from ace0_core.console import CONSOLE
-from ace0_core.evaluation import _fit_similarity
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import camera_centers, invert_pose, make_pose
-from ace0_core.matching import KeypointMatcher, descriptor_similarity, keypoint_tracks
+from ace0_core.common.console import CONSOLE
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import camera_centers, fit_similarity, invert_pose, make_pose
+from ace0_core.sfm.bundle_adjustment import levenberg_marquardt, skew
+from ace0_core.sfm.matching import KeypointMatcher, descriptor_similarity, keypoint_tracks
+from ace0_core.sfm.triangulation import pixel_rays, project_points, ray_spread, triangulate_rays
 
 
 @dataclass(frozen=True)
@@ -95,11 +93,6 @@ class PolishResult:
     message: str
 
 
-def finite_or_none(value: float) -> float | None:
-    """JSON has no NaN: a missing statistic is null."""
-    return float(value) if np.isfinite(value) else None
-
-
 def _pairs(c2w: np.ndarray, indices: np.ndarray, config: PolishConfig) -> list[tuple[int, int]]:
     """Unordered pairs of `indices`: each image with its nearest others by position and view direction."""
     centres, axes = camera_centers(c2w[indices]), c2w[indices, :3, 2]
@@ -115,118 +108,6 @@ def _pairs(c2w: np.ndarray, indices: np.ndarray, config: PolishConfig) -> list[t
             if np.isfinite(score[a, b]):
                 pairs.add((int(indices[min(a, b)]), int(indices[max(a, b)])))
     return sorted(pairs)
-
-
-def _rays(image, uv, c2w, focal):
-    """World ray directions (M, 3) of pixels uv in cameras c2w (M, 4, 4) with focal (M, 2) and principal (M, 2)."""
-    f, c = focal
-    d = np.concatenate([(uv - c) / f, np.ones((len(uv), 1))], axis=1)
-    d = np.einsum("mij,mj->mi", c2w[image, :3, :3], d)
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
-def _triangulate(track, rays, centres, num_tracks):
-    """Least-squares point closest to each track's rays: sum_i (I - d d^T) X = sum_i (I - d d^T) C."""
-    a = np.eye(3)[None] - rays[:, :, None] * rays[:, None, :]
-    lhs = np.zeros((num_tracks, 3, 3))
-    rhs = np.zeros((num_tracks, 3))
-    np.add.at(lhs, track, a)
-    np.add.at(rhs, track, np.einsum("mij,mj->mi", a, centres))
-    ok = np.linalg.det(lhs) > 1e-9
-    points = np.full((num_tracks, 3), np.nan)
-    points[ok] = np.linalg.solve(lhs[ok], rhs[ok][..., None])[..., 0]
-    return points
-
-
-def _ray_spread(track, rays, num_tracks):
-    """(num_tracks,) largest angle (deg) between a track's rays and their mean direction."""
-    mean_ray = np.zeros((num_tracks, 3))
-    np.add.at(mean_ray, track, rays)
-    mean_ray /= np.maximum(np.linalg.norm(mean_ray, axis=1, keepdims=True), 1e-12)
-    spread = np.zeros(num_tracks)
-    np.maximum.at(spread, track, np.degrees(np.arccos(np.clip((rays * mean_ray[track]).sum(1), -1, 1))))
-    return spread
-
-
-def _skew(v):
-    """Cross-product matrices (M, 3, 3) of vectors (M, 3)."""
-    out = np.zeros(v.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
-    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
-    return out
-
-
-def _soft_l1(res: np.ndarray, scale: float) -> tuple[float, np.ndarray]:
-    """Robust cost sum 2 s^2 (sqrt(1 + r^2 / s^2) - 1) over residual components, and the IRLS weights."""
-    z = 1.0 + (res / scale) ** 2
-    return float((2 * scale ** 2 * (np.sqrt(z) - 1)).sum()), 1.0 / np.sqrt(z)
-
-
-def _levenberg_marquardt(blocks, x, cols, track, m, p, robust_px, max_evaluations):
-    """Robust Levenberg-Marquardt on the bundle structure (x: 6m camera parameters, 3p point
-    coordinates, the log focal), each step solved on the reduced camera system (Schur complement
-    of the points' 3x3 blocks). Returns the final x and residuals (M, 2)."""
-    size = 6 * m + 2  # cameras, the focal, a spare column for fixed cameras (dropped)
-    red = np.r_[np.arange(6 * m), 6 * m + 3 * p]  # positions of the reduced parameters in x
-    res, camera, d_focal, point = blocks(x)
-    cost, weight = _soft_l1(res, robust_px)
-    lam, evaluations = 1e-3, 1
-    while evaluations < max_evaluations:
-        jr = np.concatenate([camera, d_focal[:, :, None]], axis=2)  # (M, 2, 7)
-        u_blocks = np.einsum("mki,mk,mkj->mij", jr, weight, jr)
-        u = np.bincount((cols[:, :, None] * size + cols[:, None, :]).ravel(), u_blocks.ravel(),
-                        minlength=size * size).reshape(size, size)
-        v = np.zeros((p, 3, 3))
-        np.add.at(v, track, np.einsum("mki,mk,mkj->mij", point, weight, point))
-        w_blocks = np.einsum("mki,mk,mkj->mij", jr, weight, point)  # (M, 7, 3)
-        b_red = -np.bincount(cols.ravel(), np.einsum("mki,mk,mk->mi", jr, weight, res).ravel(), minlength=size)
-        b_pt = np.zeros((p, 3))
-        np.add.at(b_pt, track, -np.einsum("mki,mk,mk->mi", point, weight, res))
-        w_sparse = coo_matrix((w_blocks.ravel(), (np.repeat(cols, 3, axis=1).ravel(),
-                                                  (3 * track[:, None, None] + np.arange(3)[None, None]).repeat(7, 1).ravel())),
-                              shape=(size, 3 * p)).tocsr()
-        while True:
-            v_damped = v + lam * (v * np.eye(3)) + 1e-9 * np.eye(3)
-            v_inv = np.linalg.inv(v_damped)
-            v_inv_sparse = bsr_matrix((v_inv, np.arange(p), np.arange(p + 1)), shape=(3 * p, 3 * p))
-            t = (w_sparse @ v_inv_sparse).tocsr()
-            schur = u + lam * np.diag(np.diag(u)) - (t @ w_sparse.T).toarray()
-            rhs = b_red - t @ b_pt.ravel()
-            schur, rhs = schur[:-1, :-1], rhs[:-1]  # without the spare column
-            schur[np.diag_indices_from(schur)] += 1e-9
-            try:
-                d_red = np.linalg.solve(schur, rhs)
-            except np.linalg.LinAlgError:
-                d_red = np.linalg.lstsq(schur, rhs, rcond=None)[0]
-            d_red_full = np.r_[d_red, 0.0]
-            back = b_pt.copy()
-            np.add.at(back, track, -np.einsum("mij,mi->mj", w_blocks, d_red_full[cols]))
-            d_pt = np.einsum("pij,pj->pi", v_inv, back)
-            step = np.zeros_like(x)
-            step[red] = d_red
-            step[6 * m: 6 * m + 3 * p] = d_pt.ravel()
-            x_new = x + step
-            got = blocks(x_new)
-            evaluations += 1
-            new_cost, new_weight = _soft_l1(got[0], robust_px)
-            if new_cost < cost:
-                break
-            lam *= 10.0
-            if lam > 1e8 or evaluations >= max_evaluations:
-                return x, res
-        converged = cost - new_cost < 1e-7 * cost
-        x, cost, weight = x_new, new_cost, new_weight
-        res, camera, d_focal, point = got
-        lam = max(lam / 10.0, 1e-7)
-        if converged:
-            break
-    return x, res
-
-
-def _project(points, w2c, focal, principal):
-    cam = np.einsum("mij,mj->mi", w2c[:, :3, :3], points) + w2c[:, :3, 3]
-    z = cam[:, 2:]
-    return cam[:, :2] / np.where(np.abs(z) < 1e-12, 1e-12, z) * focal + principal, cam[:, 2]
 
 
 def polish_poses(images: EncodedImages, matcher: KeypointMatcher, c2w: np.ndarray, indices, focal_scale: float,
@@ -305,12 +186,12 @@ def _resect(c2w, intrinsics, focal_scale, track, image, uv, posed, candidates, i
     sel = posed[image]
     num = int(track.max()) + 1
     f, c = intrinsics[image[sel], :2] * focal_scale, intrinsics[image[sel], 2:]
-    rays = _rays(image[sel], uv[sel], c2w, (f, c))
-    points = _triangulate(track[sel], rays, camera_centers(c2w)[image[sel]], num)
-    proj, z = _project(points[track[sel]], invert_pose(c2w)[image[sel]], f, c)
+    rays = pixel_rays(image[sel], uv[sel], c2w, (f, c))
+    points = triangulate_rays(track[sel], rays, camera_centers(c2w)[image[sel]], num)
+    proj, z = project_points(points[track[sel]], invert_pose(c2w)[image[sel]], f, c)
     fits = (np.linalg.norm(proj - uv[sel], axis=1) < config.reprojection_px) & (z > 0)
     # A point every posed view of which fits, seen by two or more, along rays that span an angle.
-    spread = _ray_spread(track[sel], rays, num)
+    spread = ray_spread(track[sel], rays, num)
     bad = np.zeros(num, bool)
     np.logical_or.at(bad, track[sel], ~fits)
     good = (np.bincount(track[sel], minlength=num) >= 2) & ~bad & (spread >= 0.5 * config.min_triangulation_deg)
@@ -351,9 +232,9 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
 
     def triangulate_and_filter(track, image, uv, f0, principal):
         num = int(track.max()) + 1 if len(track) else 0
-        rays = _rays(image, uv, c2w, (f0, principal))
-        points = _triangulate(track, rays, camera_centers(c2w)[image], num)
-        proj, z = _project(points[track], invert_pose(c2w)[image], f0, principal)
+        rays = pixel_rays(image, uv, c2w, (f0, principal))
+        points = triangulate_rays(track, rays, camera_centers(c2w)[image], num)
+        proj, z = project_points(points[track], invert_pose(c2w)[image], f0, principal)
         err = np.linalg.norm(proj - uv, axis=1)
         keep = np.isfinite(err) & (err < config.triangulation_px) & (z > 0)
         return keep, points, err
@@ -369,8 +250,8 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
         return unchanged("polish skipped: no keypoint track fits ACE0's poses")
     _, points, err = triangulate_and_filter(track, image, uv, f0, principal)
     # Wide enough rays only: a track seen along nearly one ray fixes no depth.
-    rays = _rays(image, uv, c2w, (f0, principal))
-    wide = _ray_spread(track, rays, len(points))[track] >= 0.5 * config.min_triangulation_deg
+    rays = pixel_rays(image, uv, c2w, (f0, principal))
+    wide = ray_spread(track, rays, len(points))[track] >= 0.5 * config.min_triangulation_deg
     track, image, uv, f0, principal = track[wide], image[wide], uv[wide], f0[wide], principal[wide]
     used_tracks, track = np.unique(track, return_inverse=True)
     points = points[used_tracks]
@@ -380,7 +261,7 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
     if len(free) == 0 or (not anchored and len(free) < config.min_images):
         return unchanged(f"polish skipped: only {len(free)} images have {config.min_observations} or more track "
                          f"observations")
-    before = float(np.median(np.linalg.norm(_project(points[track], invert_pose(c2w)[image], f0, principal)[0] - uv, axis=1)))
+    before = float(np.median(np.linalg.norm(project_points(points[track], invert_pose(c2w)[image], f0, principal)[0] - uv, axis=1)))
 
     # Parameters: per free image a rotation vector (delta on its world-to-camera rotation) and
     # its translation, the points, and log of the focal factor.
@@ -418,11 +299,11 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
         theta = np.linalg.norm(phi, axis=1)[:, None, None]
         small = theta < 1e-8
         theta = np.where(small, 1.0, theta)
-        hat = _skew(phi)
+        hat = skew(phi)
         left = (np.eye(3)[None] + np.where(small, 0.5, (1 - np.cos(theta)) / theta ** 2) * hat
                 + np.where(small, 1.0 / 6.0, (theta - np.sin(theta)) / theta ** 3) * hat @ hat)
         camera = np.zeros((len(track), 2, 6))
-        camera[moving, :, :3] = d_cam[moving] @ (-_skew(rotated[moving]) @ left)
+        camera[moving, :, :3] = d_cam[moving] @ (-skew(rotated[moving]) @ left)
         camera[moving, :, 3:] = d_cam[moving]
         d_focal = focal * normalized if refine_focal else np.zeros((len(track), 2))
         return focal * normalized + principal - uv, camera, d_focal, d_cam @ rot
@@ -443,7 +324,7 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
     x = np.concatenate([np.zeros(3 * m), w2c0[free, :3, 3].ravel(), points.ravel(), [0.0]])
     for pass_ in range(2):
         args = (track, image, uv, f0, principal)
-        x, res = _levenberg_marquardt(lambda x: blocks(x, *args), x, columns(image), track, m, p,
+        x, res = levenberg_marquardt(lambda x: blocks(x, *args), x, columns(image), track, m, p,
                                       config.robust_px, config.max_evaluations)
         err = np.linalg.norm(res, axis=1)
         if pass_ == 0:
@@ -465,7 +346,7 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
         out[free] = new[free]  # the anchors hold the frame
     else:
         # Back into ACE0's frame: the similarity that maps the polished centres onto the old ones.
-        sim = _fit_similarity(new[free], c2w[free])
+        sim = fit_similarity(new[free], c2w[free])
         if sim is None:
             return unchanged("polish skipped: the refined cameras collapsed")
         out[free] = sim.apply_to_poses(new[free])

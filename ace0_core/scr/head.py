@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ace0_core.errors import Ace0Error
+from ace0_core.common.errors import Ace0Error
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ class SceneCoordinateHead(nn.Module):
 
     def save(self, path: Path, extra: dict | None = None) -> None:
         """Save weights (fp16) with the config and `extra` metadata (e.g. the encoder's name)."""
-        from ace0_core.io import atomic_write_bytes
+        from ace0_core.io.files import atomic_write_bytes
         import io
 
         state = {k: (v.half() if v.is_floating_point() and k != "mean" else v) for k, v in self.state_dict().items()}

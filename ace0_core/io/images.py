@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps
 
-from ace0_core.errors import Ace0Error
-from ace0_core.geometry import Intrinsics, default_focal
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.geometry import Intrinsics, default_focal
 
 LOGGER = logging.getLogger(__name__)
 

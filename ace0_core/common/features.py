@@ -11,8 +11,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from ace0_core.encoder import Encoder, cell_texture, crop_to_stride, image_to_tensor
-from ace0_core.geometry import Intrinsics
+from ace0_core.common.encoder import Encoder, cell_texture, crop_to_stride, image_to_tensor
+from ace0_core.common.geometry import Intrinsics
 
 
 class ImageSource(Protocol):

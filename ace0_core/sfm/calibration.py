@@ -1,10 +1,9 @@
 """Focal self-calibration before the seed: one focal length from many image pairs.
 
 ACE0 refines one shared focal length during mapping, starting from a guess (70% of the image
-diagonal when nothing is known). That guess can be far off (fox: 12% long, kitti: 26% long),
-and at the cpu preset's short schedules the refiner does not close the gap: fox ended 3% long,
-which left every pose ~2-3 deg off. So before the seed round the engine estimates the focal
-from two-view geometry:
+diagonal when nothing is known). That guess can be far off, and at the cpu preset's short
+schedules the refiner does not close the gap, and a wrong focal skews every pose. So before the
+seed round the engine estimates the focal from two-view geometry:
 
 - pairs: every image with its most similar others (global descriptor of its features);
 - per pair: XFeat mutual-nearest-neighbour matches and poselib's shared-focal relative pose
@@ -18,12 +17,12 @@ on 640 px images), near-pure forward motion or rotation, near-planar scenes, and
 optical axes that meet (an orbit around an object: the classic degeneracy of the focal from
 one fundamental matrix). Then a multi-view sweep takes over (`multiview_focal`): in a few
 clusters of similar images, SIFT keypoint tracks (verified by fundamental matrices, so no
-focal is assumed; sub-pixel keypoints, as the score is a reprojection error) are reconstructed at each focal of a geometric grid (relative pose of the best
-pair, PnP of the others, bundle adjustment at that fixed focal), and the focal whose
-adjustment leaves the smallest (truncated) reprojection error wins, refined by a parabola in
-log focal. Three or more views of an orbit fix the focal where two cannot. If the clusters do
-not agree either, the guess is kept and the refiner alone moves the focal. The estimate is
-the refiner's starting point, not a fixed value.
+focal is assumed; sub-pixel keypoints, as the score is a reprojection error) are reconstructed
+at each focal of a geometric grid (relative pose of the best pair, PnP of the others, bundle
+adjustment at that fixed focal), and the focal whose adjustment leaves the smallest (truncated)
+reprojection error wins, refined by a parabola in log focal. Three or more views of an orbit
+fix the focal where two cannot. If the clusters do not agree either, the guess is kept and the
+refiner alone moves the focal. The estimate is the refiner's starting point, not a fixed value.
 """
 
 from __future__ import annotations
@@ -33,10 +32,11 @@ from dataclasses import dataclass
 import numpy as np
 import poselib
 
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import camera_centers, invert_pose, make_pose
-from ace0_core.matching import KeypointMatcher, SiftMatcher, descriptor_similarity, keypoint_tracks, likely_neighbours
-from ace0_core.polish import PolishConfig, _project, _rays, _triangulate, bundle_adjust
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import camera_centers, invert_pose, make_pose
+from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher, descriptor_similarity, keypoint_tracks, likely_neighbours
+from ace0_core.sfm.polish import PolishConfig, bundle_adjust
+from ace0_core.sfm.triangulation import pixel_rays, project_points, triangulate_rays
 
 
 @dataclass(frozen=True)
@@ -93,7 +93,7 @@ class MultiViewConfig:
     """The median of the clusters' estimates is used if at least two lie within this share of it."""
     min_contrast: float = 0.9
     """A cluster gives an estimate only if its best score is below this share of the better end of
-    the grid: a flat score (opensfm_lund's facade: best/end 0.97) says the tracks do not fix the focal."""
+    the grid: a flat score (as on a planar facade) says the tracks do not fix the focal."""
 
 
 @dataclass(frozen=True)
@@ -148,8 +148,7 @@ def self_calibrate(images: EncodedImages, matcher: KeypointMatcher, config: Cali
     """Estimate one focal length (as a share of the image diagonal) from pairs of the collection.
 
     `matcher` matches the pairs; the multi-view sweep's tracks use `track_matcher` (default SIFT:
-    its score is a reprojection error, and XFeat's whole-pixel keypoints biased it, templering
-    1459 px against the true 1520.4, SIFT 1538)."""
+    its score is a reprojection error, which XFeat's whole-pixel keypoints bias; SIFT's are sub-pixel)."""
     pairs = likely_neighbours(images, config.neighbours)
     if len(pairs) > config.max_pairs:
         pairs = [pairs[i] for i in np.linspace(0, len(pairs) - 1, config.max_pairs).round().astype(int)]
@@ -214,8 +213,8 @@ def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[floa
 
     def triangulate(c2w, posed):
         sel = np.isin(image, posed)
-        rays = _rays(image[sel], uv[sel], c2w, focal_pp(int(sel.sum())))
-        points = _triangulate(track[sel], rays, camera_centers(c2w)[image[sel]], num_tracks)
+        rays = pixel_rays(image[sel], uv[sel], c2w, focal_pp(int(sel.sum())))
+        points = triangulate_rays(track[sel], rays, camera_centers(c2w)[image[sel]], num_tracks)
         points[np.bincount(track[sel], minlength=num_tracks) < 2] = np.nan
         return points
 
@@ -245,7 +244,7 @@ def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[floa
                              config=PolishConfig(min_observations=10, min_images=2, max_evaluations=config.max_evaluations))
     # Every observation of the cluster counts, an image that did not register with the full cap.
     points = triangulate(adjusted.poses, posed)
-    proj, depth = _project(points[track[sel]], invert_pose(adjusted.poses)[image[sel]], focal, np.array([cx, cy]))
+    proj, depth = project_points(points[track[sel]], invert_pose(adjusted.poses)[image[sel]], focal, np.array([cx, cy]))
     err = np.linalg.norm(proj - uv[sel], axis=1)
     err = np.where(np.isfinite(err) & (depth > 0), err, np.inf)
     capped = np.minimum(err, config.truncate_px) ** 2

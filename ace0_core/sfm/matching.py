@@ -14,9 +14,9 @@ import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from ace0_core.console import progress_bar
-from ace0_core.features import EncodedImages
-from ace0_core.geometry import make_pose
+from ace0_core.common.console import progress_bar
+from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import make_pose
 
 
 class KeypointMatcher:
@@ -56,7 +56,7 @@ class KeypointMatcher:
         _, d2 = self.keypoints(images, second)
         if len(d1) == 0 or len(d2) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        # Two products and row-wise argmax: a column-wise argmax of one product is 3x slower on CPU.
+        # Two products and row-wise argmax: faster on CPU than a column-wise argmax of one product.
         m12 = (d1 @ d2.T).numpy().argmax(1)
         m21 = (d2 @ d1.T).numpy().argmax(1)
         mutual = np.flatnonzero(m21[m12] == np.arange(len(m12)))
@@ -78,10 +78,8 @@ class SiftMatcher(KeypointMatcher):
     """OpenCV SIFT keypoints (RootSIFT descriptors) with mutual nearest neighbours and Lowe's ratio
     test: the same interface as `KeypointMatcher`, for the polish's tracks.
 
-    Why a second detector: XFeat's keypoints sit on whole pixels; its tracks on templering leave a
-    0.6 px median reprojection error at the reference poses and pull a free focal to x0.90 of the
-    true one, where COLMAP's SIFT tracks (sub-pixel, 0.16 px) keep it within 0.3% in the same
-    bundle adjustment.
+    Why a second detector: XFeat's keypoints sit on whole pixels, which biases a focal refined on
+    their tracks; SIFT's are sub-pixel.
     """
 
     def __init__(self, num_keypoints: int = 4096, ratio: float = 0.8) -> None:

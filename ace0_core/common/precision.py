@@ -1,0 +1,113 @@
+"""Precision of the scene coordinate head (fp32 or bf16 autocast), chosen by measuring it on this device.
+
+bf16 is several times faster than fp32 where the hardware has it (CUDA tensor cores, AMX or
+AVX-512-BF16 on a CPU) and many times slower where it is emulated (AVX2-only CPUs, ARM), so no
+CPU feature is assumed: `auto` times a few head training and inference steps in each precision
+once per device and torch version and caches the faster under ~/.cache/ace0 (or $ACE0_CACHE_DIR).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import time
+from pathlib import Path
+from typing import Callable, Literal
+
+import torch
+
+from ace0_core.common.console import CONSOLE
+from ace0_core.io.files import atomic_write_text
+
+Precision = Literal["fp32", "bf16"]
+PrecisionChoice = Literal["auto", "fp32", "bf16"]
+
+BF16_MARGIN = 0.9
+"""bf16 is chosen only when it takes less than this share of fp32's time (it also rounds more)."""
+
+
+def autocast(device: str | torch.device, precision: Precision):
+    """The context the head runs in: bf16 autocast, or nothing for fp32."""
+    if precision == "bf16":
+        return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def device_name(device: str | torch.device) -> str:
+    """A name for the hardware behind `device`: the GPU's name, else the CPU model."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _cache_file() -> Path:
+    root = os.environ.get("ACE0_CACHE_DIR") or Path.home() / ".cache" / "ace0"
+    return Path(root) / "precision.json"
+
+
+def time_head_steps(device: str | torch.device, precision: Precision, steps: int = 3, batch: int = 2560,
+                    width: int = 256, depth: int = 4, channels: int = 64) -> float:
+    """Seconds per head step (forward + backward + AdamW, then one inference pass) at `precision`."""
+    layers = [torch.nn.Linear(channels, width), torch.nn.ReLU()]
+    for _ in range(depth):
+        layers += [torch.nn.Linear(width, width), torch.nn.ReLU()]
+    net = torch.nn.Sequential(*layers, torch.nn.Linear(width, 3)).to(device)
+    opt = torch.optim.AdamW(net.parameters(), 1e-3)
+    x = torch.randn(batch, channels, device=device)
+    spent = 0.0
+    for step in range(steps + 1):  # the first step warms up kernels and allocations
+        start = time.perf_counter()
+        with autocast(device, precision):
+            loss = net(x).float().square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        with torch.no_grad(), autocast(device, precision):
+            net(x)
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize()
+        if step:
+            spent += time.perf_counter() - start
+    return spent / steps
+
+
+def resolve_precision(choice: PrecisionChoice, device: str | torch.device,
+                      timer: Callable[[str | torch.device, Precision], float] = time_head_steps,
+                      use_cache: bool = True) -> Precision:
+    """`choice` if fp32 or bf16; for auto the measured faster one (bf16 needs < BF16_MARGIN x fp32's time).
+
+    The measurement is cached per device name and torch version; `timer` is injectable for tests.
+    """
+    if choice != "auto":
+        return choice
+    key = f"{device_name(device)} | torch {torch.__version__}"
+    cache = _cache_file()
+    known: dict = {}
+    if use_cache and cache.is_file():
+        try:
+            known = json.loads(cache.read_text())
+        except (OSError, ValueError):
+            known = {}
+        if key in known and known[key].get("precision") in ("fp32", "bf16"):
+            return known[key]["precision"]
+    with CONSOLE.status(f"measuring fp32 and bf16 speed on {device_name(device)} (once per device)"):
+        fp32, bf16 = timer(device, "fp32"), timer(device, "bf16")
+    precision: Precision = "bf16" if bf16 < BF16_MARGIN * fp32 else "fp32"
+    CONSOLE.print(f"precision: {precision} (a head step took {1000 * fp32:.0f} ms in fp32, {1000 * bf16:.0f} ms in bf16 "
+                  f"on {device_name(device)})")
+    if use_cache:
+        known[key] = {"precision": precision, "fp32_s": fp32, "bf16_s": bf16}
+        try:
+            atomic_write_text(cache, json.dumps(known, indent=2) + "\n")
+        except OSError:
+            pass  # an unwritable cache only means measuring again next time
+    return precision

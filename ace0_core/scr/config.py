@@ -1,0 +1,20 @@
+"""The scene coordinate part of the engine's settings: head, training buffer, mapping schedule, registration."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ace0_core.scr.buffer import BufferConfig
+from ace0_core.scr.head import HeadConfig
+from ace0_core.scr.mapping import MappingConfig
+from ace0_core.scr.registration import RegistrationConfig
+
+
+@dataclass(frozen=True)
+class ScrConfig:
+    """What trains a scene coordinate regressor from posed images and relocalizes against it."""
+
+    head: HeadConfig
+    mapping: MappingConfig
+    buffer: BufferConfig = BufferConfig()
+    registration: RegistrationConfig = RegistrationConfig()

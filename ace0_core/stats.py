@@ -1,0 +1,104 @@
+"""Typed statistics of each stage of a reconstruction, as stats.json and the checkpoints store them."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal, Union
+
+import numpy as np
+
+
+def finite_or_none(value: float | None) -> float | None:
+    """JSON has no NaN: a missing statistic is null."""
+    return float(value) if value is not None and np.isfinite(value) else None
+
+
+@dataclass
+class SeedTrialStats:
+    """One seed trial: a seed model mapped from the seed image (and its partner)."""
+
+    seed: str
+    """The seed image."""
+    registration_rate: float
+    """Share of the other images the seed model registered."""
+    iterations: int
+    seconds: float
+    """Mapping time."""
+    round: int = 0
+
+
+@dataclass
+class RoundStats:
+    """One round of the loop: map the registered images, then register every image."""
+
+    round: int
+    mapped: int
+    """Images the head was trained on."""
+    registered: int
+    """Images registered after the round."""
+    iterations: int
+    seconds: float
+    """Mapping time."""
+    focal_scale: float
+    two_view_corrected: int
+    """New registrations the two-view check turned."""
+    registration_seconds: float = 0.0
+
+
+@dataclass
+class RefitStats:
+    """The final refit of the head on all registered images, and their final registration."""
+
+    registered: int
+    reliable: int
+    iterations: int
+    seconds: float
+    focal_scale: float
+    registration_seconds: float = 0.0
+    round: Literal["refit"] = "refit"
+
+
+@dataclass
+class PolishStats:
+    """The bundle-adjustment polish on SIFT tracks (not in the paper)."""
+
+    polished: int
+    joined: int
+    """Images ACE0 left unregistered that the polish posed."""
+    points: int
+    observations: int
+    error_before_px: float | None
+    error_after_px: float | None
+    seconds: float
+    focal_scale: float
+    round: Literal["polish"] = "polish"
+
+
+StageStats = Union[SeedTrialStats, RoundStats, RefitStats, PolishStats]
+
+
+@dataclass
+class RunInfo:
+    """Where a reconstruction ran and how long each stage took."""
+
+    device: str
+    machine: str
+    """CPU model or GPU name."""
+    threads: int
+    precision: str
+    seconds: dict[str, float] = field(default_factory=dict)
+    """Seconds per stage: calibrate, seed, grow, refit, polish, export, total."""
+
+
+def stats_to_dict(stats: StageStats) -> dict:
+    return dataclasses.asdict(stats)
+
+
+def stats_from_dict(entry: dict) -> StageStats:
+    """The typed statistics of a stats.json / checkpoint entry (its "round" says the stage)."""
+    kind = entry.get("round")
+    cls = {"refit": RefitStats, "polish": PolishStats}.get(kind) if isinstance(kind, str) else (
+        SeedTrialStats if kind == 0 else RoundStats)
+    names = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in entry.items() if k in names})

@@ -1,0 +1,30 @@
+"""The benchmark's methods by name: ACE0 variants, COLMAP baselines and the reference."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from ace0_core.common.errors import Ace0Error
+from benchmark.colmap import ColmapMethod, SparseColmapAce0Method
+from benchmark.methods import Ace0Method, Method, ReferenceMethod
+
+METHODS: dict[str, Callable[[str], Method]] = {
+    "ace0": lambda device: Ace0Method(device),
+    "ace0-constant-depth": lambda device: Ace0Method(device, "ace0-constant-depth", "constant"),
+    "ace0-no-polish": lambda device: Ace0Method(device, "ace0-no-polish", polish=False),
+    "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
+    "colmap": lambda device: ColmapMethod("colmap", fast=False),
+    "colmap-fast": lambda device: ColmapMethod("colmap-fast", fast=True),
+    "reference": lambda device: ReferenceMethod(),
+}
+"""Method name -> its constructor, given the torch device for the methods that use one."""
+
+
+def make_methods(names: list[str] | tuple[str, ...], device: str) -> list[Method]:
+    """The methods of `names`, in that order; an unknown name is a one-line error."""
+    unknown = [name for name in names if name not in METHODS]
+    if unknown:
+        raise Ace0Error(f"unknown method {unknown[0]!r}: choose from {', '.join(METHODS)}")
+    if len(set(names)) != len(names):
+        raise Ace0Error("a method is named twice in --methods: name each once")
+    return [METHODS[name](device) for name in names]

@@ -1,0 +1,83 @@
+"""Precision of the head: fp32 and bf16 agree, and `auto` picks the faster by measurement, cached per device."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ace0_core.common import precision as precision_module
+from ace0_core.common.precision import BF16_MARGIN, autocast, resolve_precision
+from ace0_core.scr.head import HeadConfig, seeded_head
+
+
+def _fit(precision: str, steps: int = 150):
+    """A tiny head fitted in `precision` to a fixed affine map of its input -> (head, input, target)."""
+    torch.manual_seed(0)
+    head = seeded_head(HeadConfig(in_dim=64, width=32, num_blocks=1), seed=0)
+    x = torch.randn(512, 64)
+    target = x[:, :3] * 0.5 + 1.0
+    opt = torch.optim.Adam(head.parameters(), 3e-3)
+    for _ in range(steps):
+        with autocast("cpu", precision):
+            out = head(x)
+        loss = (out.float() - target).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return head, x, target
+
+
+def _predict(head, x, precision: str) -> np.ndarray:
+    with torch.no_grad(), autocast("cpu", precision):
+        return head(x).float().numpy()
+
+
+def test_a_head_trained_in_fp32_or_bf16_fits_equally_well():
+    errors = {}
+    for precision in ("fp32", "bf16"):
+        head, x, target = _fit(precision)
+        errors[precision] = float(np.abs(_predict(head, x, precision) - target.numpy()).mean())
+    start = float(np.abs(_predict(_fit("fp32", steps=0)[0], x, "fp32") - target.numpy()).mean())
+    assert errors["fp32"] < 0.3 * start and errors["bf16"] < 0.3 * start, (start, errors)
+    assert abs(errors["fp32"] - errors["bf16"]) < 0.1 * start, (start, errors)
+
+
+def test_one_head_applied_in_fp32_and_bf16_agrees_within_one_percent():
+    head, x, target = _fit("fp32")
+    fp32, bf16 = _predict(head, x, "fp32"), _predict(head, x, "bf16")
+    assert np.abs(fp32 - bf16).mean() < 0.01 * np.abs(fp32).mean()
+
+
+@pytest.mark.parametrize("fp32_s, bf16_s, expected", [(0.1, 3.7, "fp32"), (0.18, 0.05, "bf16"),
+                                                      (0.1, 0.1 * BF16_MARGIN * 1.01, "fp32")])
+def test_auto_picks_the_measured_faster_precision_and_caches_it(tmp_path, monkeypatch, fp32_s, bf16_s, expected):
+    monkeypatch.setenv("ACE0_CACHE_DIR", str(tmp_path))
+    timings = {"fp32": fp32_s, "bf16": bf16_s}
+    calls = []
+
+    def timer(device, precision):
+        calls.append(precision)
+        return timings[precision]
+
+    assert resolve_precision("auto", "cpu", timer=timer) == expected
+    assert sorted(calls) == ["bf16", "fp32"]
+    cached = json.loads((tmp_path / "precision.json").read_text())
+    (entry,) = cached.values()
+    assert entry["precision"] == expected and entry["fp32_s"] == fp32_s
+    # Measured once per device: the second call reads the cache.
+    assert resolve_precision("auto", "cpu", timer=timer) == expected and len(calls) == 2
+
+
+def test_an_explicit_precision_is_used_as_given_without_measuring(tmp_path, monkeypatch):
+    monkeypatch.setenv("ACE0_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(precision_module, "time_head_steps", lambda *a: pytest.fail("measured"))
+    assert resolve_precision("bf16", "cpu") == "bf16" and resolve_precision("fp32", "cpu") == "fp32"
+    assert not (tmp_path / "precision.json").exists()
+
+
+def test_the_timer_measures_both_precisions():
+    assert 0 < precision_module.time_head_steps("cpu", "fp32", steps=1, batch=64, width=16, depth=1)
+    assert 0 < precision_module.time_head_steps("cpu", "bf16", steps=1, batch=64, width=16, depth=1)
