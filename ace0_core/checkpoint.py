@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ace0_core.scr.head import HeadConfig, SceneCoordinateHead
 from ace0_core.io.files import atomic_write_bytes
+from ace0_core.scr.head import HeadConfig, SceneCoordinateHead
 from ace0_core.stats import StageStats, stats_from_dict, stats_to_dict
 
 STATE_DIR = "state"
@@ -54,9 +54,23 @@ class LoopState:
     def save(self, folder: Path) -> Path:
         """Write `folder/state/round_XXX.pt` atomically."""
         path = Path(folder) / STATE_DIR / f"round_{self.round:03d}.pt"
-        blob = {k: getattr(self, k) for k in ("round", "poses", "inliers", "registered", "joined_round",
-                                             "focal_alpha", "prior_depth", "stats", "anchored",
-                                             "focal_per_diagonal", "focal_from_sweep", "loop_done")}
+        blob = {
+            k: getattr(self, k)
+            for k in (
+                "round",
+                "poses",
+                "inliers",
+                "registered",
+                "joined_round",
+                "focal_alpha",
+                "prior_depth",
+                "stats",
+                "anchored",
+                "focal_per_diagonal",
+                "focal_from_sweep",
+                "loop_done",
+            )
+        }
         blob["stats"] = [stats_to_dict(s) for s in self.stats]
         blob["head_config"] = asdict(self.head.config)
         blob["head"] = self.head.state_dict()

@@ -13,12 +13,12 @@ import tyro
 
 from ace0_core.common.console import CONSOLE
 from ace0_core.common.device import check_device, default_device
-from ace0_core.common.precision import PrecisionChoice, resolve_precision
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.common.geometry import Intrinsics
+from ace0_core.common.precision import PrecisionChoice, resolve_precision
+from ace0_core.io.files import prepare_output_folder
 from ace0_core.io.images import load_image_collection, with_cameras
 from ace0_core.io.poses import PosedFrame, read_poses, write_transforms
-from ace0_core.io.files import prepare_output_folder
 from ace0_core.presets import PRESETS
 from ace0_core.reconstruct import ReconstructionConfig, StartOptions, run_reconstruction
 
@@ -56,8 +56,10 @@ class Map:
         collection = load_image_collection(self.images, skip_corrupt=self.skip_corrupt)
         unposed = [n for n in collection.names if n not in frames]
         if unposed and not self.skip_unposed:
-            raise Ace0Error(f"{len(unposed)} of {len(collection)} images have no pose in {self.poses} "
-                            f"(e.g. {unposed[0]}): add them, or pass --skip-unposed")
+            raise Ace0Error(
+                f"{len(unposed)} of {len(collection)} images have no pose in {self.poses} "
+                f"(e.g. {unposed[0]}): add them, or pass --skip-unposed"
+            )
         if unposed:
             posed = [p for p in collection.paths if p.name in frames]
             collection = load_image_collection(posed, skip_corrupt=self.skip_corrupt)
@@ -67,13 +69,17 @@ class Map:
         start = time.perf_counter()
         precision = resolve_precision(self.precision, self.device)
         preset = PRESETS[self.preset]
-        preset = replace(preset, mapping=replace(preset.mapping, precision=precision),
-                         registration=replace(preset.registration, precision=precision))
-        model, result = map_scene(collection, {n: f.c2w for n, f in frames.items()}, preset,
-                                  self.device, self.seed)
+        preset = replace(
+            preset,
+            mapping=replace(preset.mapping, precision=precision),
+            registration=replace(preset.registration, precision=precision),
+        )
+        model, result = map_scene(collection, {n: f.c2w for n, f in frames.items()}, preset, self.device, self.seed)
         path = model.save(output)
-        CONSOLE.print(f"trained {result.iterations} iterations in {time.perf_counter() - start:.0f} s, "
-                      f"{result.inlier_share:.0%} of reprojection errors < 10 px; model: {path}")
+        CONSOLE.print(
+            f"trained {result.iterations} iterations in {time.perf_counter() - start:.0f} s, "
+            f"{result.inlier_share:.0%} of reprojection errors < 10 px; model: {path}"
+        )
 
 
 @dataclass
@@ -104,25 +110,38 @@ class Relocalize:
         if self.output.exists() and not self.overwrite:
             raise Ace0Error(f"{self.output} exists: choose another --output, or pass --overwrite")
         model = SceneModel.load(self.model, self.device)
-        collection = load_image_collection(self.images, short_side=model.short_side, focal=self.focal,
-                                           skip_corrupt=self.skip_corrupt, min_images=1)
+        collection = load_image_collection(
+            self.images, short_side=model.short_side, focal=self.focal, skip_corrupt=self.skip_corrupt, min_images=1
+        )
         if self.focal is None:
-            collection = with_cameras(collection, {
-                n: Intrinsics.centered(model.focal_per_height * h, w, h) for n, (w, h) in zip(collection.names, collection.sizes)})
+            collection = with_cameras(
+                collection,
+                {
+                    n: Intrinsics.centered(model.focal_per_height * h, w, h)
+                    for n, (w, h) in zip(collection.names, collection.sizes)
+                },
+            )
         precision = resolve_precision(self.precision, self.device)
         model = replace(model, registration=replace(model.registration, precision=precision))
         result = relocalize(model, collection, self.device)
         out_dir = self.output.resolve().parent
         frames = [
-            PosedFrame(name=name, file_path=os.path.relpath(path.resolve(), out_dir), c2w=result.poses[q],
-                       intrinsics=collection.intrinsics(q), confidence=float(result.inliers[q]),
-                       extra={"registered": bool(result.registered[q]), "reliable": bool(result.reliable[q])})
+            PosedFrame(
+                name=name,
+                file_path=os.path.relpath(path.resolve(), out_dir),
+                c2w=result.poses[q],
+                intrinsics=collection.intrinsics(q),
+                confidence=float(result.inliers[q]),
+                extra={"registered": bool(result.registered[q]), "reliable": bool(result.reliable[q])},
+            )
             for q, (name, path) in enumerate(zip(collection.names, collection.paths))
         ]
         write_transforms(self.output, frames)
-        CONSOLE.print(f"{int(result.registered.sum())} of {len(frames)} queries registered "
-                      f"({int(result.reliable.sum())} reliable), {1000 * result.seconds_per_image:.0f} ms per image "
-                      f"(encoding excluded); poses: {self.output}")
+        CONSOLE.print(
+            f"{int(result.registered.sum())} of {len(frames)} queries registered "
+            f"({int(result.reliable.sum())} reliable), {1000 * result.seconds_per_image:.0f} ms per image "
+            f"(encoding excluded); poses: {self.output}"
+        )
 
 
 @dataclass

@@ -30,7 +30,13 @@ PRESETS = {
     # (at this schedule a new head ends less converged than the last round's, and the polish
     # carries the final accuracy), 3 seeds whose trials map at half the batch (a seed maps one
     # or two images). Measurements behind these choices: docs/experiments.md.
-    "cpu": EnginePreset(head=HEAD_PRESETS["cpu"], mapping=MAPPING_PRESETS["cpu"], refit_from_scratch=False,
-                        num_seeds=3, refit_scale=0.5, seed_batch_size=2560),
+    "cpu": EnginePreset(
+        head=HEAD_PRESETS["cpu"],
+        mapping=MAPPING_PRESETS["cpu"],
+        refit_from_scratch=False,
+        num_seeds=3,
+        refit_scale=0.5,
+        seed_batch_size=2560,
+    ),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),
 }

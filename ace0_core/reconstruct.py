@@ -138,8 +138,10 @@ class StartOptions:
         if self.refine_only and self.init_from is None:
             raise Ace0Error("--refine-only needs --init-from: pass the COLMAP model or transforms.json to refine")
         if self.resume and self.overwrite:
-            raise Ace0Error("--resume and --overwrite exclude each other: resume continues the run in the output "
-                            "folder, overwrite starts it again")
+            raise Ace0Error(
+                "--resume and --overwrite exclude each other: resume continues the run in the output "
+                "folder, overwrite starts it again"
+            )
         return self
 
 
@@ -166,10 +168,17 @@ class _Run:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
 
 
-def run_reconstruction(images: Path | Sequence[Path], output: Path,
-                       config: ReconstructionConfig = ReconstructionConfig(), *, init_from: Path | None = None,
-                       refine_only: bool = False, resume: bool = False, overwrite: bool = False,
-                       depth_prior: DepthPrior | None = None) -> Reconstruction:
+def run_reconstruction(
+    images: Path | Sequence[Path],
+    output: Path,
+    config: ReconstructionConfig = ReconstructionConfig(),
+    *,
+    init_from: Path | None = None,
+    refine_only: bool = False,
+    resume: bool = False,
+    overwrite: bool = False,
+    depth_prior: DepthPrior | None = None,
+) -> Reconstruction:
     """Pose the images with ACE0 and write the results into `output` (see `io.outputs.write_reconstruction`)."""
     start = time.perf_counter()
     run = _start(images, output, config, init_from, refine_only, overwrite, resume)
@@ -198,8 +207,10 @@ def _start(images, output, config: ReconstructionConfig, init_from, refine_only,
     encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
     matcher, sift = KeypointMatcher(), SiftMatcher()  # each detects an image's keypoints once
     check = TwoViewChecker(matcher, config.engine.two_view) if config.two_view_check else None
-    CONSOLE.print(f"ACE0: {len(collection)} images, preset {config.preset_name}, {config.device} "
-                  f"({device_name(config.device)}, {torch.get_num_threads()} threads), {precision}")
+    CONSOLE.print(
+        f"ACE0: {len(collection)} images, preset {config.preset_name}, {config.device} "
+        f"({device_name(config.device)}, {torch.get_num_threads()} threads), {precision}"
+    )
     return _Run(config, output, collection, encoded, matcher, sift, check, init_frames, refine_only)
 
 
@@ -218,8 +229,9 @@ def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) ->
         shutil.rmtree(run.output / STATE_DIR)
     ratio, from_sweep = _calibrate(run)
     run.collection, run.encoded = _calibrated(run.collection, run.encoded, ratio)
-    prior = depth_prior or (TwoViewPrior(matcher=run.matcher) if config.depth_prior == "two-view"
-                            else DEPTH_PRIORS[config.depth_prior]())
+    prior = depth_prior or (
+        TwoViewPrior(matcher=run.matcher) if config.depth_prior == "two-view" else DEPTH_PRIORS[config.depth_prior]()
+    )
     # One buffer cache for the seed trials and the rounds: a seed's entries are not sampled twice.
     buffers = TrainingBufferCache(run.encoded, run.engine.buffer, config.seed)
     start = time.perf_counter()
@@ -258,60 +270,109 @@ def _mapping_settings(run: _Run, state: LoopState) -> tuple[MappingConfig, bool,
     return mapping, refine_focal, refine_in_mapping
 
 
-def _grow(run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: MappingConfig,
-          refine_in_mapping: bool) -> None:
+def _grow(
+    run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: MappingConfig, refine_in_mapping: bool
+) -> None:
     """Neural mapping and relocalization, round after round, until no more images join."""
     config, n = run.config, len(run.collection)
-    given = replace(mapping, pose_frozen_iterations=run.engine.mapping.max_iterations // 5) if run.init_frames else mapping
+    given = (
+        replace(mapping, pose_frozen_iterations=run.engine.mapping.max_iterations // 5) if run.init_frames else mapping
+    )
     start = time.perf_counter()
     while not state.loop_done and state.round < config.max_rounds and not (run.refine_only and state.round >= 1):
         round_ = state.round + 1
         before = int(state.registered.sum())
         cfg = replace(given if round_ == 1 else mapping, refine_focal=refine_in_mapping, seed=config.seed + round_)
-        result = _map(state, run.encoded, buffers, config, cfg, state.head, focal,
-                      f"round {round_}: mapping {before} images")
+        result = _map(
+            state, run.encoded, buffers, config, cfg, state.head, focal, f"round {round_}: mapping {before} images"
+        )
         state.head = result.head
         reg_start = time.perf_counter()
-        _, corrected = _register(result.head, run.encoded, state, config, focal().item(), round_,
-                                 np.flatnonzero(state.registered) if run.refine_only else None, run.check)
+        _, corrected = _register(
+            result.head,
+            run.encoded,
+            state,
+            config,
+            focal().item(),
+            round_,
+            np.flatnonzero(state.registered) if run.refine_only else None,
+            run.check,
+        )
         after = int(state.registered.sum())
         state.round = round_
-        state.stats.append(RoundStats(round_, before, after, result.iterations, result.seconds, focal().item(),
-                                      corrected, time.perf_counter() - reg_start))
+        state.stats.append(
+            RoundStats(
+                round_,
+                before,
+                after,
+                result.iterations,
+                result.seconds,
+                focal().item(),
+                corrected,
+                time.perf_counter() - reg_start,
+            )
+        )
         # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
         state.loop_done = after == n or run.refine_only or after < before * 1.01
         state.save(run.output)
-        CONSOLE.print(f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}, "
-                      f"{result.seconds:.0f} s mapping + {time.perf_counter() - reg_start:.0f} s registering")
+        CONSOLE.print(
+            f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}, "
+            f"{result.seconds:.0f} s mapping + {time.perf_counter() - reg_start:.0f} s registering"
+        )
     run.timed("grow", start)
 
 
-def _refit(run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: MappingConfig,
-           refine_in_mapping: bool):
+def _refit(run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: MappingConfig, refine_in_mapping: bool):
     """Map the registered images once more (pose refiner frozen at first), then register all -> (head, reliable)."""
     config, engine, n = run.config, run.engine, len(run.collection)
     start = time.perf_counter()
     refit_scale = engine.refit_scale if config.refit_scale is None else config.refit_scale
     refit_mapping = scaled_schedule(mapping, refit_scale)
-    refit_cfg = replace(refit_mapping, pose_frozen_iterations=refit_mapping.max_iterations // 5,
-                        refine_focal=refine_in_mapping, seed=config.seed + 1000)
+    refit_cfg = replace(
+        refit_mapping,
+        pose_frozen_iterations=refit_mapping.max_iterations // 5,
+        refine_focal=refine_in_mapping,
+        seed=config.seed + 1000,
+    )
     scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
-    head = (seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0)) if scratch
-            else copy.deepcopy(state.head))
-    result = _map(state, run.encoded, buffers, config, refit_cfg, head, focal,
-                  "final refit" + ("" if scratch else " (warm)"))
+    head = (
+        seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0))
+        if scratch
+        else copy.deepcopy(state.head)
+    )
+    result = _map(
+        state, run.encoded, buffers, config, refit_cfg, head, focal, "final refit" + ("" if scratch else " (warm)")
+    )
     head = result.head.round_to_fp16()
     reg_start = time.perf_counter()
-    final, _ = _register(head, run.encoded, state, config, focal().item(), state.round + 1,
-                         np.flatnonzero(state.registered) if run.refine_only else None, run.check)
+    final, _ = _register(
+        head,
+        run.encoded,
+        state,
+        config,
+        focal().item(),
+        state.round + 1,
+        np.flatnonzero(state.registered) if run.refine_only else None,
+        run.check,
+    )
     reliable = state.anchored.copy()
     reliable[final.indices] |= final.reliable
     if reliable.sum() < 2:
-        raise Ace0Error(f"no reliable poses ({int(state.registered.sum())} of {n} images registered, none with "
-                        f"enough inliers): the images share too little overlap; check they show one scene, "
-                        f"or try another --seed or --depth-prior")
-    state.stats.append(RefitStats(int(state.registered.sum()), int(reliable.sum()), result.iterations, result.seconds,
-                                  focal().item(), time.perf_counter() - reg_start))
+        raise Ace0Error(
+            f"no reliable poses ({int(state.registered.sum())} of {n} images registered, none with "
+            f"enough inliers): the images share too little overlap; check they show one scene, "
+            f"or try another --seed or --depth-prior"
+        )
+    state.stats.append(
+        RefitStats(
+            int(state.registered.sum()),
+            int(reliable.sum()),
+            result.iterations,
+            result.seconds,
+            focal().item(),
+            time.perf_counter() - reg_start,
+        )
+    )
     run.timed("refit", start)
     return head, reliable
 
@@ -321,37 +382,71 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     start = time.perf_counter()
     posed = np.flatnonzero(state.registered)
     unposed = np.flatnonzero(~state.registered) if run.config.polish_register and not run.refine_only else []
-    polished = polish_poses(run.encoded, run.sift, state.poses, posed, focal_scale, refine_focal=refine_focal,
-                            fixed=state.anchored, unposed=unposed)
+    polished = polish_poses(
+        run.encoded,
+        run.sift,
+        state.poses,
+        posed,
+        focal_scale,
+        refine_focal=refine_focal,
+        fixed=state.anchored,
+        unposed=unposed,
+    )
     CONSOLE.print(polished.message)
     state.poses = polished.poses
     # Images the polish posed: registered, and reliable (their poses are held by the tracks).
     joined = polished.resected
     state.registered |= joined
     state.joined_round[joined] = state.round + 2
-    state.stats.append(PolishStats(int(polished.polished.sum()), int(joined.sum()), polished.points,
-                                   polished.observations, finite_or_none(polished.error_before_px),
-                                   finite_or_none(polished.error_after_px), time.perf_counter() - start,
-                                   polished.focal_scale))
+    state.stats.append(
+        PolishStats(
+            int(polished.polished.sum()),
+            int(joined.sum()),
+            polished.points,
+            polished.observations,
+            finite_or_none(polished.error_before_px),
+            finite_or_none(polished.error_after_px),
+            time.perf_counter() - start,
+            polished.focal_scale,
+        )
+    )
     run.timed("polish", start)
     return polished.focal_scale, reliable | joined
 
 
-def _export(run: _Run, state: LoopState, head, head_poses, head_focal_scale: float, focal_scale: float,
-            reliable: np.ndarray, cloud_images: np.ndarray, start: float) -> Reconstruction:
+def _export(
+    run: _Run,
+    state: LoopState,
+    head,
+    head_poses,
+    head_focal_scale: float,
+    focal_scale: float,
+    reliable: np.ndarray,
+    cloud_images: np.ndarray,
+    start: float,
+) -> Reconstruction:
     """Write the reconstruction's folder; the point cloud comes from the head at ACE0's own poses."""
     export_start = time.perf_counter()
     config, engine, collection, n = run.config, run.engine, run.collection, len(run.collection)
-    points, colors = scene_point_cloud(head, run.encoded, cloud_images, head_poses, head_focal_scale,
-                                       min_texture=engine.registration.min_cell_texture)
-    info = RunInfo(config.device, device_name(config.device), torch.get_num_threads(), str(config.precision),
-                   run.seconds)
+    points, colors = scene_point_cloud(
+        head, run.encoded, cloud_images, head_poses, head_focal_scale, min_texture=engine.registration.min_cell_texture
+    )
+    info = RunInfo(
+        config.device, device_name(config.device), torch.get_num_threads(), str(config.precision), run.seconds
+    )
     rec = Reconstruction(
-        names=collection.names, paths=list(collection.paths), poses=state.poses,
+        names=collection.names,
+        paths=list(collection.paths),
+        poses=state.poses,
         intrinsics=[collection.intrinsics(i).with_focal_scale(focal_scale) for i in range(n)],
-        confidence=state.inliers.astype(float), registered=state.registered.copy(), reliable=reliable,
-        joined_round=state.joined_round.copy(), points=points, colors=colors,
-        rounds=[stats_to_dict(s) for s in state.stats], run=dataclasses.asdict(info),
+        confidence=state.inliers.astype(float),
+        registered=state.registered.copy(),
+        reliable=reliable,
+        joined_round=state.joined_round.copy(),
+        points=points,
+        colors=colors,
+        rounds=[stats_to_dict(s) for s in state.stats],
+        run=dataclasses.asdict(info),
     )
     k = run.encoded.intrinsics(0).with_focal_scale(head_focal_scale)
     SceneModel(head, run.encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(run.output)
@@ -360,33 +455,42 @@ def _export(run: _Run, state: LoopState, head, head_poses, head_focal_scale: flo
     write_reconstruction(rec, run.output)
     run.encoded.cache.close()
     stages = ", ".join(f"{name} {s:.0f} s" for name, s in run.seconds.items() if name != "total")
-    CONSOLE.print(f"ACE0: {int(rec.registered.sum())}/{n} registered, {int(reliable.sum())} reliable, "
-                  f"focal {rec.intrinsics[0].fx:.1f} px, {run.seconds['total']:.0f} s ({stages}); results in {run.output}")
+    CONSOLE.print(
+        f"ACE0: {int(rec.registered.sum())}/{n} registered, {int(reliable.sum())} reliable, "
+        f"focal {rec.intrinsics[0].fx:.1f} px, {run.seconds['total']:.0f} s ({stages}); results in {run.output}"
+    )
     return rec
 
 
 def _collection(images, config: ReconstructionConfig, init_frames) -> ImageCollection:
-    collection = load_image_collection(images, short_side=config.short_side, focal=config.focal,
-                                       skip_corrupt=config.skip_corrupt)
+    collection = load_image_collection(
+        images, short_side=config.short_side, focal=config.focal, skip_corrupt=config.skip_corrupt
+    )
     if config.max_images is not None and len(collection) > config.max_images:
         keep = np.linspace(0, len(collection) - 1, config.max_images).round().astype(int)
         # A subset of the scanned collection: no second decode of every image.
-        collection = dataclasses.replace(collection, paths=tuple(collection.paths[i] for i in keep),
-                                         sizes=tuple(collection.sizes[i] for i in keep))
+        collection = dataclasses.replace(
+            collection, paths=tuple(collection.paths[i] for i in keep), sizes=tuple(collection.sizes[i] for i in keep)
+        )
     if init_frames:
         collection = with_cameras(collection, _init_cameras(collection, init_frames, config.focal))
     return collection
 
 
-def _calibrated(collection: ImageCollection, encoded: EncodedImages,
-                focal_per_diagonal: float | None) -> tuple[ImageCollection, EncodedImages]:
+def _calibrated(
+    collection: ImageCollection, encoded: EncodedImages, focal_per_diagonal: float | None
+) -> tuple[ImageCollection, EncodedImages]:
     """The collection (and its encoded view, sharing the feature cache) with each image's initial
     focal set to `focal_per_diagonal` times its diagonal; unchanged if None."""
     if focal_per_diagonal is None:
         return collection, encoded
-    collection = with_cameras(collection, {
-        name: Intrinsics.centered(focal_per_diagonal * float(np.hypot(w, h)), w, h)
-        for name, (w, h) in zip(collection.names, collection.sizes)})
+    collection = with_cameras(
+        collection,
+        {
+            name: Intrinsics.centered(focal_per_diagonal * float(np.hypot(w, h)), w, h)
+            for name, (w, h) in zip(collection.names, collection.sizes)
+        },
+    )
     return collection, encoded.with_source(collection)
 
 
@@ -413,21 +517,39 @@ def _map(state: LoopState, images, buffers, config, mapping_cfg, head, focal, de
     mapping = np.flatnonzero(state.registered)
     buffer = buffers.build(list(mapping))
     intrinsics = np.stack([images.intrinsics(int(i)).vector for i in mapping])
-    result = train_scene_model(buffer, state.poses[mapping], intrinsics, mapping_cfg, head=head,
-                               focal_refiner=focal, prior_depth=state.prior_depth, device=config.device,
-                               description=description, fixed_poses=state.anchored[mapping])
+    result = train_scene_model(
+        buffer,
+        state.poses[mapping],
+        intrinsics,
+        mapping_cfg,
+        head=head,
+        focal_refiner=focal,
+        prior_depth=state.prior_depth,
+        device=config.device,
+        description=description,
+        fixed_poses=state.anchored[mapping],
+    )
     state.focal_alpha = focal.alpha.item()
     return result
 
 
-def _register(head, images, state: LoopState, config, focal_scale: float, round_: int,
-              indices=None, check: TwoViewChecker | None = None) -> tuple[RegistrationResult, int]:
+def _register(
+    head,
+    images,
+    state: LoopState,
+    config,
+    focal_scale: float,
+    round_: int,
+    indices=None,
+    check: TwoViewChecker | None = None,
+) -> tuple[RegistrationResult, int]:
     """Register `indices` (default: all images) and update the state (register step); returns the
     registration and how many new registrations the two-view check corrected."""
     indices = np.arange(len(images)) if indices is None else np.asarray(indices)
     mapped = state.registered.copy()
-    reg = register_images(head, images, indices, focal_scale, config.engine.registration,
-                          description=f"round {round_}: registering")
+    reg = register_images(
+        head, images, indices, focal_scale, config.engine.registration, description=f"round {round_}: registering"
+    )
     # Anchored images (given poses) keep them; their inlier count still says how well they fit.
     free = ~state.anchored[indices]
     state.poses[indices[free]] = reg.poses[free]
@@ -444,8 +566,13 @@ def _register(head, images, state: LoopState, config, focal_scale: float, round_
     return reg, corrected
 
 
-def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, prior: DepthPrior,
-                        buffers: TrainingBufferCache, check: TwoViewChecker | None = None) -> LoopState:
+def seed_reconstruction(
+    images: EncodedImages,
+    config: ReconstructionConfig,
+    prior: DepthPrior,
+    buffers: TrainingBufferCache,
+    check: TwoViewChecker | None = None,
+) -> LoopState:
     """Try a few seed images; keep the one whose seed model registers the most other images
     (their registrations checked against the seed round's images by `check`)."""
     n = len(images)
@@ -453,41 +580,64 @@ def seed_reconstruction(images: EncodedImages, config: ReconstructionConfig, pri
     rng = np.random.default_rng(config.seed)
     candidates = rng.permutation(n)[: min(num_seeds, n)]
     engine = config.engine
-    mapping_cfg = replace(engine.mapping, refine_poses=False, refine_focal=False, seed=config.seed,
-                          batch_size=engine.seed_batch_size or engine.mapping.batch_size)
+    mapping_cfg = replace(
+        engine.mapping,
+        refine_poses=False,
+        refine_focal=False,
+        seed=config.seed,
+        batch_size=engine.seed_batch_size or engine.mapping.batch_size,
+    )
     best: LoopState | None = None
     for trial, seed in enumerate(candidates):
         seeded = prior(images, int(seed))
         if seeded is None:
             continue
-        state = LoopState(0, seeded_head(config.engine.head, config.seed + trial), np.tile(np.eye(4), (n, 1, 1)),
-                          np.zeros(n, np.int64), np.zeros(n, bool), np.full(n, -1))
+        state = LoopState(
+            0,
+            seeded_head(config.engine.head, config.seed + trial),
+            np.tile(np.eye(4), (n, 1, 1)),
+            np.zeros(n, np.int64),
+            np.zeros(n, bool),
+            np.full(n, -1),
+        )
         buffer = buffers.build(seeded.indices, seeded.depth_maps)
         intrinsics = np.stack([images.intrinsics(i).vector for i in seeded.indices])
-        result = train_scene_model(buffer, seeded.poses, intrinsics, mapping_cfg,
-                                   head=state.head, prior_depth=state.prior_depth,
-                                   device=config.device, description=f"seed {trial + 1}/{len(candidates)}: mapping")
+        result = train_scene_model(
+            buffer,
+            seeded.poses,
+            intrinsics,
+            mapping_cfg,
+            head=state.head,
+            prior_depth=state.prior_depth,
+            device=config.device,
+            description=f"seed {trial + 1}/{len(candidates)}: mapping",
+        )
         state.head = result.head
         others = rng.permutation([i for i in range(n) if i not in seeded.indices])[:1000]
         state.registered[seeded.indices] = True  # the seed round's mapping set
         _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int), check)
         rate = state.registered[others].mean() if len(others) else 1.0
         state.registered &= rate > 0  # a seed model that registers no other image is no seed
-        CONSOLE.print(f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others "
-                      f"({result.seconds:.0f} s)")
+        CONSOLE.print(
+            f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others "
+            f"({result.seconds:.0f} s)"
+        )
         state.stats.append(SeedTrialStats(images.names[seed], float(rate), result.iterations, result.seconds))
         if best is None or state.registered.sum() > best.registered.sum():
             best = state
         if best.registered.sum() == n:
             break  # every image registers: no other seed can do better (ties keep the first)
     if best is None or best.registered.sum() < 2:
-        raise Ace0Error("no seed image could be initialised: the images share too little overlap "
-                        "(check they show one scene), or try --depth-prior constant or another --seed")
+        raise Ace0Error(
+            "no seed image could be initialised: the images share too little overlap "
+            "(check they show one scene), or try --depth-prior constant or another --seed"
+        )
     return best
 
 
-def _state_from_poses(collection: ImageCollection, frames, config: ReconstructionConfig,
-                      refine_only: bool) -> LoopState:
+def _state_from_poses(
+    collection: ImageCollection, frames, config: ReconstructionConfig, refine_only: bool
+) -> LoopState:
     """Round 0 from given poses (a COLMAP model or transforms.json): those images are registered."""
     by_name = {f.name: f for f in frames}
     n = len(collection)
@@ -500,5 +650,13 @@ def _state_from_poses(collection: ImageCollection, frames, config: Reconstructio
     head = seeded_head(config.engine.head, config.seed, poses[registered, :3, 3].mean(0))
     # With --refine-only every pose is refined and re-registered; otherwise the given ones are anchors.
     anchored = registered.copy() if not refine_only else np.zeros(n, bool)
-    return LoopState(0, head, poses, np.zeros(n, np.int64), registered, np.where(registered, 0, -1),
-                     prior_depth=mapping_prior_depth(poses[registered]), anchored=anchored)
+    return LoopState(
+        0,
+        head,
+        poses,
+        np.zeros(n, np.int64),
+        registered,
+        np.where(registered, 0, -1),
+        prior_depth=mapping_prior_depth(poses[registered]),
+        anchored=anchored,
+    )

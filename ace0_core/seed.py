@@ -24,8 +24,8 @@ import numpy as np
 from ace0_core.common.console import CONSOLE
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import invert_pose
-from ace0_core.sfm.triangulation import triangulate_pair
 from ace0_core.sfm.matching import KeypointMatcher, global_descriptors, relative_pose
+from ace0_core.sfm.triangulation import triangulate_pair
 
 # The seed's depths are scaled to this median (scene units), so the mapping's absolute
 # thresholds (0.1 minimum depth) mean the same in every reconstruction.
@@ -100,8 +100,15 @@ class TwoViewPrior(DepthPrior):
 
     name = "two-view"
 
-    def __init__(self, max_candidates: int = 12, min_inliers: int = 60, min_angle_deg: float = 1.0,
-                 good_angle_deg: float = 5.0, splat_radius: int = 6, matcher: KeypointMatcher | None = None) -> None:
+    def __init__(
+        self,
+        max_candidates: int = 12,
+        min_inliers: int = 60,
+        min_angle_deg: float = 1.0,
+        good_angle_deg: float = 5.0,
+        splat_radius: int = 6,
+        matcher: KeypointMatcher | None = None,
+    ) -> None:
         self.max_candidates = max_candidates
         self.min_inliers = min_inliers
         self.min_angle_deg = min_angle_deg
@@ -126,8 +133,16 @@ class TwoViewPrior(DepthPrior):
         good = (z1 > 0) & (z2 > 0) & (angle > 0.25 * self.min_angle_deg)
         if good.sum() < self.min_inliers or np.median(angle[good]) < self.min_angle_deg:
             return None
-        return dict(other=other, w2c2=w2c2, x1=x1[inl][good], x2=x2[inl][good], z1=z1[good], z2=z2[good],
-                    inliers=int(good.sum()), angle=float(np.median(angle[good])))
+        return dict(
+            other=other,
+            w2c2=w2c2,
+            x1=x1[inl][good],
+            x2=x2[inl][good],
+            z1=z1[good],
+            z2=z2[good],
+            inliers=int(good.sum()),
+            angle=float(np.median(angle[good])),
+        )
 
     def __call__(self, images: EncodedImages, seed: int) -> SeedPrior | None:
         n = len(images)
@@ -152,8 +167,12 @@ class TwoViewPrior(DepthPrior):
             best["other"]: _splat_depth(shape(best["other"]), best["x2"], best["z2"] * scale, self.splat_radius),
         }
         poses = np.stack([np.eye(4), invert_pose(w2c2)])
-        return SeedPrior([seed, best["other"]], poses, depth_maps,
-                         {"partner": images.names[best["other"]], "inliers": best["inliers"], "angle_deg": best["angle"]})
+        return SeedPrior(
+            [seed, best["other"]],
+            poses,
+            depth_maps,
+            {"partner": images.names[best["other"]], "inliers": best["inliers"], "angle_deg": best["angle"]},
+        )
 
 
 DEPTH_PRIORS = {"two-view": TwoViewPrior, "constant": ConstantDepthPrior}

@@ -98,7 +98,10 @@ def stats_to_dict(stats: StageStats) -> dict:
 def stats_from_dict(entry: dict) -> StageStats:
     """The typed statistics of a stats.json / checkpoint entry (its "round" says the stage)."""
     kind = entry.get("round")
-    cls = {"refit": RefitStats, "polish": PolishStats}.get(kind) if isinstance(kind, str) else (
-        SeedTrialStats if kind == 0 else RoundStats)
+    cls = (
+        {"refit": RefitStats, "polish": PolishStats}.get(kind)
+        if isinstance(kind, str)
+        else (SeedTrialStats if kind == 0 else RoundStats)
+    )
     names = {f.name for f in dataclasses.fields(cls)}
     return cls(**{k: v for k, v in entry.items() if k in names})

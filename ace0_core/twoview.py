@@ -56,9 +56,11 @@ class TwoViewCheck:
         checked = np.isfinite(self.disagreement_deg)
         if not self.corrected.any():
             return f"two-view check: {int(checked.sum())} new registrations agree with their most similar mapped image"
-        return (f"two-view check: {int(self.corrected.sum())} of {int(checked.sum())} new registrations turned to "
-                f"their most similar mapped image's two-view rotation (they were "
-                f"{np.median(self.disagreement_deg[self.corrected]):.1f} deg off, median)")
+        return (
+            f"two-view check: {int(self.corrected.sum())} of {int(checked.sum())} new registrations turned to "
+            f"their most similar mapped image's two-view rotation (they were "
+            f"{np.median(self.disagreement_deg[self.corrected]):.1f} deg off, median)"
+        )
 
 
 def _coordinate_grid(head: SceneCoordinateHead, images: EncodedImages, index: int) -> np.ndarray:
@@ -76,12 +78,17 @@ def _bilinear(grid: np.ndarray, uv: np.ndarray, stride: int) -> np.ndarray:
     x0, y0 = x.astype(int), y.astype(int)
     x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
     ax, ay = (x - x0)[:, None], (y - y0)[:, None]
-    return ((1 - ay) * ((1 - ax) * grid[y0, x0] + ax * grid[y0, x1])
-            + ay * ((1 - ax) * grid[y1, x0] + ax * grid[y1, x1]))
+    return (1 - ay) * ((1 - ax) * grid[y0, x0] + ax * grid[y0, x1]) + ay * ((1 - ax) * grid[y1, x0] + ax * grid[y1, x1])
 
 
-def translation_for_rotation(rotation: np.ndarray, pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics,
-                             max_error_px: float, iterations: int = 5) -> tuple[np.ndarray, int] | None:
+def translation_for_rotation(
+    rotation: np.ndarray,
+    pixels: np.ndarray,
+    points: np.ndarray,
+    intrinsics: Intrinsics,
+    max_error_px: float,
+    iterations: int = 5,
+) -> tuple[np.ndarray, int] | None:
     """World-to-camera translation (3,) for a known world-to-camera rotation from 2D-3D matches.
 
     Linear least squares of x_hat x (R X + t) = 0, repeated on the matches within `max_error_px`
@@ -126,8 +133,15 @@ class TwoViewChecker:
             self._similarity = descriptor_similarity(images)
         return self._similarity
 
-    def check(self, head: SceneCoordinateHead, images: EncodedImages, poses: np.ndarray, new: np.ndarray,
-              mapped: np.ndarray, focal_scale: float) -> TwoViewCheck:
+    def check(
+        self,
+        head: SceneCoordinateHead,
+        images: EncodedImages,
+        poses: np.ndarray,
+        new: np.ndarray,
+        mapped: np.ndarray,
+        focal_scale: float,
+    ) -> TwoViewCheck:
         """Check the registrations of images `new` (Q,) against the mapped images `mapped`.
 
         poses: (N, 4, 4) camera-to-world of all images (the new ones as just registered, the
@@ -143,8 +157,9 @@ class TwoViewChecker:
         grids: dict[int, np.ndarray] = {}  # a partner often serves several new images
         for q, index in enumerate(new):
             partner = int(mapped[np.argmax(sims[index, mapped])])
-            got = relative_pose(images, self.matcher, partner, int(index), focal_scale, config.epipolar_px,
-                                config.min_inliers)
+            got = relative_pose(
+                images, self.matcher, partner, int(index), focal_scale, config.epipolar_px, config.min_inliers
+            )
             if got is None or got[1].sum() < config.min_inliers:
                 continue
             relative, inliers, i_partner, i_new = got

@@ -24,9 +24,9 @@ from PIL import Image
 from ace0_core.common.console import progress_bar
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.geometry import Intrinsics
+from ace0_core.io.files import atomic_write_bytes
 from ace0_core.io.images import read_image
 from ace0_core.io.poses import PosedFrame, write_colmap_model, write_transforms
-from ace0_core.io.files import atomic_write_bytes
 from ace0_core.io.result import TRANSFORMS_FILE, Reconstruction
 
 IMAGES_FOLDER = "images"
@@ -47,8 +47,12 @@ def training_frames(reconstruction: Reconstruction, keep_unreliable: bool = Fals
     indices = np.flatnonzero(np.asarray(keep, dtype=bool))
     if len(indices) == 0:
         registered = int(np.count_nonzero(reconstruction.registered))
-        hint = "pass --keep-unreliable to use them anyway" if registered else "check the images overlap, or pass --focal"
-        raise Ace0Error(f"no frame of {len(reconstruction)} is {'registered' if keep_unreliable else 'reliable'} ({registered} registered): {hint}")
+        hint = (
+            "pass --keep-unreliable to use them anyway" if registered else "check the images overlap, or pass --focal"
+        )
+        raise Ace0Error(
+            f"no frame of {len(reconstruction)} is {'registered' if keep_unreliable else 'reliable'} ({registered} registered): {hint}"
+        )
     return [
         PosedFrame(
             name=reconstruction.names[i],
@@ -80,7 +84,9 @@ def write_nerfstudio_dataset(
     frames = training_frames(reconstruction, keep_unreliable)
     smallest = min(min(frame.intrinsics.width, frame.intrinsics.height) for frame in frames)
     if smallest < 2**num_downscales:
-        raise Ace0Error(f"images of {smallest} pixels cannot be halved {num_downscales} times: pass a smaller --num-downscales")
+        raise Ace0Error(
+            f"images of {smallest} pixels cannot be halved {num_downscales} times: pass a smaller --num-downscales"
+        )
 
     sources = {name: Path(path) for name, path in zip(reconstruction.names, reconstruction.paths)}
     with progress_bar() as progress, ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
@@ -118,7 +124,9 @@ def _write_images(source: Path, intrinsics: Intrinsics, output_dir: Path, num_do
     pixels = read_image(source)  # (H, W, 3) uint8, as displayed
     height, width = pixels.shape[:2]
     if (width, height) != (intrinsics.width, intrinsics.height):
-        raise Ace0Error(f"image {source} is {width}x{height} but was reconstructed at {intrinsics.width}x{intrinsics.height}: it changed since, run the reconstruction again")
+        raise Ace0Error(
+            f"image {source} is {width}x{height} but was reconstructed at {intrinsics.width}x{intrinsics.height}: it changed since, run the reconstruction again"
+        )
     target = output_dir / IMAGES_FOLDER / source.name
     if _copyable(source):
         if not (target.exists() and os.path.samefile(source, target)):

@@ -77,18 +77,28 @@ class ProcessAce0:
         )
         image_names = {path.name for path in list_images(images)}
         if posed_names is not None and not posed_names & image_names:
-            raise Ace0Error(f"--init-from {self.start.init_from} poses none of the {len(image_names)} images of --data: image file names must match")
+            raise Ace0Error(
+                f"--init-from {self.start.init_from} poses none of the {len(image_names)} images of --data: image file names must match"
+            )
         if self.engine.skip_corrupt:
             images = list(load_image_collection(images, skip_corrupt=True).paths)
 
         engine_dir = output_dir / ENGINE_FOLDER
         reconstruction = run_reconstruction(
-            images, engine_dir, self.engine, **dataclasses.asdict(self.start),
+            images,
+            engine_dir,
+            self.engine,
+            **dataclasses.asdict(self.start),
         )
 
         ply = engine_dir / POINT_CLOUD_FILE
-        write_nerfstudio_dataset(reconstruction, output_dir, num_downscales=self.num_downscales,
-                                 keep_unreliable=self.keep_unreliable, ply=ply if ply.is_file() else None)
+        write_nerfstudio_dataset(
+            reconstruction,
+            output_dir,
+            num_downscales=self.num_downscales,
+            keep_unreliable=self.keep_unreliable,
+            ply=ply if ply.is_file() else None,
+        )
         if self.colmap_export:
             write_colmap_export(reconstruction, output_dir, keep_unreliable=self.keep_unreliable)
         self._print_summary(reconstruction, time.perf_counter() - start)
@@ -102,26 +112,38 @@ class ProcessAce0:
         if self.num_downscales < 0:
             raise Ace0Error(f"--num-downscales {self.num_downscales} is negative: pass 0 for no downscaled copies")
         if self.engine.max_images is not None and self.engine.max_images < 2:
-            raise Ace0Error(f"--max-images {self.engine.max_images} is below 2: a reconstruction needs at least two images")
+            raise Ace0Error(
+                f"--max-images {self.engine.max_images} is below 2: a reconstruction needs at least two images"
+            )
         if self.engine.focal is not None and not self.engine.focal > 0:
-            raise Ace0Error(f"--focal {self.engine.focal} is not positive: pass a focal length in pixels, or leave it out")
+            raise Ace0Error(
+                f"--focal {self.engine.focal} is not positive: pass a focal length in pixels, or leave it out"
+            )
         if not self.fps > 0:
-            raise Ace0Error(f"--fps {self.fps} is not positive: pass the number of frames to extract per second of video")
+            raise Ace0Error(
+                f"--fps {self.fps} is not positive: pass the number of frames to extract per second of video"
+            )
 
         if not self.data.exists():
             raise Ace0Error(f"--data {self.data} does not exist: pass a folder of images or a video file")
         is_video = self.data.is_file()
         if is_video and self.data.suffix.lower() not in VIDEO_EXTENSIONS:
-            raise Ace0Error(f"--data {self.data} is neither a folder of images nor a video ({', '.join(VIDEO_EXTENSIONS)})")
+            raise Ace0Error(
+                f"--data {self.data} is neither a folder of images nor a video ({', '.join(VIDEO_EXTENSIONS)})"
+            )
         if not is_video:
             list_images(self.data)
-        posed_names = None if self.start.init_from is None else {frame.name for frame in read_poses(self.start.init_from)}
+        posed_names = (
+            None if self.start.init_from is None else {frame.name for frame in read_poses(self.start.init_from)}
+        )
 
         out = self.output_dir
         if out.exists() and not out.is_dir():
             raise Ace0Error(f"--output-dir {out} is a file: pass a new or empty folder")
         if out.is_dir() and any(out.iterdir()) and not (self.start.resume or self.start.overwrite):
-            raise Ace0Error(f"--output-dir {out} is not empty: pass a new or empty folder, --overwrite to write over it, or --resume to continue its run")
+            raise Ace0Error(
+                f"--output-dir {out} is not empty: pass a new or empty folder, --overwrite to write over it, or --resume to continue its run"
+            )
         return is_video, posed_names
 
     def _print_summary(self, reconstruction: Reconstruction, seconds: float) -> None:
@@ -163,15 +185,30 @@ def extract_video_frames(video: Path, folder: Path, fps: float) -> list[Path]:
     staging.mkdir(parents=True)
     try:
         with CONSOLE.status(f"Extracting frames of {video} at {fps:g} fps"):
-            command = [ffmpeg, "-nostdin", "-loglevel", "error", "-i", str(video), "-vf", f"fps={fps}",
-                       "-q:v", "2", str(staging / "frame_%05d.jpg")]
+            command = [
+                ffmpeg,
+                "-nostdin",
+                "-loglevel",
+                "error",
+                "-i",
+                str(video),
+                "-vf",
+                f"fps={fps}",
+                "-q:v",
+                "2",
+                str(staging / "frame_%05d.jpg"),
+            ]
             result = subprocess.run(command, capture_output=True, text=True)
         if result.returncode != 0:
             reason = (result.stderr.strip().splitlines() or [f"exit status {result.returncode}"])[-1]
-            raise Ace0Error(f"cannot extract frames from {video} ({reason}): pass a readable video or a folder of images")
+            raise Ace0Error(
+                f"cannot extract frames from {video} ({reason}): pass a readable video or a folder of images"
+            )
         extracted = sorted(staging.iterdir())
         if len(extracted) < 2:
-            raise Ace0Error(f"{video} gave {len(extracted)} frame(s) at {fps:g} fps: pass a higher --fps or a longer video")
+            raise Ace0Error(
+                f"{video} gave {len(extracted)} frame(s) at {fps:g} fps: pass a higher --fps or a longer video"
+            )
         folder.mkdir(parents=True, exist_ok=True)
         frames = []
         for frame in extracted:

@@ -7,8 +7,9 @@ import numpy as np
 from ace0_core.common.evaluation import PoseMetrics, Similarity, evaluate_poses
 
 
-def pose_accuracy(estimate: dict[str, np.ndarray], reference: dict[str, np.ndarray],
-                  metric: bool) -> tuple[PoseMetrics, str | None]:
+def pose_accuracy(
+    estimate: dict[str, np.ndarray], reference: dict[str, np.ndarray], metric: bool
+) -> tuple[PoseMetrics, str | None]:
     """`evaluate_poses`, or, where no similarity can be fit (fewer than 2 reference frames
     posed, degenerate centres), the metrics of a method that got every frame wrong.
 

@@ -20,15 +20,14 @@ import torch
 import tyro
 from rich.table import Table
 
-from ace0_core.common.device import default_device
 from ace0_core.common.console import CONSOLE, progress_bar
+from ace0_core.common.device import default_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.io.files import atomic_write_text
-
 from benchmark.accuracy import pose_accuracy
 from benchmark.methods import Method, run_method
-from benchmark.registry import make_methods
 from benchmark.nerf import PRESETS, NerfPreset, run_view_synthesis
+from benchmark.registry import make_methods
 from benchmark.report import PLOTS, RESULTS_MD, plot_trajectory, write_report
 from benchmark.scenes import Scene, load_scene
 
@@ -78,7 +77,9 @@ class BenchmarkConfig:
         if preset.device not in ("cpu", "cuda"):
             raise Ace0Error(f"NeRF device {preset.device!r} is not cpu or cuda: pass --nerf-device cpu or cuda")
         if preset.device == "cuda" and not torch.cuda.is_available():
-            raise Ace0Error(f"--nerf-preset {preset.name} trains on a CUDA GPU and none is available: use --nerf-preset cpu-quick or --nerf-device cpu")
+            raise Ace0Error(
+                f"--nerf-preset {preset.name} trains on a CUDA GPU and none is available: use --nerf-preset cpu-quick or --nerf-device cpu"
+            )
         return preset
 
 
@@ -87,8 +88,10 @@ def describe(preset: NerfPreset | None) -> str:
     if preset is None:
         return "none"
     threads = "" if preset.threads is None else f", {preset.threads} thread{'s' if preset.threads > 1 else ''}"
-    return (f"Nerfacto preset {preset.name} ({preset.iterations} iterations, {preset.rays_per_batch} rays per batch, "
-            f"longest side <= {preset.max_side} px, {preset.device}{threads})")
+    return (
+        f"Nerfacto preset {preset.name} ({preset.iterations} iterations, {preset.rays_per_batch} rays per batch, "
+        f"longest side <= {preset.max_side} px, {preset.device}{threads})"
+    )
 
 
 def run_benchmark(config: BenchmarkConfig) -> dict:
@@ -102,16 +105,23 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
     scenes = [load_scene(folder, config.test_interval, config.max_test_views) for folder in config.scenes]
     names = [scene.name for scene in scenes]
     if len(set(names)) != len(names):
-        raise Ace0Error(f"two scene folders share a name ({', '.join(sorted({n for n in names if names.count(n) > 1}))}): "
-                        "scenes are told apart by folder name, rename one")
+        raise Ace0Error(
+            f"two scene folders share a name ({', '.join(sorted({n for n in names if names.count(n) > 1}))}): "
+            "scenes are told apart by folder name, rename one"
+        )
     output = config.output
     if output.exists() and not output.is_dir():
         raise Ace0Error(f"output {output} exists and is not a folder: choose another --output")
     output.mkdir(parents=True, exist_ok=True)
 
     results = {
-        "benchmark": {"methods": list(config.methods), "nerf": describe(preset), "nerf_preset": config.nerf_preset,
-                      "device": config.device, "started": datetime.now(timezone.utc).isoformat(timespec="seconds")},
+        "benchmark": {
+            "methods": list(config.methods),
+            "nerf": describe(preset),
+            "nerf_preset": config.nerf_preset,
+            "device": config.device,
+            "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        },
         "scenes": {},
     }
     steps_per_pair = 2 if preset is not None else 1
@@ -155,8 +165,16 @@ def benchmark_method(scene: Scene, method: Method, preset: NerfPreset | None, ou
     except Exception as err:  # noqa: BLE001 (any method failure is a result, not the benchmark's end)
         return {"status": "failed", "error": _failure(err, folder, label)}
 
-    entry = {"status": "ok", "cached": cached, "seconds": result.seconds, "num_posed": len(result.poses),
-             "num_reliable": sum(result.reliable.values()), "details": result.details, "poses": None, "nerf": None}
+    entry = {
+        "status": "ok",
+        "cached": cached,
+        "seconds": result.seconds,
+        "num_posed": len(result.poses),
+        "num_reliable": sum(result.reliable.values()),
+        "details": result.details,
+        "poses": None,
+        "nerf": None,
+    }
     line = f"{len(result.poses)}/{len(scene.images)} posed in {result.seconds:.0f} s{' (cached)' if cached else ''}"
     reference = scene.reference_poses
     aligned = None
@@ -165,7 +183,9 @@ def benchmark_method(scene: Scene, method: Method, preset: NerfPreset | None, ou
         entry["poses"] = {**metrics.to_dict(), **({"alignment_failed": failure} if failure else {})}
         line += f" | {metrics.summary()}"
         aligned = None if failure else metrics
-    plot_trajectory(label, result.poses, reference, aligned, output / PLOTS / f"trajectory_{scene.name}_{method.name}.png")
+    plot_trajectory(
+        label, result.poses, reference, aligned, output / PLOTS / f"trajectory_{scene.name}_{method.name}.png"
+    )
     CONSOLE.log(f"{label}: {line}")
 
     if preset is not None:
@@ -176,8 +196,9 @@ def benchmark_method(scene: Scene, method: Method, preset: NerfPreset | None, ou
 
         nerf_folder = folder / f"nerf-{preset.name}"
         try:
-            entry["nerf"], cached = run_view_synthesis(scene, folder, preset, nerf_folder,
-                                                       output / scene.name / f"images-{preset.max_side}", report)
+            entry["nerf"], cached = run_view_synthesis(
+                scene, folder, preset, nerf_folder, output / scene.name / f"images-{preset.max_side}", report
+            )
         except Exception as err:  # noqa: BLE001
             entry["nerf"] = {"preset": preset.name, "error": _failure(err, nerf_folder, f"{label} nerfacto")}
         finally:
@@ -185,8 +206,10 @@ def benchmark_method(scene: Scene, method: Method, preset: NerfPreset | None, ou
         nerf = entry["nerf"]
         if "psnr" in nerf:
             lpips = "unavailable" if nerf["lpips"] is None else f"{nerf['lpips']:.3f}"
-            CONSOLE.log(f"{label}: PSNR {nerf['psnr']:.2f} dB, SSIM {nerf['ssim']:.3f}, LPIPS {lpips}"
-                        f"{' (cached)' if cached else ''}")
+            CONSOLE.log(
+                f"{label}: PSNR {nerf['psnr']:.2f} dB, SSIM {nerf['ssim']:.3f}, LPIPS {lpips}"
+                f"{' (cached)' if cached else ''}"
+            )
         elif "skipped" in nerf:
             CONSOLE.log(f"{label}: view synthesis skipped: {nerf['skipped']}")
     return entry
@@ -211,9 +234,14 @@ def print_summary(results: dict, output: Path) -> None:
                 table.add_row(scene_name, method, "[red]failed[/red]", "", "", "")
                 continue
             poses, nerf = entry["poses"], entry["nerf"] or {}
-            table.add_row(scene_name, method, f"{entry['num_posed']}/{scene['num_images']}",
-                          "–" if poses is None else f"{100 * poses['share_5deg_5pct']:.0f}%",
-                          f"{nerf['psnr']:.2f}" if "psnr" in nerf else "–", f"{entry['seconds']:.0f} s")
+            table.add_row(
+                scene_name,
+                method,
+                f"{entry['num_posed']}/{scene['num_images']}",
+                "–" if poses is None else f"{100 * poses['share_5deg_5pct']:.0f}%",
+                f"{nerf['psnr']:.2f}" if "psnr" in nerf else "–",
+                f"{entry['seconds']:.0f} s",
+            )
     CONSOLE.rule("ace0-benchmark")
     CONSOLE.print(table)
     CONSOLE.print(f"report: {output / RESULTS_MD}")
@@ -223,8 +251,12 @@ def print_summary(results: dict, output: Path) -> None:
 def entrypoint() -> None:
     """Console entry point of `ace0-benchmark`."""
     results = run_benchmark(tyro.cli(BenchmarkConfig))
-    failed = [f"{s}/{m}" for s, scene in results["scenes"].items() for m, e in scene["methods"].items()
-              if e["status"] != "ok" or "error" in (e["nerf"] or {})]
+    failed = [
+        f"{s}/{m}"
+        for s, scene in results["scenes"].items()
+        for m, e in scene["methods"].items()
+        if e["status"] != "ok" or "error" in (e["nerf"] or {})
+    ]
     if failed:
         raise SystemExit(f"{len(failed)} run(s) failed: {', '.join(failed)}; see the report")
 

@@ -24,7 +24,6 @@ import pycolmap
 
 from ace0_core.common.errors import Ace0Error
 from ace0_core.io.poses import read_colmap_model
-
 from benchmark.methods import MethodResult, reconstruction_result
 from benchmark.scenes import Scene
 
@@ -65,19 +64,29 @@ class ColmapMethod:
             mapping.ba_global_max_refinements = 2
 
         with _quiet_colmap():
-            pycolmap.extract_features(database, image_dir, image_names=scene.names, camera_mode=pycolmap.CameraMode.SINGLE,
-                                      reader_options=reader, extraction_options=extraction)
+            pycolmap.extract_features(
+                database,
+                image_dir,
+                image_names=scene.names,
+                camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader,
+                extraction_options=extraction,
+            )
             pycolmap.match_exhaustive(database)
             models = pycolmap.incremental_mapping(database, image_dir, sparse, options=mapping)
 
-        details = {"models": len(models), "model_sizes": sorted((m.num_reg_images() for m in models.values()), reverse=True)}
+        details = {
+            "models": len(models),
+            "model_sizes": sorted((m.num_reg_images() for m in models.values()), reverse=True),
+        }
         if not models:
             return MethodResult(self.name, scene.names, {}, {}, {}, details=details)
         index, model = max(models.items(), key=lambda item: item[1].num_reg_images())
         frames = read_colmap_model(sparse / str(index))
         observed = {model.image(i).name: model.image(i).num_points3D for i in model.reg_image_ids()}
         return MethodResult(
-            self.name, scene.names,
+            self.name,
+            scene.names,
             poses={f.name: f.c2w for f in frames},
             intrinsics={f.name: f.intrinsics for f in frames},
             reliable={f.name: True for f in frames},
@@ -120,12 +129,26 @@ class SparseColmapAce0Method:
         sparse = ColmapMethod("colmap", fast=False).run(subset, workdir / "sparse_colmap")
         colmap_s = time.perf_counter() - start
         if len(sparse.poses) < 2:
-            raise Ace0Error(f"scene {scene.name}: COLMAP posed {len(sparse.poses)} of its {len(subset.images)} "
-                            f"images (every {self.every}th), too few to start ACE0 from")
+            raise Ace0Error(
+                f"scene {scene.name}: COLMAP posed {len(sparse.poses)} of its {len(subset.images)} "
+                f"images (every {self.every}th), too few to start ACE0 from"
+            )
         output = workdir / "reconstruction"
         resumed = (output / STATE_DIR).is_dir()
-        rec = run_reconstruction(scene.images, output, ReconstructionConfig(device=self.device),
-                                 init_from=Path(sparse.details["model"]), resume=True)
-        return reconstruction_result(self.name, rec, {
-            "resumed": resumed, "colmap_images": len(subset.images), "colmap_posed": len(sparse.poses),
-            "colmap_seconds": colmap_s})
+        rec = run_reconstruction(
+            scene.images,
+            output,
+            ReconstructionConfig(device=self.device),
+            init_from=Path(sparse.details["model"]),
+            resume=True,
+        )
+        return reconstruction_result(
+            self.name,
+            rec,
+            {
+                "resumed": resumed,
+                "colmap_images": len(subset.images),
+                "colmap_posed": len(sparse.poses),
+                "colmap_seconds": colmap_s,
+            },
+        )

@@ -20,7 +20,6 @@ import numpy as np
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.geometry import Intrinsics
 from ace0_core.io.files import atomic_write_text
-
 from benchmark.scenes import Scene
 
 RESULT_FILE = "result.json"
@@ -48,14 +47,25 @@ class MethodResult:
     """Method-specific facts (e.g. COLMAP's number of models), JSON-serialisable."""
 
     def to_json(self) -> dict:
-        frames = [{
-            "name": name,
-            "c2w": self.poses[name].tolist(),
-            "intrinsics": self.intrinsics[name].vector.tolist() + [self.intrinsics[name].width, self.intrinsics[name].height],
-            "reliable": bool(self.reliable[name]),
-            **({"confidence": float(self.confidence[name])} if name in self.confidence else {}),
-        } for name in self.names if name in self.poses]
-        return {"method": self.method, "names": self.names, "seconds": self.seconds, "details": self.details, "frames": frames}
+        frames = [
+            {
+                "name": name,
+                "c2w": self.poses[name].tolist(),
+                "intrinsics": self.intrinsics[name].vector.tolist()
+                + [self.intrinsics[name].width, self.intrinsics[name].height],
+                "reliable": bool(self.reliable[name]),
+                **({"confidence": float(self.confidence[name])} if name in self.confidence else {}),
+            }
+            for name in self.names
+            if name in self.poses
+        ]
+        return {
+            "method": self.method,
+            "names": self.names,
+            "seconds": self.seconds,
+            "details": self.details,
+            "frames": frames,
+        }
 
     @classmethod
     def from_json(cls, data: dict) -> "MethodResult":
@@ -64,7 +74,10 @@ class MethodResult:
             method=data["method"],
             names=list(data["names"]),
             poses={f["name"]: np.asarray(f["c2w"], dtype=np.float64) for f in frames},
-            intrinsics={f["name"]: Intrinsics(*f["intrinsics"][:4], int(f["intrinsics"][4]), int(f["intrinsics"][5])) for f in frames},
+            intrinsics={
+                f["name"]: Intrinsics(*f["intrinsics"][:4], int(f["intrinsics"][4]), int(f["intrinsics"][5]))
+                for f in frames
+            },
             reliable={f["name"]: bool(f["reliable"]) for f in frames},
             confidence={f["name"]: float(f["confidence"]) for f in frames if "confidence" in f},
             seconds=float(data["seconds"]),
@@ -103,6 +116,7 @@ def run_method(method: Method, scene: Scene, folder: Path) -> tuple[MethodResult
 
 # --- the methods ------------------------------------------------------------------------------
 
+
 @dataclass
 class ReferenceMethod:
     """The scene's own reference poses: an upper bound for view synthesis and a check of the benchmark."""
@@ -116,8 +130,13 @@ class ReferenceMethod:
         if scene.reference is None:
             raise Ace0Error(f"scene {scene.name} has no reference.json, so the reference method has no poses")
         frames = scene.reference
-        return MethodResult(self.name, scene.names, {f.name: f.c2w for f in frames},
-                            {f.name: f.intrinsics for f in frames}, {f.name: True for f in frames})
+        return MethodResult(
+            self.name,
+            scene.names,
+            {f.name: f.c2w for f in frames},
+            {f.name: f.intrinsics for f in frames},
+            {f.name: True for f in frames},
+        )
 
 
 @dataclass
@@ -150,7 +169,8 @@ def reconstruction_result(name: str, rec, details: dict) -> MethodResult:
     """An ACE0 `Reconstruction` as a method result."""
     posed = [i for i in range(len(rec)) if rec.registered[i]]
     return MethodResult(
-        name, list(rec.names),
+        name,
+        list(rec.names),
         poses={rec.names[i]: rec.poses[i] for i in posed},
         intrinsics={rec.names[i]: rec.intrinsics[i] for i in posed},
         reliable={rec.names[i]: bool(rec.reliable[i]) for i in posed},

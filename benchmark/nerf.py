@@ -43,10 +43,9 @@ import torch
 from PIL import Image
 
 from ace0_core.common.geometry import Intrinsics, c2w_to_nerfstudio
+from ace0_core.io.files import atomic_write_bytes, atomic_write_text
 from ace0_core.io.images import read_image
 from ace0_core.io.poses import PosedFrame, write_transforms
-from ace0_core.io.files import atomic_write_bytes, atomic_write_text
-
 from benchmark.methods import RESULT_FILE, MethodResult
 from benchmark.scenes import Scene
 
@@ -84,16 +83,27 @@ PRESETS: dict[str, NerfPreset | None] = {
     # 2-core machine. One thread: a second gains little on idle cores and, with other jobs on
     # the cores, slows training many times over.
     "cpu-quick": NerfPreset(
-        "cpu-quick", iterations=3000, rays_per_batch=1024, max_side=320, device="cpu",
-        model={"num_proposal_samples_per_ray": (64, 32), "num_nerf_samples_per_ray": 24,
-               "num_levels": 8, "max_res": 512, "log2_hashmap_size": 15},
-        eval_rays_per_chunk=1 << 12, threads=1,
+        "cpu-quick",
+        iterations=3000,
+        rays_per_batch=1024,
+        max_side=320,
+        device="cpu",
+        model={
+            "num_proposal_samples_per_ray": (64, 32),
+            "num_nerf_samples_per_ray": 24,
+            "num_levels": 8,
+            "max_res": 512,
+            "log2_hashmap_size": 15,
+        },
+        eval_rays_per_chunk=1 << 12,
+        threads=1,
     ),
 }
 """`--nerf-preset` name -> preset; "none" skips view synthesis."""
 
 
 # --- the training data ------------------------------------------------------------------------
+
 
 def resized_images(scene: Scene, max_side: int, folder: Path) -> dict[str, Path]:
     """Copies of the scene's images with the longest side at most `max_side` px, in `folder`.
@@ -144,7 +154,9 @@ def normalisation(c2w: np.ndarray) -> tuple[np.ndarray, float]:
     return matrix, 1.0 / extent if extent > 0 else 1.0
 
 
-def nerf_frames(scene: Scene, result: MethodResult, images: dict[str, Path], folder: Path) -> tuple[list[PosedFrame], list[str], list[str]]:
+def nerf_frames(
+    scene: Scene, result: MethodResult, images: dict[str, Path], folder: Path
+) -> tuple[list[PosedFrame], list[str], list[str]]:
     """The frames of the NeRF's transforms.json in `folder` -> (frames, train names, test names).
 
     Training frames are the scene's training images that the method posed reliably; test
@@ -169,8 +181,11 @@ def nerf_frames(scene: Scene, result: MethodResult, images: dict[str, Path], fol
             intrinsics = Intrinsics.centered(focal_per_width * width, width, height)
             c2w = transform.copy()  # the identity pose, moved like every other pose
         c2w[:3, 3] *= scale
-        frames.append(PosedFrame(name, os.path.relpath(images[name], folder), c2w, intrinsics,
-                                 extra={"posed": name in result.poses}))
+        frames.append(
+            PosedFrame(
+                name, os.path.relpath(images[name], folder), c2w, intrinsics, extra={"posed": name in result.poses}
+            )
+        )
     return frames, train, test
 
 
@@ -195,9 +210,16 @@ def trainer_config(preset: NerfPreset, transforms: Path, folder: Path):
     config.logging.profiler = "none"
     # The in-process data manager: no worker processes to compete for a few CPU cores.
     config.pipeline.datamanager = VanillaDataManagerConfig(
-        dataparser=NerfstudioDataParserConfig(data=transforms, downscale_factor=1, orientation_method="none",
-                                              center_method="none", auto_scale_poses=False, load_3D_points=False),
-        train_num_rays_per_batch=preset.rays_per_batch, eval_num_rays_per_batch=preset.rays_per_batch,
+        dataparser=NerfstudioDataParserConfig(
+            data=transforms,
+            downscale_factor=1,
+            orientation_method="none",
+            center_method="none",
+            auto_scale_poses=False,
+            load_3D_points=False,
+        ),
+        train_num_rays_per_batch=preset.rays_per_batch,
+        eval_num_rays_per_batch=preset.rays_per_batch,
     )
     model = config.pipeline.model
     model._target = BenchmarkNerfactoModel
@@ -214,8 +236,14 @@ ProgressCallback = Callable[[str, int, int], None]
 """Called with (phase, done, total) as a NeRF trains ("train") and renders ("render")."""
 
 
-def run_view_synthesis(scene: Scene, result_folder: Path, preset: NerfPreset, folder: Path, images_folder: Path,
-                       progress: ProgressCallback | None = None) -> tuple[dict, bool]:
+def run_view_synthesis(
+    scene: Scene,
+    result_folder: Path,
+    preset: NerfPreset,
+    folder: Path,
+    images_folder: Path,
+    progress: ProgressCallback | None = None,
+) -> tuple[dict, bool]:
     """Train Nerfacto on the poses in `result_folder/result.json` and score the test views.
 
     Reuses `folder/metrics.json` when it was made from the same result, preset and split.
@@ -235,12 +263,20 @@ def run_view_synthesis(scene: Scene, result_folder: Path, preset: NerfPreset, fo
         metrics = {"preset": preset.name, "skipped": "the method posed no training image reliably"}
     else:
         metrics = train_and_evaluate(scene, result, preset, folder, images_folder, progress)
-    atomic_write_text(marker, json.dumps({"fingerprint": fingerprint, "metrics": metrics}, indent=1, allow_nan=False) + "\n")
+    atomic_write_text(
+        marker, json.dumps({"fingerprint": fingerprint, "metrics": metrics}, indent=1, allow_nan=False) + "\n"
+    )
     return metrics, False
 
 
-def train_and_evaluate(scene: Scene, result: MethodResult, preset: NerfPreset, folder: Path, images_folder: Path,
-                       progress: ProgressCallback | None = None) -> dict:
+def train_and_evaluate(
+    scene: Scene,
+    result: MethodResult,
+    preset: NerfPreset,
+    folder: Path,
+    images_folder: Path,
+    progress: ProgressCallback | None = None,
+) -> dict:
     """Write the NeRF's transforms.json into `folder`, train Nerfacto, render and score the test views."""
     folder.mkdir(parents=True, exist_ok=True)
     with _nerfstudio_output_to(folder / "nerfstudio.log"), _torch_threads(preset.threads):
@@ -252,9 +288,15 @@ def train_and_evaluate(scene: Scene, result: MethodResult, preset: NerfPreset, f
         frames, train, test = nerf_frames(scene, result, images, folder)
         transforms = folder / TRANSFORMS_FILE
         files = {frame.name: frame.file_path for frame in frames}
-        write_transforms(transforms, frames, {"train_filenames": [files[n] for n in train],
-                                              "val_filenames": [files[n] for n in test],
-                                              "test_filenames": [files[n] for n in test]})
+        write_transforms(
+            transforms,
+            frames,
+            {
+                "train_filenames": [files[n] for n in train],
+                "val_filenames": [files[n] for n in test],
+                "test_filenames": [files[n] for n in test],
+            },
+        )
 
         config = trainer_config(preset, transforms, folder)
         config.save_config()
@@ -262,15 +304,21 @@ def train_and_evaluate(scene: Scene, result: MethodResult, preset: NerfPreset, f
             trainer = config.setup(local_rank=0, world_size=1)
             trainer.setup()
             if progress is not None:
-                trainer.callbacks.append(TrainingCallback(
-                    [TrainingCallbackLocation.AFTER_TRAIN_ITERATION], lambda step: progress("train", step + 1, preset.iterations),
-                    update_every_num_iters=max(1, preset.iterations // 200)))
+                trainer.callbacks.append(
+                    TrainingCallback(
+                        [TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
+                        lambda step: progress("train", step + 1, preset.iterations),
+                        update_every_num_iters=max(1, preset.iterations // 200),
+                    )
+                )
             start = time.perf_counter()
             trainer.train()
             train_seconds = time.perf_counter() - start
 
         start = time.perf_counter()
-        per_view = render_test_views(trainer.pipeline, {Path(files[n]).name: n for n in test}, folder / "renders", progress)
+        per_view = render_test_views(
+            trainer.pipeline, {Path(files[n]).name: n for n in test}, folder / "renders", progress
+        )
         for name, view in per_view.items():
             view["posed"] = name in result.poses
         eval_seconds = time.perf_counter() - start
@@ -304,8 +352,9 @@ def train_and_evaluate(scene: Scene, result: MethodResult, preset: NerfPreset, f
 
 
 @torch.no_grad()
-def render_test_views(pipeline, name_of_file: dict[str, str], renders: Path,
-                      progress: ProgressCallback | None = None) -> dict[str, dict]:
+def render_test_views(
+    pipeline, name_of_file: dict[str, str], renders: Path, progress: ProgressCallback | None = None
+) -> dict[str, dict]:
     """Render every view of the pipeline's eval set, score it with the model's own metrics and
     save ground truth | rendering side by side into `renders`.
 
@@ -322,7 +371,11 @@ def render_test_views(pipeline, name_of_file: dict[str, str], renders: Path,
         scores, images = pipeline.model.get_image_metrics_and_images(outputs, batch)
         name = name_of_file[files[int(batch["image_idx"])]]
         _save_image(images["img"], renders / png_name(name))
-        per_view[name] = {"psnr": float(scores["psnr"]), "ssim": float(scores["ssim"]), "lpips": _finite(scores["lpips"])}
+        per_view[name] = {
+            "psnr": float(scores["psnr"]),
+            "ssim": float(scores["ssim"]),
+            "lpips": _finite(scores["lpips"]),
+        }
         if progress is not None:
             progress("render", len(per_view), len(files))
     return per_view
@@ -378,7 +431,8 @@ def _nerfstudio_output_to(log_path: Path) -> Iterator[None]:
     with open(log_path, "a", encoding="utf-8") as log, warnings.catch_warnings():
         warnings.simplefilter("default")
         warnings.showwarning = lambda message, category, filename, lineno, file=None, line=None: log.write(
-            warnings.formatwarning(message, category, filename, lineno, line))
+            warnings.formatwarning(message, category, filename, lineno, line)
+        )
         before = NERFSTUDIO_CONSOLE.file
         NERFSTUDIO_CONSOLE.file = log
         try:

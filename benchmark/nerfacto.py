@@ -38,7 +38,9 @@ def standard_lpips(**kwargs) -> torch.nn.Module:
     except (OSError, RuntimeError) as err:
         cache = Path(torch.hub.get_dir()) / "checkpoints"
         reason = " ".join(str(err).split()) or type(err).__name__
-        return UnavailableLPIPS(f"torchvision's ImageNet AlexNet weights are not in {cache} and could not be downloaded ({reason})")
+        return UnavailableLPIPS(
+            f"torchvision's ImageNet AlexNet weights are not in {cache} and could not be downloaded ({reason})"
+        )
 
 
 class BenchmarkNerfactoModel(NerfactoModel):

@@ -37,7 +37,10 @@ BAR_METRICS = {
     "share_2deg_2pct": ("within 2 deg / 2% (%)", lambda e: _percent((e.get("poses") or {}).get("share_2deg_2pct"))),
     "share_5cm_5deg": ("within 5 cm / 5 deg (%)", lambda e: _percent((e.get("poses") or {}).get("share_5cm_5deg"))),
     "median_rotation_deg": ("median rotation error (deg)", lambda e: (e.get("poses") or {}).get("median_rotation_deg")),
-    "median_centre_error": ("median centre error (% of scene size)", lambda e: _percent((e.get("poses") or {}).get("median_centre_error"))),
+    "median_centre_error": (
+        "median centre error (% of scene size)",
+        lambda e: _percent((e.get("poses") or {}).get("median_centre_error")),
+    ),
     "seconds": ("method wall time (s)", lambda e: e.get("seconds")),
 }
 """Bar chart name -> (axis label, value of a method entry or None)."""
@@ -58,6 +61,7 @@ def write_report(results: dict, output: Path) -> None:
 
 # --- markdown -----------------------------------------------------------------------------------
 
+
 def _fmt(value: float | None, digits: int = 2, suffix: str = "") -> str:
     return "–" if value is None or not math.isfinite(value) else f"{value:.{digits}f}{suffix}"
 
@@ -71,7 +75,11 @@ def _duration(seconds: float | None) -> str:
 
 
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
-    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(row) + " |" for row in rows)]
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *("| " + " | ".join(row) + " |" for row in rows),
+    ]
 
 
 def _entries(results: dict):
@@ -100,35 +108,75 @@ def results_markdown(results: dict) -> str:
     """The report: a summary like the paper's (scenes x methods), then pose accuracy, view synthesis and failures."""
     settings = results["benchmark"]
     methods = settings["methods"]
-    lines = ["# ACE0 benchmark", "",
-             f"Methods: {', '.join(methods)}. View synthesis: {settings['nerf']}.", ""]
+    lines = ["# ACE0 benchmark", "", f"Methods: {', '.join(methods)}. View synthesis: {settings['nerf']}.", ""]
 
-    lines += ["## Summary", "",
-              "Nerfacto's PSNR / SSIM / LPIPS on the test views (where view synthesis ran), the share of poses within "
-              "5°/5% of the reference (where there is one), registered images and the method's wall time.", ""]
-    lines += _table(["Scene", *methods], [
-        [name, *(_summary_cell(scene["methods"][m], scene["num_images"]) if m in scene["methods"] else "–" for m in methods)]
-        for name, scene in results["scenes"].items()])
+    lines += [
+        "## Summary",
+        "",
+        "Nerfacto's PSNR / SSIM / LPIPS on the test views (where view synthesis ran), the share of poses within "
+        "5°/5% of the reference (where there is one), registered images and the method's wall time.",
+        "",
+    ]
+    lines += _table(
+        ["Scene", *methods],
+        [
+            [
+                name,
+                *(
+                    _summary_cell(scene["methods"][m], scene["num_images"]) if m in scene["methods"] else "–"
+                    for m in methods
+                ),
+            ]
+            for name, scene in results["scenes"].items()
+        ],
+    )
 
     lines += ["", "## Scenes", ""]
-    lines += _table(["Scene", "Images", "Train / test", "Split", "Reference", "Metric"], [
-        [name, str(s["num_images"]), f"{s['split']['train']} / {s['split']['test']}", s["split"]["source"],
-         s["reference_source"] or ("yes" if s["reference"] else "none"), "yes" if s["metric"] else "no"]
-        for name, s in results["scenes"].items()])
+    lines += _table(
+        ["Scene", "Images", "Train / test", "Split", "Reference", "Metric"],
+        [
+            [
+                name,
+                str(s["num_images"]),
+                f"{s['split']['train']} / {s['split']['test']}",
+                s["split"]["source"],
+                s["reference_source"] or ("yes" if s["reference"] else "none"),
+                "yes" if s["metric"] else "no",
+            ]
+            for name, s in results["scenes"].items()
+        ],
+    )
 
     pose_rows = [
-        [name, method, f"{p['num_registered']}/{p['num_reference']} ({100 * p['registration_rate']:.0f}%)",
-         _fmt(p["median_rotation_deg"]), _fmt(None if p["median_centre_error"] is None else 100 * p["median_centre_error"], 2, "%"),
-         _fmt(p["median_centre_error_abs"], 3), _fmt(100 * p["share_5deg_5pct"], 1, "%"), _fmt(100 * p["share_2deg_2pct"], 1, "%"),
-         "–" if p["share_5cm_5deg"] is None else _fmt(100 * p["share_5cm_5deg"], 1, "%"), _duration(entry["seconds"])]
-        for name, _, method, entry in _entries(results) if (p := entry.get("poses"))]
+        [
+            name,
+            method,
+            f"{p['num_registered']}/{p['num_reference']} ({100 * p['registration_rate']:.0f}%)",
+            _fmt(p["median_rotation_deg"]),
+            _fmt(None if p["median_centre_error"] is None else 100 * p["median_centre_error"], 2, "%"),
+            _fmt(p["median_centre_error_abs"], 3),
+            _fmt(100 * p["share_5deg_5pct"], 1, "%"),
+            _fmt(100 * p["share_2deg_2pct"], 1, "%"),
+            "–" if p["share_5cm_5deg"] is None else _fmt(100 * p["share_5cm_5deg"], 1, "%"),
+            _duration(entry["seconds"]),
+        ]
+        for name, _, method, entry in _entries(results)
+        if (p := entry.get("poses"))
+    ]
     if pose_rows:
-        lines += ["", "## Pose accuracy", "",
-                  "Against reference.json after a robust similarity alignment; every reference frame counts, an unposed one "
-                  "as a failure. Centre errors in % of the scene size (median camera distance to the centroid) and in "
-                  "reference units; 5 cm / 5° only for metric references.", ""]
-        lines += _table(["Scene", "Method", "Registered", "Rot. (°)", "Centre", "Centre (abs)", "5°/5%", "2°/2%",
-                         "5cm/5°", "Time"], pose_rows)
+        lines += [
+            "",
+            "## Pose accuracy",
+            "",
+            "Against reference.json after a robust similarity alignment; every reference frame counts, an unposed one "
+            "as a failure. Centre errors in % of the scene size (median camera distance to the centroid) and in "
+            "reference units; 5 cm / 5° only for metric references.",
+            "",
+        ]
+        lines += _table(
+            ["Scene", "Method", "Registered", "Rot. (°)", "Centre", "Centre (abs)", "5°/5%", "2°/2%", "5cm/5°", "Time"],
+            pose_rows,
+        )
 
     nerf_rows = []
     for name, _, method, entry in _entries(results):
@@ -139,21 +187,43 @@ def results_markdown(results: dict) -> str:
             why = f"skipped: {nerf['skipped']}" if "skipped" in nerf else "failed"
             nerf_rows.append([name, method, *["–"] * 5, why])
             continue
-        nerf_rows.append([name, method, _fmt(nerf["psnr"]), _fmt(nerf["ssim"], 3), _fmt(nerf["lpips"], 3),
-                          f"{nerf['num_train']}", f"{nerf['num_test']} ({nerf['num_test_unposed']} unposed)",
-                          f"{_duration(nerf['train_seconds'] + nerf['eval_seconds'])}, {nerf['iterations_per_second']:.2f} it/s"])
+        nerf_rows.append(
+            [
+                name,
+                method,
+                _fmt(nerf["psnr"]),
+                _fmt(nerf["ssim"], 3),
+                _fmt(nerf["lpips"], 3),
+                f"{nerf['num_train']}",
+                f"{nerf['num_test']} ({nerf['num_test_unposed']} unposed)",
+                f"{_duration(nerf['train_seconds'] + nerf['eval_seconds'])}, {nerf['iterations_per_second']:.2f} it/s",
+            ]
+        )
     if nerf_rows:
-        lines += ["", f"## View synthesis ({settings['nerf']})", "",
-                  "Nerfacto trained on the reliably posed training images, test views rendered at the method's own "
-                  "poses (identity where it gave none).", ""]
+        lines += [
+            "",
+            f"## View synthesis ({settings['nerf']})",
+            "",
+            "Nerfacto trained on the reliably posed training images, test views rendered at the method's own "
+            "poses (identity where it gave none).",
+            "",
+        ]
         lines += _table(["Scene", "Method", "PSNR ↑", "SSIM ↑", "LPIPS ↓", "Train", "Test", "NeRF time"], nerf_rows)
-        reasons = sorted({n["lpips_unavailable"] for *_, e in _entries(results) if (n := e.get("nerf")) and "lpips_unavailable" in n})
+        reasons = sorted(
+            {n["lpips_unavailable"] for *_, e in _entries(results) if (n := e.get("nerf")) and "lpips_unavailable" in n}
+        )
         lines += [""] + [f"LPIPS unavailable: {reason}" for reason in reasons]
 
-    failures = [f"- {name} / {method}: {entry['error']}" for name, _, method, entry in _entries(results)
-                if entry["status"] != "ok"]
-    failures += [f"- {name} / {method} view synthesis: {nerf['error']}" for name, _, method, entry in _entries(results)
-                 if (nerf := entry.get("nerf")) and "error" in nerf]
+    failures = [
+        f"- {name} / {method}: {entry['error']}"
+        for name, _, method, entry in _entries(results)
+        if entry["status"] != "ok"
+    ]
+    failures += [
+        f"- {name} / {method} view synthesis: {nerf['error']}"
+        for name, _, method, entry in _entries(results)
+        if (nerf := entry.get("nerf")) and "error" in nerf
+    ]
     if failures:
         lines += ["", "## Failures", "", *failures]
     return "\n".join(lines) + "\n"
@@ -161,13 +231,16 @@ def results_markdown(results: dict) -> str:
 
 # --- plots --------------------------------------------------------------------------------------
 
+
 def plot_bars(results: dict, metric: str, path: Path) -> bool:
     """A grouped bar chart of one metric (scenes x methods); False if no method has it, and
     then a chart of an earlier run at `path` is removed rather than left to mislead."""
     label, value_of = BAR_METRICS[metric]
     methods = results["benchmark"]["methods"]
     scenes = list(results["scenes"])
-    values = np.array([[_value(value_of, results["scenes"][s]["methods"].get(m)) for m in methods] for s in scenes], dtype=float)
+    values = np.array(
+        [[_value(value_of, results["scenes"][s]["methods"].get(m)) for m in methods] for s in scenes], dtype=float
+    )
     if not np.isfinite(values).any():
         path.unlink(missing_ok=True)
         return False
@@ -207,8 +280,13 @@ def top_view_axes(c2w: np.ndarray) -> np.ndarray:
     return np.stack([first, np.cross(up, first)])
 
 
-def plot_trajectory(title: str, estimate: dict[str, np.ndarray], reference: dict[str, np.ndarray],
-                    metrics: PoseMetrics | None, path: Path) -> None:
+def plot_trajectory(
+    title: str,
+    estimate: dict[str, np.ndarray],
+    reference: dict[str, np.ndarray],
+    metrics: PoseMetrics | None,
+    path: Path,
+) -> None:
     """Top view of the camera centres: reference (black) and the estimate aligned onto it by
     the similarity of `metrics` (coloured), with a red line from each estimate to its reference.
 
@@ -230,8 +308,10 @@ def plot_trajectory(title: str, estimate: dict[str, np.ndarray], reference: dict
                     r = ref_xy[names.index(name)]
                     ax.plot([xy[0], r[0]], [xy[1], r[1]], "-", color="tab:red", lw=0.8, zorder=3)
             ax.scatter(est_xy[:, 0], est_xy[:, 1], s=12, c="tab:blue", label="estimate (aligned)", zorder=4)
-        subtitle = (f"registered {metrics.num_registered}/{metrics.num_reference}, 5°/5% {100 * metrics.share_5deg_5pct:.0f}%, "
-                    f"median {metrics.median_rotation_deg:.3g}° / {100 * metrics.median_centre_error:.3g}%")
+        subtitle = (
+            f"registered {metrics.num_registered}/{metrics.num_reference}, 5°/5% {100 * metrics.share_5deg_5pct:.0f}%, "
+            f"median {metrics.median_rotation_deg:.3g}° / {100 * metrics.median_centre_error:.3g}%"
+        )
     else:
         est = np.stack([estimate[n] for n in sorted(estimate)]) if estimate else np.zeros((0, 4, 4))
         if len(est):

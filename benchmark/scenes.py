@@ -65,9 +65,13 @@ def load_scene(folder: Path | str, test_interval: int = 8, max_test_views: int =
     """Read a scene folder (see the module docstring) and make its split."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise Ace0Error(f"scene {folder} is not a folder: pass scene folders that hold images/ (and optionally reference.json)")
+        raise Ace0Error(
+            f"scene {folder} is not a folder: pass scene folders that hold images/ (and optionally reference.json)"
+        )
     if not (folder / "images").is_dir():
-        raise Ace0Error(f"scene {folder} has no images/ folder: a scene is images/ plus optional reference.json and split.json")
+        raise Ace0Error(
+            f"scene {folder} has no images/ folder: a scene is images/ plus optional reference.json and split.json"
+        )
     images = list_images(folder / "images")
     names = [path.name for path in images]
 
@@ -85,8 +89,17 @@ def load_scene(folder: Path | str, test_interval: int = 8, max_test_views: int =
     else:
         train, test = interval_split(names, test_interval)
         split_source = f"every {_ordinal(test_interval)}"
-    return Scene(folder.name, folder, images, reference, source, metric, train,
-                 subsample_evenly(test, max_test_views), split_source)
+    return Scene(
+        folder.name,
+        folder,
+        images,
+        reference,
+        source,
+        metric,
+        train,
+        subsample_evenly(test, max_test_views),
+        split_source,
+    )
 
 
 def is_metric_source(source: str | None) -> bool:
@@ -106,7 +119,7 @@ def read_split(path: Path, names: list[str]) -> tuple[list[str], list[str]]:
     """(train, test) from a split.json: "test" names, "train" names (default: all others)."""
     data = json.loads(path.read_text(encoding="utf-8"))
     if not isinstance(data, dict) or not isinstance(data.get("test"), list):
-        raise Ace0Error(f"{path} has no \"test\" list: write {{\"test\": [image names], \"train\": [optional]}}")
+        raise Ace0Error(f'{path} has no "test" list: write {{"test": [image names], "train": [optional]}}')
     test = sorted(data["test"])
     train = sorted(data["train"]) if "train" in data else [n for n in sorted(names) if n not in set(test)]
     unknown = sorted(set(train + test) - set(names))

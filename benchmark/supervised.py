@@ -38,13 +38,20 @@ def run_scene(scene: Path, preset: str, device: str = "cpu") -> dict:
     model, result = map_scene(train, {n: f.c2w for n, f in frames.items()}, PRESETS[preset], device)
     mapping_s = time.perf_counter() - start
     reg = relocalize(model, query, device)
-    metrics = evaluate_poses({n: reg.poses[i] for i, n in enumerate(query.names)},
-                             {n: frames[n].c2w for n in query.names})
+    metrics = evaluate_poses(
+        {n: reg.poses[i] for i, n in enumerate(query.names)}, {n: frames[n].c2w for n in query.names}
+    )
     return {
-        "scene": scene.name, "preset": preset, "mapped": len(train), "queries": len(query),
-        "share_5deg_5pct": metrics.share_5deg_5pct, "median_rotation_deg": metrics.median_rotation_deg,
-        "median_centre_error": metrics.median_centre_error, "registered": int(reg.registered.sum()),
-        "mapping_seconds": mapping_s, "mapping_iterations": result.iterations,
+        "scene": scene.name,
+        "preset": preset,
+        "mapped": len(train),
+        "queries": len(query),
+        "share_5deg_5pct": metrics.share_5deg_5pct,
+        "median_rotation_deg": metrics.median_rotation_deg,
+        "median_centre_error": metrics.median_centre_error,
+        "registered": int(reg.registered.sum()),
+        "mapping_seconds": mapping_s,
+        "mapping_iterations": result.iterations,
         "registration_ms_per_image": 1000 * reg.seconds_per_image,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }

@@ -126,7 +126,7 @@ class SyntheticWorld:
 
     def _sample(self, level: np.ndarray, face: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Bilinear texture lookup at level-0 texel coordinates (u, v), (P,) each -> (P, 3)."""
-        scale = 0.5 ** level
+        scale = 0.5**level
         # Level l averages 2^l x 2^l texels of level 0, so its texel centres sit half a block in.
         u = (u + 0.5) * scale - 0.5
         v = (v + 0.5) * scale - 0.5
@@ -151,6 +151,7 @@ def camera_rays(x: np.ndarray, y: np.ndarray, intrinsics: Intrinsics) -> np.ndar
 
 # --- the world -----------------------------------------------------------------------------
 
+
 def _upsampled_noise(rng: np.random.Generator, width: int, height: int, cell: float) -> np.ndarray:
     """Smooth colour value noise (height, width, 3) in [-1, 1] with features about `cell` texels wide."""
     gw, gh = int(np.ceil(width / cell)) + 1, int(np.ceil(height / cell)) + 1
@@ -168,9 +169,25 @@ def _random_colour(rng: np.random.Generator) -> tuple[int, int, int]:
 # Natural photographs bundled with scikit-image (public domain / CC0), loaded at run time:
 # their non-uniform statistics (objects, edges, flat and busy parts) behave like real scenes,
 # where procedural noise looks alike everywhere and lets a regressor hallucinate geometry.
-_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "retina",
-           "immunohistochemistry", "brick", "grass", "gravel", "coins",
-           "camera", "page", "text", "moon", "cell", "colorwheel")
+_PHOTOS = (
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "hubble_deep_field",
+    "retina",
+    "immunohistochemistry",
+    "brick",
+    "grass",
+    "gravel",
+    "coins",
+    "camera",
+    "page",
+    "text",
+    "moon",
+    "cell",
+    "colorwheel",
+)
 
 
 @functools.lru_cache(maxsize=1)
@@ -203,8 +220,13 @@ def _face_texture(rng: np.random.Generator, width: int, height: int, brightness:
             crop = photo[py : py + side, px : px + side]
             if rng.random() < 0.5:
                 crop = crop[:, ::-1]
-            crop = np.asarray(Image.fromarray((crop * 255).astype(np.uint8)).resize((tile, tile), Image.Resampling.BILINEAR),
-                              dtype=np.float32) / 255.0
+            crop = (
+                np.asarray(
+                    Image.fromarray((crop * 255).astype(np.uint8)).resize((tile, tile), Image.Resampling.BILINEAR),
+                    dtype=np.float32,
+                )
+                / 255.0
+            )
             tint = rng.uniform(0.6, 1.2, 3).astype(np.float32)
             base[y0 : y0 + h, x0 : x0 + w] = np.clip(crop[:h, :w] * tint, 0, 1)
     canvas = Image.fromarray(np.clip(base * 255.0, 0, 255).astype(np.uint8))
@@ -223,13 +245,13 @@ def _face_texture(rng: np.random.Generator, width: int, height: int, brightness:
             corners = int(rng.integers(3, 6))
             angles = np.sort(rng.uniform(0.0, 2 * np.pi, corners))
             lengths = r * rng.uniform(0.5, 1.0, corners)
-            draw.polygon([(cx + l * np.cos(a), cy + l * np.sin(a)) for a, l in zip(angles, lengths)],
-                         fill=_random_colour(rng))
+            draw.polygon(
+                [(cx + length * np.cos(a), cy + length * np.sin(a)) for a, length in zip(angles, lengths)], fill=_random_colour(rng)
+            )
         else:
             a = rng.uniform(0.0, np.pi)
             dx, dy = 1.5 * r * np.cos(a), 1.5 * r * np.sin(a)
-            draw.line([(cx - dx, cy - dy), (cx + dx, cy + dy)], fill=_random_colour(rng),
-                      width=int(rng.integers(1, 5)))
+            draw.line([(cx - dx, cy - dy), (cx + dx, cy + dy)], fill=_random_colour(rng), width=int(rng.integers(1, 5)))
 
     texture = np.asarray(canvas, dtype=np.float32) / 255.0
     # Fine noise leaves no perfectly flat patch (the photos have some).
@@ -258,14 +280,20 @@ def _boxes(rng: np.random.Generator) -> np.ndarray:
         sign = np.array([1.0 if corner & 1 else -1.0, 1.0 if corner & 2 else -1.0])
         size = rng.uniform(0.5, 0.9, 2)
         outer = sign * ROOM[1, :2]
-        boxes.append((np.minimum(outer, outer - sign * size), np.maximum(outer, outer - sign * size),
-                      rng.uniform(0.4, 1.2)))
+        boxes.append(
+            (np.minimum(outer, outer - sign * size), np.maximum(outer, outer - sign * size), rng.uniform(0.4, 1.2))
+        )
     wall_x = ROOM[1, 0] * rng.choice([-1.0, 1.0])
     y = rng.uniform(-1.0, 1.0)
     depth, half_width = 0.6, rng.uniform(0.3, 0.5)
     x_in = wall_x - np.sign(wall_x) * depth
-    boxes.append((np.array([min(wall_x, x_in), y - half_width]), np.array([max(wall_x, x_in), y + half_width]),
-                  rng.uniform(0.3, 0.7)))
+    boxes.append(
+        (
+            np.array([min(wall_x, x_in), y - half_width]),
+            np.array([max(wall_x, x_in), y + half_width]),
+            rng.uniform(0.3, 0.7),
+        )
+    )
     return np.array([[[lo[0], lo[1], 0.0], [hi[0], hi[1], top]] for lo, hi, top in boxes])
 
 
@@ -306,6 +334,7 @@ def make_world(seed: int = 0) -> SyntheticWorld:
 
 
 # --- trajectories --------------------------------------------------------------------------
+
 
 def look_at(eyes: np.ndarray, targets: np.ndarray) -> np.ndarray:
     """Camera-to-world poses (N, 4, 4) of cameras at `eyes` (N, 3) looking at `targets` (N, 3), world z up."""
@@ -361,6 +390,7 @@ def _random(n: int, rng: np.random.Generator, boxes: np.ndarray) -> np.ndarray:
 
 
 # --- scenes --------------------------------------------------------------------------------
+
 
 @dataclass
 class SyntheticScene:
@@ -468,11 +498,18 @@ def write_scene_folder(scene: SyntheticScene, path: Path | str, subset: Optional
     frames = []
     for i in indices:
         Image.fromarray(scene.images[i]).save(path / "images" / scene.names[i])
-        frames.append({
-            "file_path": f"images/{scene.names[i]}",
-            "transform_matrix": c2w_to_nerfstudio(scene.c2w[i]).tolist(),
-            "fl_x": intr.fx, "fl_y": intr.fy, "cx": intr.cx, "cy": intr.cy, "w": intr.width, "h": intr.height,
-        })
+        frames.append(
+            {
+                "file_path": f"images/{scene.names[i]}",
+                "transform_matrix": c2w_to_nerfstudio(scene.c2w[i]).tolist(),
+                "fl_x": intr.fx,
+                "fl_y": intr.fy,
+                "cx": intr.cx,
+                "cy": intr.cy,
+                "w": intr.width,
+                "h": intr.height,
+            }
+        )
     reference = {"camera_model": "PINHOLE", "reference_source": "synthetic", "frames": frames}
     (path / "reference.json").write_text(json.dumps(reference, indent=2))
     return path
@@ -488,14 +525,17 @@ def main(argv: Optional[list[str]] = None) -> None:
     parser.add_argument("--height", type=int, default=240, help="image height in pixels")
     parser.add_argument("--trajectory", choices=TRAJECTORIES, default="orbit", help="camera path")
     parser.add_argument("--seed", type=int, default=0, help="fixes the world and the path")
-    parser.add_argument("--focal", type=float, default=None, help="focal length in pixels (default: 70%% of the diagonal)")
+    parser.add_argument(
+        "--focal", type=float, default=None, help="focal length in pixels (default: 70%% of the diagonal)"
+    )
     parser.add_argument("--arc-deg", type=float, default=360.0, help="orbit arc in degrees")
     parser.add_argument("--shuffle", action="store_true", help="name the images in random order")
     args = parser.parse_args(argv)
     _require_empty_folder(args.out)
     start = time.perf_counter()
-    scene = make_scene(args.num_images, args.width, args.height, args.trajectory, args.seed, args.focal,
-                       args.arc_deg, args.shuffle)
+    scene = make_scene(
+        args.num_images, args.width, args.height, args.trajectory, args.seed, args.focal, args.arc_deg, args.shuffle
+    )
     seconds = time.perf_counter() - start
     write_scene_folder(scene, args.out)
     print(f"rendered {len(scene)} images of {args.width}x{args.height} in {seconds:.2f} s into {args.out}")

@@ -23,13 +23,12 @@ from ace0_core.common.errors import Ace0Error
 from ace0_core.common.evaluation import Similarity
 from ace0_core.common.geometry import c2w_to_nerfstudio, make_pose, quaternion_to_rotation
 from ace0_core.io.poses import PosedFrame, write_transforms
-from benchmark.synthetic import make_scene, write_scene_folder
-
 from benchmark import cli, registry
 from benchmark.accuracy import pose_accuracy
 from benchmark.methods import MethodResult, ReferenceMethod, run_method
 from benchmark.nerf import PRESETS, nerf_frames, normalisation, resized_images, run_view_synthesis
 from benchmark.scenes import is_metric_source, load_scene, subsample_evenly
+from benchmark.synthetic import make_scene, write_scene_folder
 
 NUM_IMAGES = 17  # test images at sorted indices 0, 8, 16
 
@@ -79,11 +78,18 @@ class PerturbedMethod:
             if name in self.TURNED:
                 c2w = make_pose(c2w[:3, :3] @ rotation_z(10.0), c2w[:3, 3])
             poses[name] = self.SIMILARITY.apply_to_poses(c2w)
-        return MethodResult(self.name, scene.names, poses, {n: reference.intrinsics[n] for n in poses},
-                            {n: True for n in poses}, {n: 100.0 for n in poses})
+        return MethodResult(
+            self.name,
+            scene.names,
+            poses,
+            {n: reference.intrinsics[n] for n in poses},
+            {n: True for n in poses},
+            {n: 100.0 for n in poses},
+        )
 
 
 # --- scenes and split -----------------------------------------------------------------------------
+
 
 def test_split_is_every_8th_image_by_name(scene):
     assert scene.test == names([0, 8, 16])
@@ -127,12 +133,17 @@ def test_large_test_sets_are_subsampled_evenly():
 
 # --- NeRF data --------------------------------------------------------------------------------
 
+
 def test_unposed_test_views_get_the_identity_pose(scene, tmp_path):
     reference = ReferenceMethod().run(scene, tmp_path)
     dropped = set(names([8, 3]))  # a test and a training image the method did not pose
-    result = MethodResult("partial", scene.names, {n: p for n, p in reference.poses.items() if n not in dropped},
-                          {n: k for n, k in reference.intrinsics.items() if n not in dropped},
-                          {n: n != "frame_004.png" for n in reference.poses if n not in dropped})
+    result = MethodResult(
+        "partial",
+        scene.names,
+        {n: p for n, p in reference.poses.items() if n not in dropped},
+        {n: k for n, k in reference.intrinsics.items() if n not in dropped},
+        {n: n != "frame_004.png" for n in reference.poses if n not in dropped},
+    )
     images = resized_images(scene, 48, tmp_path / "images-48")
     frames, train, test = nerf_frames(scene, result, images, tmp_path / "nerf")
 
@@ -175,6 +186,7 @@ def test_normalisation_is_nerfstudios(scene, tmp_path):
 
 
 # --- pose accuracy ----------------------------------------------------------------------------
+
 
 def test_reference_method_is_exact(scene, tmp_path):
     result, cached = run_method(ReferenceMethod(), scene, tmp_path / "reference")
@@ -222,10 +234,16 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
         calls.append((list(images), output, config, resume))
         n = len(images)
         registered = np.array([i != 2 for i in range(n)])
-        return Reconstruction(names=[p.name for p in images], paths=list(images), poses=np.stack([
-            truth[p.name] if registered[i] else np.eye(4) for i, p in enumerate(images)]),
-            intrinsics=[f.intrinsics for f in scene.reference], confidence=np.arange(n, dtype=float) * 100,
-            registered=registered, reliable=registered & (np.arange(n) > 4), joined_round=np.zeros(n, int))
+        return Reconstruction(
+            names=[p.name for p in images],
+            paths=list(images),
+            poses=np.stack([truth[p.name] if registered[i] else np.eye(4) for i, p in enumerate(images)]),
+            intrinsics=[f.intrinsics for f in scene.reference],
+            confidence=np.arange(n, dtype=float) * 100,
+            registered=registered,
+            reliable=registered & (np.arange(n) > 4),
+            joined_round=np.zeros(n, int),
+        )
 
     monkeypatch.setattr(reconstruct, "run_reconstruction", run_reconstruction)
     result, _ = run_method(registry.METHODS["ace0"]("cpu"), scene, tmp_path / "ace0")
@@ -256,10 +274,16 @@ def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, 
     def run_reconstruction(images, output, config, *, init_from=None, resume=False, **kwargs):
         calls.append((list(images), init_from, read_poses(init_from)))
         n = len(images)
-        return Reconstruction(names=[p.name for p in images], paths=list(images),
-                              poses=np.stack([truth[p.name] for p in images]),
-                              intrinsics=[f.intrinsics for f in scene.reference], confidence=np.full(n, 2000.0),
-                              registered=np.ones(n, bool), reliable=np.ones(n, bool), joined_round=np.zeros(n, int))
+        return Reconstruction(
+            names=[p.name for p in images],
+            paths=list(images),
+            poses=np.stack([truth[p.name] for p in images]),
+            intrinsics=[f.intrinsics for f in scene.reference],
+            confidence=np.full(n, 2000.0),
+            registered=np.ones(n, bool),
+            reliable=np.ones(n, bool),
+            joined_round=np.zeros(n, int),
+        )
 
     monkeypatch.setattr(reconstruct, "run_reconstruction", run_reconstruction)
     result, _ = run_method(registry.METHODS["sparse-colmap-ace0"]("cpu"), scene, tmp_path / "sparse")
@@ -285,6 +309,7 @@ def test_colmap_poses_the_scene(scene, tmp_path):
 
 # --- the command ------------------------------------------------------------------------------
 
+
 def test_benchmark_writes_the_report_and_skips_finished_work(scene_folder, tmp_path, monkeypatch):
     monkeypatch.setitem(registry.METHODS, "perturbed", lambda device: PerturbedMethod())
     PerturbedMethod.calls.clear()
@@ -300,7 +325,12 @@ def test_benchmark_writes_the_report_and_skips_finished_work(scene_folder, tmp_p
     assert json.loads((out / "results.json").read_text()) == results
     markdown = (out / "results.md").read_text()
     assert "| synthetic | perturbed | 16/17 (94%) |" in markdown and "## Summary" in markdown
-    for plot in ("trajectory_synthetic_reference", "trajectory_synthetic_perturbed", "share_5deg_5pct", "registration_rate"):
+    for plot in (
+        "trajectory_synthetic_reference",
+        "trajectory_synthetic_perturbed",
+        "share_5deg_5pct",
+        "registration_rate",
+    ):
         with Image.open(out / "plots" / f"{plot}.png") as image:
             assert image.size[0] > 100
     assert not (out / "plots" / "psnr.png").exists()  # no view synthesis, no PSNR chart
@@ -316,8 +346,9 @@ def test_scene_without_reference_is_posed_but_not_scored(scene_folder, tmp_path)
     (folder / "images").mkdir(parents=True)
     for path in sorted((scene_folder / "images").iterdir())[:8]:
         (folder / "images" / path.name).write_bytes(path.read_bytes())
-    results = cli.run_benchmark(cli.BenchmarkConfig(scenes=(folder,), output=tmp_path / "out",
-                                                    methods=("colmap-fast", "reference")))
+    results = cli.run_benchmark(
+        cli.BenchmarkConfig(scenes=(folder,), output=tmp_path / "out", methods=("colmap-fast", "reference"))
+    )
     scene_entry = results["scenes"]["unposed_scene"]
     assert not scene_entry["reference"]
     colmap, reference = scene_entry["methods"]["colmap-fast"], scene_entry["methods"]["reference"]
@@ -372,13 +403,24 @@ def test_nerfacto_smoke_run(scene, tmp_path):
         def run(self, scene, workdir):
             full = ReferenceMethod().run(scene, workdir)
             kept = [n for n in full.poses if n != "frame_016.png"]
-            return MethodResult(self.name, scene.names, {n: full.poses[n] for n in kept},
-                                {n: full.intrinsics[n] for n in kept}, {n: True for n in kept})
+            return MethodResult(
+                self.name,
+                scene.names,
+                {n: full.poses[n] for n in kept},
+                {n: full.intrinsics[n] for n in kept},
+                {n: True for n in kept},
+            )
 
     run_method(Partial(), scene, result_folder)
     calls = []
-    metrics, cached = run_view_synthesis(scene, result_folder, SMOKE, result_folder / "nerf", tmp_path / "images",
-                                         lambda phase, done, total: calls.append((phase, done, total)))
+    metrics, cached = run_view_synthesis(
+        scene,
+        result_folder,
+        SMOKE,
+        result_folder / "nerf",
+        tmp_path / "images",
+        lambda phase, done, total: calls.append((phase, done, total)),
+    )
     assert not cached
     assert math.isfinite(metrics["psnr"]) and math.isfinite(metrics["ssim"])
     if metrics["lpips"] is None:

@@ -5,11 +5,11 @@ import itertools
 import numpy as np
 import pytest
 
-from ace0_core.sfm.calibration import CalibrationConfig, MultiViewConfig, cluster_focal, pair_focal, self_calibrate
 from ace0_core.common.encoder import make_encoder
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics, default_focal, project
 from ace0_core.io.images import load_image_collection
+from ace0_core.sfm.calibration import CalibrationConfig, MultiViewConfig, cluster_focal, pair_focal, self_calibrate
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from benchmark.synthetic import look_at, make_scene, write_scene_folder
 
@@ -101,8 +101,7 @@ def test_the_sweep_interpolates_a_clear_minimum_and_rejects_a_flat_score(orbit_i
     import ace0_core.sfm.calibration as calibration
 
     # Score of each grid focal: a bowl in log focal around 600 px, deep or nearly flat.
-    monkeypatch.setattr(calibration, "_reconstruct_at",
-                        lambda focal, *args: 1.0 + depth * np.log(focal / 600.0) ** 2)
+    monkeypatch.setattr(calibration, "_reconstruct_at", lambda focal, *args: 1.0 + depth * np.log(focal / 600.0) ** 2)
     estimate, scores = cluster_focal(orbit_images, KeypointMatcher(), [0, 1, 2, 3], MultiViewConfig())
     assert np.isfinite(scores).all()
     if expected is None:

@@ -41,8 +41,7 @@ def trained(scene_dir):
 def test_supervised_relocalization_of_held_out_frames(trained):
     scene, train, query, model, result, poses = trained
     reg = relocalize(model, query)
-    metrics = evaluate_poses({n: reg.poses[i] for i, n in enumerate(query.names)},
-                             {n: poses[n] for n in query.names})
+    metrics = evaluate_poses({n: reg.poses[i] for i, n in enumerate(query.names)}, {n: poses[n] for n in query.names})
     print(metrics.summary())
     # The bars leave a margin for other seeds and thread counts.
     assert reg.registered.mean() >= 0.9

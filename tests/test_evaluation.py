@@ -52,6 +52,7 @@ def assert_same_similarity(found: Similarity, true: Similarity, tol: float) -> N
 
 # --- Similarity ----------------------------------------------------------------------------
 
+
 def test_similarity_keeps_poses_rigid_and_inverts():
     rng = np.random.default_rng(1)
     sim = random_similarity(rng)
@@ -74,6 +75,7 @@ def test_similarity_keeps_poses_rigid_and_inverts():
 
 
 # --- align_similarity ----------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("seed", range(5))
 def test_recovers_random_similarity_exactly(seed):
@@ -160,6 +162,7 @@ def test_degenerate_inputs_raise():
 
 # --- pose_auc ------------------------------------------------------------------------------
 
+
 def test_auc_matches_integrated_recall_curve():
     rng = np.random.default_rng(2)
     errors = np.concatenate([rng.exponential(3.0, size=200), [np.inf] * 20, [0.0] * 5])
@@ -173,6 +176,7 @@ def test_auc_matches_integrated_recall_curve():
 
 
 # --- evaluate_poses ------------------------------------------------------------------------
+
 
 def symmetric_reference(rng: np.random.Generator, n: int, radius: float) -> np.ndarray:
     """Poses whose centres come in antipodal pairs at `radius`: scene size exactly `radius`."""

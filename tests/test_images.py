@@ -28,6 +28,7 @@ def random_rgb(height: int, width: int, seed: int = 0) -> np.ndarray:
 
 # --- decoding -------------------------------------------------------------------------------
 
+
 def test_exif_orientation_6_is_rotated_clockwise(tmp_path):
     stored = random_rgb(4, 6)  # (H, W) = (4, 6) as stored in the file
     exif = Image.Exif()
@@ -120,6 +121,7 @@ def test_corrupt_and_truncated_files_name_the_file(tmp_path):
 
 # --- listing --------------------------------------------------------------------------------
 
+
 def test_listing_is_sorted_and_case_insensitive(tmp_path):
     for name in ("b.JPG", "a.png", "c.Jpeg", "d.TIFF", "e.bmp", "f.tif"):
         save_rgb(tmp_path / name)
@@ -160,6 +162,7 @@ def test_listing_errors(tmp_path):
 
 
 # --- the collection -------------------------------------------------------------------------
+
 
 def test_corrupt_file_stops_the_scan_or_is_skipped(tmp_path, caplog):
     for name in ("a.png", "b.png", "d.png"):

@@ -14,8 +14,15 @@ import pytest
 
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.geometry import Intrinsics, c2w_to_nerfstudio, make_pose
-from ace0_core.io.poses import PosedFrame, read_colmap_model, read_poses, read_transforms, write_colmap_model, write_transforms
 from ace0_core.io.files import atomic_write_text
+from ace0_core.io.poses import (
+    PosedFrame,
+    read_colmap_model,
+    read_poses,
+    read_transforms,
+    write_colmap_model,
+    write_transforms,
+)
 
 
 def random_c2w(rng: np.random.Generator) -> np.ndarray:
@@ -51,6 +58,7 @@ def write_json(path, data) -> None:
 
 # --- transforms.json ------------------------------------------------------------------------
 
+
 def test_transforms_round_trip_with_shared_intrinsics(tmp_path):
     frames = random_frames(12, [CAMERA])
     path = tmp_path / "transforms.json"
@@ -58,7 +66,14 @@ def test_transforms_round_trip_with_shared_intrinsics(tmp_path):
 
     data = json.loads(path.read_text())
     assert data["camera_model"] == "PINHOLE" and data["ply_file_path"] == "points.ply"
-    assert (data["fl_x"], data["fl_y"], data["cx"], data["cy"], data["w"], data["h"]) == (512.25, 512.25, 320.0, 240.0, 640, 480)
+    assert (data["fl_x"], data["fl_y"], data["cx"], data["cy"], data["w"], data["h"]) == (
+        512.25,
+        512.25,
+        320.0,
+        240.0,
+        640,
+        480,
+    )
     for frame, entry in zip(frames, data["frames"]):
         assert "fl_x" not in entry
         np.testing.assert_array_equal(entry["transform_matrix"], c2w_to_nerfstudio(frame.c2w))
@@ -114,8 +129,15 @@ def test_instant_ngp_camera_angle(tmp_path):
     angle = 0.6911112070083618  # the NeRF synthetic scenes' field of view
     c2w_gl = np.array([[1.0, 0, 0, 0.5], [0, 0, -1, -4.0], [0, 1, 0, 1.0]])  # 3x4
     path = tmp_path / "transforms_train.json"
-    write_json(path, {"camera_angle_x": angle, "w": 800, "h": 800,
-                      "frames": [{"file_path": "./train/r_0.png", "transform_matrix": c2w_gl.tolist(), "sharpness": 30.0}]})
+    write_json(
+        path,
+        {
+            "camera_angle_x": angle,
+            "w": 800,
+            "h": 800,
+            "frames": [{"file_path": "./train/r_0.png", "transform_matrix": c2w_gl.tolist(), "sharpness": 30.0}],
+        },
+    )
     (frame,) = read_transforms(path)
     focal = 0.5 * 800 / math.tan(0.5 * angle)
     assert frame.intrinsics == Intrinsics(focal, focal, 400.0, 400.0, 800, 800)
@@ -130,14 +152,32 @@ def test_instant_ngp_camera_angle(tmp_path):
 def test_per_frame_intrinsics_override_the_top_level(tmp_path, caplog):
     identity = np.eye(4).tolist()
     path = tmp_path / "transforms.json"
-    write_json(path, {
-        "fl_x": 500.0, "fl_y": 510.0, "cx": 320.0, "cy": 240.0, "w": 640, "h": 480, "k1": 0.1,
-        "frames": [
-            {"file_path": "images/a.jpg", "transform_matrix": identity},
-            {"file_path": "images/b.jpg", "transform_matrix": identity, "fl_x": 900.0, "fl_y": 901.0, "w": 1280, "h": 960, "cx": 641.0, "cy": 479.0},
-            {"file_path": "images/c.jpg", "transform_matrix": identity, "camera_angle_x": math.pi / 2},
-        ],
-    })
+    write_json(
+        path,
+        {
+            "fl_x": 500.0,
+            "fl_y": 510.0,
+            "cx": 320.0,
+            "cy": 240.0,
+            "w": 640,
+            "h": 480,
+            "k1": 0.1,
+            "frames": [
+                {"file_path": "images/a.jpg", "transform_matrix": identity},
+                {
+                    "file_path": "images/b.jpg",
+                    "transform_matrix": identity,
+                    "fl_x": 900.0,
+                    "fl_y": 901.0,
+                    "w": 1280,
+                    "h": 960,
+                    "cx": 641.0,
+                    "cy": 479.0,
+                },
+                {"file_path": "images/c.jpg", "transform_matrix": identity, "camera_angle_x": math.pi / 2},
+            ],
+        },
+    )
     with caplog.at_level(logging.WARNING, logger="ace0_core.io.poses"):
         a, b, c = read_transforms(path)
     assert a.intrinsics == Intrinsics(500.0, 510.0, 320.0, 240.0, 640, 480)
@@ -155,14 +195,30 @@ def test_transforms_errors_name_the_file(tmp_path):
         "invalid.json": "{ not json",
         "noframes.json": json.dumps({"fl_x": 1.0, "frames": []}),
         "nointrinsics.json": json.dumps({"frames": [{"file_path": "a.jpg", "transform_matrix": np.eye(4).tolist()}]}),
-        "nomatrix.json": json.dumps({"w": 4, "h": 4, "fl_x": 4, "frames": [{"file_path": "a.jpg", "transform_matrix": [[1, 0]]}]}),
+        "nomatrix.json": json.dumps(
+            {"w": 4, "h": 4, "fl_x": 4, "frames": [{"file_path": "a.jpg", "transform_matrix": [[1, 0]]}]}
+        ),
         "nopath.json": json.dumps({"w": 4, "h": 4, "fl_x": 4, "frames": [{"transform_matrix": np.eye(4).tolist()}]}),
-        "twice.json": json.dumps({"w": 4, "h": 4, "fl_x": 4, "frames": [
-            {"file_path": "x/a.jpg", "transform_matrix": np.eye(4).tolist()},
-            {"file_path": "y/a.jpg", "transform_matrix": np.eye(4).tolist()}]}),
+        "twice.json": json.dumps(
+            {
+                "w": 4,
+                "h": 4,
+                "fl_x": 4,
+                "frames": [
+                    {"file_path": "x/a.jpg", "transform_matrix": np.eye(4).tolist()},
+                    {"file_path": "y/a.jpg", "transform_matrix": np.eye(4).tolist()},
+                ],
+            }
+        ),
     }
-    messages = {"invalid.json": "not valid JSON", "noframes.json": "no frames", "nointrinsics.json": "no intrinsics",
-                "nomatrix.json": "transform_matrix", "nopath.json": "file_path", "twice.json": "two images named a.jpg"}
+    messages = {
+        "invalid.json": "not valid JSON",
+        "noframes.json": "no frames",
+        "nointrinsics.json": "no intrinsics",
+        "nomatrix.json": "transform_matrix",
+        "nopath.json": "file_path",
+        "twice.json": "two images named a.jpg",
+    }
     for name, text in cases.items():
         (tmp_path / name).write_text(text)
         with pytest.raises(Ace0Error, match=messages[name]) as info:
@@ -183,6 +239,7 @@ def test_atomic_write_text(tmp_path):
 
 
 # --- COLMAP ---------------------------------------------------------------------------------
+
 
 def test_colmap_round_trip(tmp_path):
     frames = random_frames(10, [CAMERA, OTHER_CAMERA], seed=3)
@@ -225,14 +282,21 @@ def build_model(folder, camera: pycolmap.Camera, text: bool = False):
     reconstruction = pycolmap.Reconstruction()
     reconstruction.add_camera_with_trivial_rig(camera)
     w2c = np.hstack([np.eye(3), [[1.0], [2.0], [3.0]]])
-    reconstruction.add_image_with_trivial_frame(pycolmap.Image(name="sub/posed.jpg", camera_id=1, image_id=1), pycolmap.Rigid3d(w2c))
+    reconstruction.add_image_with_trivial_frame(
+        pycolmap.Image(name="sub/posed.jpg", camera_id=1, image_id=1), pycolmap.Rigid3d(w2c)
+    )
     folder.mkdir(parents=True)
     (reconstruction.write_text if text else reconstruction.write)(folder)
 
 
 def test_colmap_text_model_with_distortion(tmp_path, caplog):
-    camera = pycolmap.Camera(camera_id=1, model="OPENCV", width=640, height=480,
-                             params=[500.0, 505.0, 330.0, 250.0, 0.1, -0.01, 0.001, 0.002])
+    camera = pycolmap.Camera(
+        camera_id=1,
+        model="OPENCV",
+        width=640,
+        height=480,
+        params=[500.0, 505.0, 330.0, 250.0, 0.1, -0.01, 0.001, 0.002],
+    )
     build_model(tmp_path / "text", camera, text=True)
     with caplog.at_level(logging.WARNING, logger="ace0_core.io.poses"):
         (frame,) = read_colmap_model(tmp_path / "text")
@@ -248,8 +312,9 @@ def test_colmap_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(Ace0Error, match="empty is not a COLMAP sparse model"):
         read_colmap_model(tmp_path / "empty")
-    fisheye = pycolmap.Camera(camera_id=1, model="OPENCV_FISHEYE", width=64, height=48,
-                              params=[50.0, 50.0, 32.0, 24.0, 0.1, 0.0, 0.0, 0.0])
+    fisheye = pycolmap.Camera(
+        camera_id=1, model="OPENCV_FISHEYE", width=64, height=48, params=[50.0, 50.0, 32.0, 24.0, 0.1, 0.0, 0.0, 0.0]
+    )
     build_model(tmp_path / "fisheye", fisheye)
     with pytest.raises(Ace0Error, match="OPENCV_FISHEYE model: undistort"):
         read_colmap_model(tmp_path / "fisheye")

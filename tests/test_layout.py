@@ -57,10 +57,18 @@ def _layer(module: str) -> str:
 
 
 def test_the_learned_part_and_the_geometry_import_only_the_shared_layer():
-    allowed = {"common": {"common", "io"}, "io": {"common", "io"}, "scr": {"common", "io", "scr"},
-               "sfm": {"common", "io", "sfm"}}
-    wrong = [(a, b) for a, targets in _graph().items() for b in targets
-             if _layer(a) in allowed and _layer(b) not in allowed[_layer(a)]]
+    allowed = {
+        "common": {"common", "io"},
+        "io": {"common", "io"},
+        "scr": {"common", "io", "scr"},
+        "sfm": {"common", "io", "sfm"},
+    }
+    wrong = [
+        (a, b)
+        for a, targets in _graph().items()
+        for b in targets
+        if _layer(a) in allowed and _layer(b) not in allowed[_layer(a)]
+    ]
     assert not wrong, f"layer violations: {wrong}"
 
 
@@ -79,7 +87,7 @@ def test_there_are_no_import_cycles():
         state[node] = 1
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
-                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(nxt):] + [nxt]))
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(nxt) :] + [nxt]))
             if nxt not in state:
                 visit(nxt, stack + [nxt])
         state[node] = 2
@@ -91,6 +99,12 @@ def test_there_are_no_import_cycles():
 
 def test_no_module_imports_another_modules_private_names():
     modules = _modules()
-    private = [(name, module, n) for name, path in modules.items() for module, names in _imports(path)
-               if _internal(module, modules) for n in names if n.startswith("_") and not n.startswith("__")]
+    private = [
+        (name, module, n)
+        for name, path in modules.items()
+        for module, names in _imports(path)
+        if _internal(module, modules)
+        for n in names
+        if n.startswith("_") and not n.startswith("__")
+    ]
     assert not private, f"private names imported across modules: {private}"

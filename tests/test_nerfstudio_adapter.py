@@ -23,11 +23,11 @@ from ace0_core.common.geometry import c2w_to_nerfstudio
 from ace0_core.io.images import read_image
 from ace0_core.io.poses import read_colmap_model
 from ace0_core.io.result import POINT_CLOUD_FILE, Reconstruction
-from benchmark.synthetic import make_scene
-from ace0_nerfstudio.dataset import write_nerfstudio_dataset
 from ace0_core.reconstruct import ReconstructionConfig
 from ace0_nerfstudio import process_data
+from ace0_nerfstudio.dataset import write_nerfstudio_dataset
 from ace0_nerfstudio.process_data import ProcessAce0, extract_video_frames
+from benchmark.synthetic import make_scene
 
 REPO = Path(__file__).resolve().parents[1]
 # Odd sizes: nerfstudio's downscaled cameras are floor(size / factor), and so must the images be.
@@ -75,8 +75,18 @@ def ground_truth(scene, images_dir: Path, names: list[str] | None = None) -> Rec
 
 
 def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> Path:
-    header = ["ply", "format ascii 1.0", f"element vertex {len(points)}", "property float x", "property float y",
-              "property float z", "property uchar red", "property uchar green", "property uchar blue", "end_header"]
+    header = [
+        "ply",
+        "format ascii 1.0",
+        f"element vertex {len(points)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+        "end_header",
+    ]
     rows = [f"{x:.7f} {y:.7f} {z:.7f} {r} {g} {b}" for (x, y, z), (r, g, b) in zip(points, colors)]
     path.write_text("\n".join(header + rows) + "\n")
     return path
@@ -87,8 +97,14 @@ def parse(data: Path, downscale_factor: int = 1):
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
     config = NerfstudioDataParserConfig(
-        data=data, orientation_method="none", center_method="none", auto_scale_poses=False, scale_factor=1.0,
-        eval_mode="all", downscale_factor=downscale_factor, load_3D_points=True,
+        data=data,
+        orientation_method="none",
+        center_method="none",
+        auto_scale_poses=False,
+        scale_factor=1.0,
+        eval_mode="all",
+        downscale_factor=downscale_factor,
+        load_3D_points=True,
     )
     return config.setup().get_dataparser_outputs("train")
 
@@ -165,8 +181,13 @@ def test_exif_rotated_image_is_written_as_displayed(scene, tmp_path):
 
 
 def test_ns_process_data_keeps_nerfstudio_subcommands():
-    result = subprocess.run([sys.executable, "-m", "ace0_nerfstudio.process_data", "--help"],
-                            cwd=REPO, capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [sys.executable, "-m", "ace0_nerfstudio.process_data", "--help"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert result.returncode == 0, result.stderr
     for subcommand in ("images", "video", "polycam", "odm", "ace0"):
         assert f"• {subcommand}" in result.stdout, f"{subcommand} missing from ns-process-data --help"
@@ -234,8 +255,13 @@ def test_video_frames_are_extracted_at_fps(scene, tmp_path):
 
 
 def run_command(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ace0_nerfstudio.process_data", "ace0", *args],
-                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "ace0_nerfstudio.process_data", "ace0", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 @pytest.mark.parametrize("case", ["missing data", "no images", "output not empty", "init-from junk"])
@@ -260,8 +286,12 @@ def test_bad_input_is_one_line_error(case, images_dir, tmp_path):
     lines = result.stderr.strip().splitlines()
     assert result.returncode == 2, result.stderr
     assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    expected = {"missing data": "does not exist", "no images": "no images", "output not empty": "not empty",
-                "init-from junk": "COLMAP"}[case]
+    expected = {
+        "missing data": "does not exist",
+        "no images": "no images",
+        "output not empty": "not empty",
+        "init-from junk": "COLMAP",
+    }[case]
     assert expected in lines[0]
     if case == "output not empty":
         assert [p.name for p in out.iterdir()] == ["mine.txt"]

@@ -36,7 +36,9 @@ def _distorted(scene, degrees: float, shift: float) -> np.ndarray:
 
 
 def _metrics(c2w, scene):
-    return evaluate_poses({n: c2w[i] for i, n in enumerate(scene.names)}, {n: scene.c2w[i] for i, n in enumerate(scene.names)})
+    return evaluate_poses(
+        {n: c2w[i] for i, n in enumerate(scene.names)}, {n: scene.c2w[i] for i, n in enumerate(scene.names)}
+    )
 
 
 def test_polish_undoes_a_smooth_distortion_of_the_poses_and_the_focal(orbit):
@@ -59,8 +61,9 @@ def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit):
     scene, _ = orbit
     rng = np.random.default_rng(0)
     track, image, uv = [], [], []
-    points = np.concatenate([scene.point_at(i, rng.integers(0, 320, 100), rng.integers(0, 240, 100))
-                             for i in range(len(scene))])
+    points = np.concatenate(
+        [scene.point_at(i, rng.integers(0, 320, 100), rng.integers(0, 240, 100)) for i in range(len(scene))]
+    )
     for j in range(len(scene)):
         pixels, depth = project(points, scene.c2w[j], scene.intrinsics)
         seen = np.flatnonzero((depth > 0) & (pixels >= 0).all(1) & (pixels < [320, 240]).all(1))
@@ -84,14 +87,17 @@ def test_anchored_images_keep_their_poses_and_hold_the_frame(orbit):
     order = np.argsort(scene.trajectory_index)
     fixed[order[:4]] = True
     start[fixed] = scene.c2w[fixed]
-    result = polish_poses(images, SiftMatcher(), start, np.arange(len(scene)), focal_scale=1.0,
-                          refine_focal=False, fixed=fixed)
+    result = polish_poses(
+        images, SiftMatcher(), start, np.arange(len(scene)), focal_scale=1.0, refine_focal=False, fixed=fixed
+    )
     assert np.array_equal(result.poses[fixed], start[fixed])
     assert not result.polished[fixed].any() and result.polished[~fixed].all()
     assert result.focal_scale == 1.0
     # The anchors fix the frame: no alignment needed to compare the free poses with the truth.
-    errors = [np.degrees(Rotation.from_matrix(result.poses[i, :3, :3].T @ scene.c2w[i, :3, :3]).magnitude())
-              for i in np.flatnonzero(~fixed)]
+    errors = [
+        np.degrees(Rotation.from_matrix(result.poses[i, :3, :3].T @ scene.c2w[i, :3, :3]).magnitude())
+        for i in np.flatnonzero(~fixed)
+    ]
     assert np.median(errors) < 0.5
 
 
@@ -100,7 +106,9 @@ def test_polish_keeps_the_poses_when_there_is_nothing_to_match(tmp_path):
     for image in scene.images:
         image[:] = 128  # no texture, no keypoints
     folder = write_scene_folder(scene, tmp_path / "flat")
-    images = EncodedImages(load_image_collection(folder / "images", short_side=120), make_encoder("xfeat", "cpu"), "cpu")
+    images = EncodedImages(
+        load_image_collection(folder / "images", short_side=120), make_encoder("xfeat", "cpu"), "cpu"
+    )
     result = polish_poses(images, SiftMatcher(), scene.c2w, np.arange(4), focal_scale=1.0)
     assert "polish skipped" in result.message
     assert np.array_equal(result.poses, scene.c2w) and not result.polished.any()
@@ -135,6 +143,7 @@ def test_an_image_of_another_scene_does_not_join(orbit, tmp_path):
     folder = tmp_path / "mixed" / "images"
     folder.mkdir(parents=True)
     import shutil
+
     for path in images.source.paths:
         shutil.copy(path, folder / path.name)
     stranger = write_scene_folder(other, tmp_path / "other")

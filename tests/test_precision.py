@@ -51,8 +51,9 @@ def test_one_head_applied_in_fp32_and_bf16_agrees_within_one_percent():
     assert np.abs(fp32 - bf16).mean() < 0.01 * np.abs(fp32).mean()
 
 
-@pytest.mark.parametrize("fp32_s, bf16_s, expected", [(0.1, 3.7, "fp32"), (0.18, 0.05, "bf16"),
-                                                      (0.1, 0.1 * BF16_MARGIN * 1.01, "fp32")])
+@pytest.mark.parametrize(
+    "fp32_s, bf16_s, expected", [(0.1, 3.7, "fp32"), (0.18, 0.05, "bf16"), (0.1, 0.1 * BF16_MARGIN * 1.01, "fp32")]
+)
 def test_auto_picks_the_measured_faster_precision_and_caches_it(tmp_path, monkeypatch, fp32_s, bf16_s, expected):
     monkeypatch.setenv("ACE0_CACHE_DIR", str(tmp_path))
     timings = {"fp32": fp32_s, "bf16": bf16_s}

@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-import ace0_core.scr.buffer as buffer_module
 import ace0_core.reconstruct as reconstruct_module
+import ace0_core.scr.buffer as buffer_module
 from ace0_core.checkpoint import LoopState
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.evaluation import evaluate_poses
@@ -78,8 +78,15 @@ def test_most_frames_register_with_accurate_poses(scene, reconstruction):
 
 def test_outputs_are_written_and_consistent(reconstruction):
     rec, out = reconstruction
-    for name in ("transforms.json", "poses.txt", "scene_model.pt", "point_cloud.ply", "cameras.ply",
-                 "reconstruction.png", "stats.json"):
+    for name in (
+        "transforms.json",
+        "poses.txt",
+        "scene_model.pt",
+        "point_cloud.ply",
+        "cameras.ply",
+        "reconstruction.png",
+        "stats.json",
+    ):
         assert (out / name).is_file(), name
     frames = {f.name: f for f in read_transforms(out / "transforms.json")}
     assert set(frames) == set(rec.names)  # every input image is listed
@@ -141,7 +148,9 @@ def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_
 
     _, folder = scene
     ratio = 0.7
-    estimate = FocalEstimate(ratio, 2.0, 1.5, 9, (ratio, ratio, ratio)) if from_sweep else FocalEstimate(ratio, ratio, 0.1, 9)
+    estimate = (
+        FocalEstimate(ratio, 2.0, 1.5, 9, (ratio, ratio, ratio)) if from_sweep else FocalEstimate(ratio, ratio, 0.1, 9)
+    )
     monkeypatch.setattr(reconstruct_module, "self_calibrate", lambda *args, **kwargs: estimate)
     calls = []
     real_train, real_polish = reconstruct_module.train_scene_model, reconstruct_module.polish_poses
@@ -158,6 +167,7 @@ def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_
     monkeypatch.setattr(reconstruct_module, "polish_poses", polish)
     config = ReconstructionConfig(short_side=240, schedule_scale=0.1, buffer_passes=2, num_seeds=1, max_rounds=1)
     run_reconstruction(folder / "images", tmp_path / "out", config)
+
     def refined(step):
         return {r for d, r in calls if d.startswith(step)}
 
@@ -191,7 +201,9 @@ def test_bad_input_gives_one_line_errors(scene, tmp_path):
     _, folder = scene
     single = tmp_path / "single"
     single.mkdir()
-    (single / "a.png").write_bytes((folder / "images" / sorted(p.name for p in (folder / "images").iterdir())[0]).read_bytes())
+    (single / "a.png").write_bytes(
+        (folder / "images" / sorted(p.name for p in (folder / "images").iterdir())[0]).read_bytes()
+    )
     with pytest.raises(Ace0Error, match="at least 2|only 1"):
         run_reconstruction(single, tmp_path / "o1", QUICK)
     full = tmp_path / "full"
@@ -219,8 +231,20 @@ def test_no_overlap_is_a_clear_error(tmp_path):
 
 
 def test_cli_prints_one_line_without_traceback(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "ace0_core.cli", "reconstruct", "--images", str(tmp_path / "missing"),
-                           "--output", str(tmp_path / "out")], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ace0_core.cli",
+            "reconstruct",
+            "--images",
+            str(tmp_path / "missing"),
+            "--output",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "does not exist" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -234,8 +258,10 @@ def test_images_the_init_model_lacks_get_its_camera(scene):
 
     truth, folder = scene
     model_camera = Intrinsics.centered(1.3 * truth.intrinsics.fx, truth.intrinsics.width, truth.intrinsics.height)
-    frames = [PosedFrame(n, f"images/{n}", truth.c2w[i], model_camera.resized(160, 120))  # at half resolution
-              for i, n in enumerate(truth.names[:5])]
+    frames = [
+        PosedFrame(n, f"images/{n}", truth.c2w[i], model_camera.resized(160, 120))  # at half resolution
+        for i, n in enumerate(truth.names[:5])
+    ]
     collection = _collection(folder / "images", ReconstructionConfig(), frames)
     for i in (0, 10, 20):
         k = collection.intrinsics(i)
@@ -252,8 +278,9 @@ def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, t
     truth, folder = scene
     order = np.argsort(truth.trajectory_index)
     known = {truth.names[i] for i in order[0::2]}
-    frames = [PosedFrame(n, f"images/{n}", truth.c2w[i], truth.intrinsics)
-              for i, n in enumerate(truth.names) if n in known]
+    frames = [
+        PosedFrame(n, f"images/{n}", truth.c2w[i], truth.intrinsics) for i, n in enumerate(truth.names) if n in known
+    ]
     write_colmap_model(tmp_path / "sparse", frames)
     config = ReconstructionConfig(short_side=240, schedule_scale=0.3, buffer_passes=4, max_rounds=2)
     rec = run_reconstruction(folder / "images", tmp_path / "out", config, init_from=tmp_path / "sparse")

@@ -11,10 +11,12 @@ from PIL import Image
 
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.geometry import camera_centers, nerfstudio_to_c2w, project
-from benchmark.synthetic import make_scene, make_world, write_scene_folder, main
+from benchmark.synthetic import main, make_scene, make_world, write_scene_folder
 
-SMALL = {"walk": dict(num_images=10, width=160, height=120, seed=1),
-         "random": dict(num_images=12, width=160, height=120, seed=2)}
+SMALL = {
+    "walk": dict(num_images=10, width=160, height=120, seed=1),
+    "random": dict(num_images=12, width=160, height=120, seed=2),
+}
 
 
 @pytest.fixture(scope="module")
@@ -74,8 +76,9 @@ def _consecutive(scene):
 def _on_surface(points: np.ndarray, boxes: np.ndarray, tol: float) -> np.ndarray:
     """(P,) bool: the point lies on a face of one of the boxes (K, 2, 3)."""
     within = np.all((points[:, None] >= boxes[None, :, 0] - tol) & (points[:, None] <= boxes[None, :, 1] + tol), -1)
-    on_plane = np.any((np.abs(points[:, None] - boxes[None, :, 0]) < tol)
-                      | (np.abs(points[:, None] - boxes[None, :, 1]) < tol), -1)
+    on_plane = np.any(
+        (np.abs(points[:, None] - boxes[None, :, 0]) < tol) | (np.abs(points[:, None] - boxes[None, :, 1]) < tol), -1
+    )
     return np.any(within & on_plane, axis=1)
 
 
@@ -171,8 +174,11 @@ def test_trajectory_is_sane(scenes, kind):
     assert not in_box.any()
     gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1) + 1e9 * np.eye(len(centres))
     assert gaps.min() > 0.05
-    np.testing.assert_allclose(scene.c2w[:, :3, :3] @ np.swapaxes(scene.c2w[:, :3, :3], 1, 2),
-                               np.broadcast_to(np.eye(3), (len(scene), 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(
+        scene.c2w[:, :3, :3] @ np.swapaxes(scene.c2w[:, :3, :3], 1, 2),
+        np.broadcast_to(np.eye(3), (len(scene), 3, 3)),
+        atol=1e-12,
+    )
     assert np.allclose(np.linalg.det(scene.c2w[:, :3, :3]), 1.0)
     for image in scene.images:
         assert image.std() > 25.0
@@ -227,7 +233,13 @@ def test_write_scene_folder_round_trips_poses_and_images(scenes, tmp_path):
         assert frame["file_path"] == f"images/{scene.names[i]}"
         np.testing.assert_allclose(nerfstudio_to_c2w(frame["transform_matrix"]), scene.c2w[i], atol=1e-12)
         assert (frame["fl_x"], frame["fl_y"], frame["cx"], frame["cy"], frame["w"], frame["h"]) == (
-            intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height)
+            intr.fx,
+            intr.fy,
+            intr.cx,
+            intr.cy,
+            intr.width,
+            intr.height,
+        )
         np.testing.assert_array_equal(np.asarray(Image.open(out / frame["file_path"])), scene.images[i])
 
     with pytest.raises(Ace0Error):

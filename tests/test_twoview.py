@@ -12,8 +12,8 @@ from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics, camera_centers, invert_pose, rotation_angle_deg
 from ace0_core.io.images import load_image_collection, with_cameras
 from ace0_core.sfm.matching import KeypointMatcher
-from benchmark.synthetic import make_scene, write_scene_folder
 from ace0_core.twoview import TwoViewCheckConfig, TwoViewChecker, translation_for_rotation
+from benchmark.synthetic import make_scene, write_scene_folder
 
 
 def test_translation_for_a_known_rotation_is_exact_and_ignores_outliers():

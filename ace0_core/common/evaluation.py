@@ -196,8 +196,10 @@ class PoseMetrics:
         """One line for a log or a table caption."""
         metric = "" if self.share_5cm_5deg is None else f", 5cm/5deg {100 * self.share_5cm_5deg:.1f}%"
         if np.isfinite(self.median_centre_error):
-            medians = (f"median rot {self.median_rotation_deg:.3g} deg, centre {100 * self.median_centre_error:.3g}%"
-                       f" ({self.median_centre_error_abs:.3g} units)")
+            medians = (
+                f"median rot {self.median_rotation_deg:.3g} deg, centre {100 * self.median_centre_error:.3g}%"
+                f" ({self.median_centre_error_abs:.3g} units)"
+            )
         else:  # unposed frames count as infinitely wrong
             medians = "median errors undefined (half the frames or more unposed)"
         return (
@@ -238,9 +240,7 @@ def evaluate_poses(
 
     rot_deg, abs_err = pose_errors(est_c2w, ref_c2w, similarity)
     per_frame = {name: (np.inf, np.inf, np.inf) for name in reference}
-    per_frame.update(
-        (name, (float(r), float(a / size), float(a))) for name, r, a in zip(common, rot_deg, abs_err)
-    )
+    per_frame.update((name, (float(r), float(a / size), float(a))) for name, r, a in zip(common, rot_deg, abs_err))
     rot, rel, absolute = (np.array(column) for column in zip(*per_frame.values()))
 
     def share(max_rot: float, centre_err: np.ndarray, max_centre: float) -> float:

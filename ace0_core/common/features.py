@@ -84,8 +84,14 @@ class EncodedImages:
     the pixel coordinates (and so the intrinsics) of the resized image unchanged.
     """
 
-    def __init__(self, source: ImageSource, encoder: Encoder, device: str | torch.device = "cpu",
-                 cache: FeatureCache | None = None, texture: dict[int, np.ndarray] | None = None) -> None:
+    def __init__(
+        self,
+        source: ImageSource,
+        encoder: Encoder,
+        device: str | torch.device = "cpu",
+        cache: FeatureCache | None = None,
+        texture: dict[int, np.ndarray] | None = None,
+    ) -> None:
         self.source = source
         self.encoder = encoder
         self.device = torch.device(device)

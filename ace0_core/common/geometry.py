@@ -50,6 +50,7 @@ def camera_centers(c2w: np.ndarray) -> np.ndarray:
 
 # --- nerfstudio (OpenGL axes, camera-to-world) ---------------------------------------------
 
+
 def c2w_to_nerfstudio(c2w: np.ndarray) -> np.ndarray:
     """Engine pose (..., 4, 4) -> nerfstudio `transform_matrix` (OpenGL camera axes)."""
     return np.asarray(c2w, dtype=np.float64) @ _CV_GL_FLIP
@@ -64,6 +65,7 @@ def nerfstudio_to_c2w(transform_matrix: np.ndarray) -> np.ndarray:
 
 
 # --- quaternions (w, x, y, z) --------------------------------------------------------------
+
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     """Unit quaternions (..., 4) as (w, x, y, z) -> rotation matrices (..., 3, 3)."""
@@ -88,19 +90,50 @@ def rotation_to_quaternion(rot: np.ndarray) -> np.ndarray:
     """
     rot = np.asarray(rot, dtype=np.float64)
     m = rot
-    k = np.stack(
-        [
-            np.stack([m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 1, 0] + m[..., 0, 1],
-                      m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] - m[..., 1, 2]], -1),
-            np.stack([m[..., 1, 0] + m[..., 0, 1], m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2],
-                      m[..., 2, 1] + m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0]], -1),
-            np.stack([m[..., 2, 0] + m[..., 0, 2], m[..., 2, 1] + m[..., 1, 2],
-                      m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1], m[..., 1, 0] - m[..., 0, 1]], -1),
-            np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
-                      m[..., 1, 0] - m[..., 0, 1], m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]], -1),
-        ],
-        -2,
-    ) / 3.0
+    k = (
+        np.stack(
+            [
+                np.stack(
+                    [
+                        m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2],
+                        m[..., 1, 0] + m[..., 0, 1],
+                        m[..., 2, 0] + m[..., 0, 2],
+                        m[..., 2, 1] - m[..., 1, 2],
+                    ],
+                    -1,
+                ),
+                np.stack(
+                    [
+                        m[..., 1, 0] + m[..., 0, 1],
+                        m[..., 1, 1] - m[..., 0, 0] - m[..., 2, 2],
+                        m[..., 2, 1] + m[..., 1, 2],
+                        m[..., 0, 2] - m[..., 2, 0],
+                    ],
+                    -1,
+                ),
+                np.stack(
+                    [
+                        m[..., 2, 0] + m[..., 0, 2],
+                        m[..., 2, 1] + m[..., 1, 2],
+                        m[..., 2, 2] - m[..., 0, 0] - m[..., 1, 1],
+                        m[..., 1, 0] - m[..., 0, 1],
+                    ],
+                    -1,
+                ),
+                np.stack(
+                    [
+                        m[..., 2, 1] - m[..., 1, 2],
+                        m[..., 0, 2] - m[..., 2, 0],
+                        m[..., 1, 0] - m[..., 0, 1],
+                        m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2],
+                    ],
+                    -1,
+                ),
+            ],
+            -2,
+        )
+        / 3.0
+    )
     _, vecs = np.linalg.eigh(k)
     xyzw = vecs[..., :, -1]
     q = np.concatenate([xyzw[..., 3:4], xyzw[..., :3]], axis=-1)
@@ -108,6 +141,7 @@ def rotation_to_quaternion(rot: np.ndarray) -> np.ndarray:
 
 
 # --- COLMAP (world-to-camera, quaternion w first) ------------------------------------------
+
 
 def c2w_to_colmap(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Engine pose (..., 4, 4) -> COLMAP world-to-camera (qvec (..., 4) wxyz, tvec (..., 3))."""
@@ -128,6 +162,7 @@ def w2c_matrix_to_c2w(w2c: np.ndarray) -> np.ndarray:
 
 # --- the paper's pose file -----------------------------------------------------------------
 
+
 def format_pose_line(file_name: str, c2w: np.ndarray, focal: float, confidence: float) -> str:
     """One line of the ACE0 pose file: `file qw qx qy qz x y z f conf` (world-to-camera)."""
     if any(c.isspace() for c in file_name):
@@ -147,6 +182,7 @@ def parse_pose_line(line: str) -> tuple[str, np.ndarray, float, float]:
 
 
 # --- intrinsics ----------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -190,8 +226,12 @@ class Intrinsics:
     @property
     def poselib_camera(self) -> dict:
         """The camera as poselib's solvers take it (a PINHOLE camera dict)."""
-        return {"model": "PINHOLE", "width": self.width, "height": self.height,
-                "params": [self.fx, self.fy, self.cx, self.cy]}
+        return {
+            "model": "PINHOLE",
+            "width": self.width,
+            "height": self.height,
+            "params": [self.fx, self.fy, self.cx, self.cy],
+        }
 
 
 def default_focal(width: int, height: int) -> float:

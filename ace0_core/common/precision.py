@@ -54,8 +54,15 @@ def _cache_file() -> Path:
     return Path(root) / "precision.json"
 
 
-def time_head_steps(device: str | torch.device, precision: Precision, steps: int = 3, batch: int = 2560,
-                    width: int = 256, depth: int = 4, channels: int = 64) -> float:
+def time_head_steps(
+    device: str | torch.device,
+    precision: Precision,
+    steps: int = 3,
+    batch: int = 2560,
+    width: int = 256,
+    depth: int = 4,
+    channels: int = 64,
+) -> float:
     """Seconds per head step (forward + backward + AdamW, then one inference pass) at `precision`."""
     layers = [torch.nn.Linear(channels, width), torch.nn.ReLU()]
     for _ in range(depth):
@@ -80,9 +87,12 @@ def time_head_steps(device: str | torch.device, precision: Precision, steps: int
     return spent / steps
 
 
-def resolve_precision(choice: PrecisionChoice, device: str | torch.device,
-                      timer: Callable[[str | torch.device, Precision], float] = time_head_steps,
-                      use_cache: bool = True) -> Precision:
+def resolve_precision(
+    choice: PrecisionChoice,
+    device: str | torch.device,
+    timer: Callable[[str | torch.device, Precision], float] = time_head_steps,
+    use_cache: bool = True,
+) -> Precision:
     """`choice` if fp32 or bf16; for auto the measured faster one (bf16 needs < BF16_MARGIN x fp32's time).
 
     The measurement is cached per device name and torch version; `timer` is injectable for tests.
@@ -102,8 +112,10 @@ def resolve_precision(choice: PrecisionChoice, device: str | torch.device,
     with CONSOLE.status(f"measuring fp32 and bf16 speed on {device_name(device)} (once per device)"):
         fp32, bf16 = timer(device, "fp32"), timer(device, "bf16")
     precision: Precision = "bf16" if bf16 < BF16_MARGIN * fp32 else "fp32"
-    CONSOLE.print(f"precision: {precision} (a head step took {1000 * fp32:.0f} ms in fp32, {1000 * bf16:.0f} ms in bf16 "
-                  f"on {device_name(device)})")
+    CONSOLE.print(
+        f"precision: {precision} (a head step took {1000 * fp32:.0f} ms in fp32, {1000 * bf16:.0f} ms in bf16 "
+        f"on {device_name(device)})"
+    )
     if use_cache:
         known[key] = {"precision": precision, "fp32_s": fp32, "bf16_s": bf16}
         try:

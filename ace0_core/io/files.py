@@ -8,8 +8,8 @@ from pathlib import Path
 
 from ace0_core.common.errors import Ace0Error
 
-
 # --- atomic writes --------------------------------------------------------------------------
+
 
 def temporary_sibling(path: Path) -> Path:
     """A fresh hidden name next to `path`, so that renaming it onto `path` is atomic."""

@@ -8,12 +8,12 @@ Sizes are the displayed sizes, after the EXIF orientation has been applied.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import struct
 import zlib
 from concurrent.futures import ThreadPoolExecutor
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -31,8 +31,7 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 """File name endings read as images, compared case-insensitively."""
 
 # What PIL raises for broken files, depending on the format plugin and where the data ends.
-_DECODE_ERRORS = (OSError, SyntaxError, ValueError, EOFError, struct.error, zlib.error,
-                  Image.DecompressionBombError)
+_DECODE_ERRORS = (OSError, SyntaxError, ValueError, EOFError, struct.error, zlib.error, Image.DecompressionBombError)
 
 
 def is_image_file(path: Path) -> bool:
@@ -67,7 +66,9 @@ def list_images(source: Path | str | Sequence[Path | str], min_images: int = 2) 
         first_with_name: dict[str, Path] = {}
         for path in paths:
             if path.name in first_with_name:
-                raise Ace0Error(f"two images are named {path.name} ({first_with_name[path.name]}, {path}): rename one, names must be unique")
+                raise Ace0Error(
+                    f"two images are named {path.name} ({first_with_name[path.name]}, {path}): rename one, names must be unique"
+                )
             first_with_name[path.name] = path
         where = "the list of images"
     if len(paths) < min_images:
@@ -91,7 +92,9 @@ def read_image(path: Path | str) -> np.ndarray:
             return _to_rgb8(ImageOps.exif_transpose(img))
     except _DECODE_ERRORS as err:
         reason = (str(err).splitlines() or [type(err).__name__])[0]
-        raise Ace0Error(f"cannot decode image {path} ({reason}): replace or remove it, or pass --skip-corrupt to skip unreadable images") from err
+        raise Ace0Error(
+            f"cannot decode image {path} ({reason}): replace or remove it, or pass --skip-corrupt to skip unreadable images"
+        ) from err
 
 
 def _to_rgb8(img: Image.Image) -> np.ndarray:
@@ -199,7 +202,9 @@ def load_image_collection(
     if short_side < 1:
         raise Ace0Error(f"the image size {short_side} is not positive: pass a size of at least 1 pixel")
     if focal is not None and not focal > 0:
-        raise Ace0Error(f"the focal length {focal} is not positive: pass a focal length in pixels, or none for the default")
+        raise Ace0Error(
+            f"the focal length {focal} is not positive: pass a focal length in pixels, or none for the default"
+        )
     paths = list_images(source, min_images=min_images)
     # PIL releases the GIL while decoding, so threads scan in parallel.
     with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
@@ -216,5 +221,7 @@ def load_image_collection(
             kept_paths.append(path)
             sizes.append(result)
     if skipped and len(kept_paths) < min_images:
-        raise Ace0Error(f"only {len(kept_paths)} readable image(s) left after skipping {len(skipped)} unreadable: at least {min_images} are needed")
+        raise Ace0Error(
+            f"only {len(kept_paths)} readable image(s) left after skipping {len(skipped)} unreadable: at least {min_images} are needed"
+        )
     return ImageCollection(tuple(kept_paths), tuple(sizes), int(short_side), focal, tuple(skipped))

@@ -10,17 +10,32 @@ from pathlib import Path
 import numpy as np
 
 from ace0_core.common.geometry import format_pose_line
-from ace0_core.io.poses import PosedFrame, write_transforms
 from ace0_core.io.files import atomic_write_bytes, atomic_write_text
-from ace0_core.io.result import (CAMERAS_FILE, PLOT_FILE, POINT_CLOUD_FILE, POSES_FILE, STATS_FILE, TRANSFORMS_FILE,
-                              Reconstruction)
+from ace0_core.io.poses import PosedFrame, write_transforms
+from ace0_core.io.result import (
+    CAMERAS_FILE,
+    PLOT_FILE,
+    POINT_CLOUD_FILE,
+    POSES_FILE,
+    STATS_FILE,
+    TRANSFORMS_FILE,
+    Reconstruction,
+)
 
 
 def ply_bytes(vertices: np.ndarray, colors: np.ndarray, faces: np.ndarray | None = None) -> bytes:
     """A binary little-endian PLY of coloured vertices (and optional triangles)."""
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vertices)}",
-              "property float x", "property float y", "property float z",
-              "property uchar red", "property uchar green", "property uchar blue"]
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        f"element vertex {len(vertices)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+    ]
     if faces is not None:
         header += [f"element face {len(faces)}", "property list uchar int vertex_indices"]
     header.append("end_header")
@@ -77,10 +92,21 @@ def plot_reconstruction(rec: Reconstruction, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(12, 6))
     for ax, (a, b, title) in zip(axes, [(0, 2, "top view (x, z)"), (0, 1, "front view (x, y)")]):
         if len(rec.points):
-            pts = rec.points[np.random.default_rng(0).choice(len(rec.points), min(len(rec.points), 30000), replace=False)]
+            pts = rec.points[
+                np.random.default_rng(0).choice(len(rec.points), min(len(rec.points), 30000), replace=False)
+            ]
             ax.scatter(pts[:, a], pts[:, b], s=0.3, c="0.6", alpha=0.5, linewidths=0)
-        sc = ax.scatter(centres[:, a], centres[:, b], c=rec.joined_round[reg], cmap="viridis", s=18,
-                        vmin=0, vmax=max(1, rec.joined_round.max()), edgecolors="k", linewidths=0.3)
+        sc = ax.scatter(
+            centres[:, a],
+            centres[:, b],
+            c=rec.joined_round[reg],
+            cmap="viridis",
+            s=18,
+            vmin=0,
+            vmax=max(1, rec.joined_round.max()),
+            edgecolors="k",
+            linewidths=0.3,
+        )
         ax.set_title(title)
         ax.set_aspect("equal", adjustable="datalim")
         if b == 1:
@@ -97,20 +123,36 @@ def write_reconstruction(rec: Reconstruction, folder: Path) -> None:
     """Write transforms.json, poses.txt, point_cloud.ply, cameras.ply, reconstruction.png, stats.json."""
     folder = Path(folder)
     frames = [
-        PosedFrame(name=name, file_path=os.path.relpath(Path(path).resolve(), folder.resolve()), c2w=rec.poses[i],
-                   intrinsics=rec.intrinsics[i], confidence=float(rec.confidence[i]),
-                   extra={"registered": bool(rec.registered[i]), "reliable": bool(rec.reliable[i]),
-                          "round": int(rec.joined_round[i])})
+        PosedFrame(
+            name=name,
+            file_path=os.path.relpath(Path(path).resolve(), folder.resolve()),
+            c2w=rec.poses[i],
+            intrinsics=rec.intrinsics[i],
+            confidence=float(rec.confidence[i]),
+            extra={
+                "registered": bool(rec.registered[i]),
+                "reliable": bool(rec.reliable[i]),
+                "round": int(rec.joined_round[i]),
+            },
+        )
         for i, (name, path) in enumerate(zip(rec.names, rec.paths))
     ]
     write_transforms(folder / TRANSFORMS_FILE, frames, {"ply_file_path": POINT_CLOUD_FILE})
-    lines = [format_pose_line(n, rec.poses[i], rec.intrinsics[i].fx, rec.confidence[i]) for i, n in enumerate(rec.names)]
+    lines = [
+        format_pose_line(n, rec.poses[i], rec.intrinsics[i].fx, rec.confidence[i]) for i, n in enumerate(rec.names)
+    ]
     atomic_write_text(folder / POSES_FILE, "\n".join(lines) + "\n")
     atomic_write_bytes(folder / POINT_CLOUD_FILE, ply_bytes(rec.points, rec.colors))
     reg = rec.poses[rec.registered, :3, 3]
     extent = float(np.median(np.linalg.norm(reg - reg.mean(0), axis=1))) if len(reg) > 1 else 1.0
     atomic_write_bytes(folder / CAMERAS_FILE, ply_bytes(*frustum_mesh(rec, 0.1 * max(extent, 1e-3))))
     plot_reconstruction(rec, folder / PLOT_FILE)
-    stats = {"registered": int(rec.registered.sum()), "reliable": int(rec.reliable.sum()), "images": len(rec),
-             "focal": [k.fx for k in rec.intrinsics][:1], "run": rec.run, "rounds": rec.rounds}
+    stats = {
+        "registered": int(rec.registered.sum()),
+        "reliable": int(rec.reliable.sum()),
+        "images": len(rec),
+        "focal": [k.fx for k in rec.intrinsics][:1],
+        "run": rec.run,
+        "rounds": rec.rounds,
+    }
     atomic_write_text(folder / STATS_FILE, json.dumps(stats, indent=2) + "\n")

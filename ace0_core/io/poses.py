@@ -20,8 +20,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from ace0_core.common.errors import Ace0Error
-from ace0_core.io.files import atomic_write_text, temporary_sibling
 from ace0_core.common.geometry import Intrinsics, c2w_to_nerfstudio, invert_pose, nerfstudio_to_c2w, w2c_matrix_to_c2w
+from ace0_core.io.files import atomic_write_text, temporary_sibling
 
 LOGGER = logging.getLogger(__name__)
 
@@ -59,8 +59,9 @@ def image_name(file_path: str) -> str:
 _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y")
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 # Keys the reader turns into PosedFrame fields; every other per-frame key goes to `extra`.
-_FRAME_KEYS = frozenset(("file_path", "transform_matrix", "confidence", "camera_model",
-                         *_INTRINSIC_KEYS, *_DISTORTION_KEYS))
+_FRAME_KEYS = frozenset(
+    ("file_path", "transform_matrix", "confidence", "camera_model", *_INTRINSIC_KEYS, *_DISTORTION_KEYS)
+)
 # Keys only the writer sets, at either level, so that extra keys cannot contradict it.
 _WRITER_KEYS = _FRAME_KEYS | {"frames"}
 
@@ -80,7 +81,7 @@ def read_transforms(path: Path | str) -> list[PosedFrame]:
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise Ace0Error(f"{path} is not valid JSON ({err}): pass a transforms.json file") from err
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list) or not data["frames"]:
-        raise Ace0Error(f"{path} has no frames: a transforms file needs a non-empty \"frames\" list")
+        raise Ace0Error(f'{path} has no frames: a transforms file needs a non-empty "frames" list')
 
     frames = [_parse_frame(entry, data, path, index) for index, entry in enumerate(data["frames"])]
     if any(source.get(key, 0) != 0 for source in (data, *data["frames"]) for key in _DISTORTION_KEYS):
@@ -92,18 +93,18 @@ def read_transforms(path: Path | str) -> list[PosedFrame]:
 def _parse_frame(entry: Any, top: dict, path: Path, index: int) -> PosedFrame:
     """One element of "frames" -> PosedFrame, with the top level's intrinsics as defaults."""
     if not isinstance(entry, dict) or not isinstance(entry.get("file_path"), str):
-        raise Ace0Error(f"{path}: frame {index} has no \"file_path\": give each frame its image path")
+        raise Ace0Error(f'{path}: frame {index} has no "file_path": give each frame its image path')
     file_path = entry["file_path"]
     try:
         matrix = np.asarray(entry["transform_matrix"], dtype=np.float64)
     except (KeyError, TypeError, ValueError):
         matrix = None
     if matrix is None or matrix.shape not in ((3, 4), (4, 4)) or not np.isfinite(matrix).all():
-        raise Ace0Error(f"{path}: frame {file_path} needs a \"transform_matrix\" of 3x4 or 4x4 finite numbers")
+        raise Ace0Error(f'{path}: frame {file_path} needs a "transform_matrix" of 3x4 or 4x4 finite numbers')
 
     confidence = entry.get("confidence")
     if not (confidence is None or isinstance(confidence, (int, float))):
-        raise Ace0Error(f"{path}: frame {file_path} has a \"confidence\" that is not a number: fix or remove it")
+        raise Ace0Error(f'{path}: frame {file_path} has a "confidence" that is not a number: fix or remove it')
     return PosedFrame(
         name=image_name(file_path),
         file_path=file_path,
@@ -134,10 +135,21 @@ def _transforms_intrinsics(sources: tuple[dict, dict], path: Path, file_path: st
         fy = focal("fl_y", "camera_angle_y", height)
         cx, cy = first("cx"), first("cy")
     except (TypeError, ValueError) as err:
-        raise Ace0Error(f"{path}: frame {file_path} has an intrinsic that is not a number ({err}): fix the file") from err
+        raise Ace0Error(
+            f"{path}: frame {file_path} has an intrinsic that is not a number ({err}): fix the file"
+        ) from err
     if width is None or height is None or fx is None:
-        raise Ace0Error(f"{path}: frame {file_path} has no intrinsics: give fl_x (or camera_angle_x), w and h at the top level or in each frame")
-    return Intrinsics(fx, fx if fy is None else fy, width / 2.0 if cx is None else cx, height / 2.0 if cy is None else cy, int(width), int(height))
+        raise Ace0Error(
+            f"{path}: frame {file_path} has no intrinsics: give fl_x (or camera_angle_x), w and h at the top level or in each frame"
+        )
+    return Intrinsics(
+        fx,
+        fx if fy is None else fy,
+        width / 2.0 if cx is None else cx,
+        height / 2.0 if cy is None else cy,
+        int(width),
+        int(height),
+    )
 
 
 def write_transforms(path: Path | str, frames: Sequence[PosedFrame], extra_top_level: dict | None = None) -> None:
@@ -149,7 +161,11 @@ def write_transforms(path: Path | str, frames: Sequence[PosedFrame], extra_top_l
     if not frames:
         raise ValueError("write_transforms needs at least one frame")
     shared = frames[0].intrinsics if all(f.intrinsics == frames[0].intrinsics for f in frames) else None
-    top: dict[str, Any] = {"camera_model": "PINHOLE", **(_intrinsics_json(shared) if shared is not None else {}), "frames": []}
+    top: dict[str, Any] = {
+        "camera_model": "PINHOLE",
+        **(_intrinsics_json(shared) if shared is not None else {}),
+        "frames": [],
+    }
     _add_keys(top, extra_top_level or {}, "extra_top_level")
     for frame in frames:
         entry: dict[str, Any] = {
@@ -165,8 +181,14 @@ def write_transforms(path: Path | str, frames: Sequence[PosedFrame], extra_top_l
 
 
 def _intrinsics_json(intrinsics: Intrinsics) -> dict[str, float | int]:
-    return {"fl_x": intrinsics.fx, "fl_y": intrinsics.fy, "cx": intrinsics.cx, "cy": intrinsics.cy,
-            "w": intrinsics.width, "h": intrinsics.height}
+    return {
+        "fl_x": intrinsics.fx,
+        "fl_y": intrinsics.fy,
+        "cx": intrinsics.cx,
+        "cy": intrinsics.cy,
+        "w": intrinsics.width,
+        "h": intrinsics.height,
+    }
 
 
 def _add_keys(target: dict, extra: dict, what: str) -> None:
@@ -208,21 +230,33 @@ def read_colmap_model(path: Path | str) -> list[PosedFrame]:
 
     path = Path(path)
     if not is_colmap_model(path):
-        raise Ace0Error(f"{path} is not a COLMAP sparse model (cameras/images/points3D .bin or .txt): pass the folder that holds them, e.g. sparse/0")
+        raise Ace0Error(
+            f"{path} is not a COLMAP sparse model (cameras/images/points3D .bin or .txt): pass the folder that holds them, e.g. sparse/0"
+        )
     try:
         reconstruction = pycolmap.Reconstruction(path)
     except (ValueError, RuntimeError, OSError) as err:
-        raise Ace0Error(f"cannot read the COLMAP model in {path} ({' '.join(str(err).split())}): check that it was written completely") from err
+        raise Ace0Error(
+            f"cannot read the COLMAP model in {path} ({' '.join(str(err).split())}): check that it was written completely"
+        ) from err
 
     frames, distorted = [], False
     for image_id in reconstruction.reg_image_ids():
         image = reconstruction.image(image_id)
         camera = reconstruction.camera(image.camera_id)
         if camera.model.name not in _COLMAP_PINHOLE_LIKE:
-            raise Ace0Error(f"{path}: camera {camera.camera_id} uses the {camera.model.name} model: undistort the images first (colmap image_undistorter), or use one of {', '.join(_COLMAP_PINHOLE_LIKE)}")
+            raise Ace0Error(
+                f"{path}: camera {camera.camera_id} uses the {camera.model.name} model: undistort the images first (colmap image_undistorter), or use one of {', '.join(_COLMAP_PINHOLE_LIKE)}"
+            )
         distorted |= bool(np.any(camera.params[camera.extra_params_idxs()] != 0.0))
-        intrinsics = Intrinsics(camera.focal_length_x, camera.focal_length_y, camera.principal_point_x,
-                                camera.principal_point_y, camera.width, camera.height)
+        intrinsics = Intrinsics(
+            camera.focal_length_x,
+            camera.focal_length_y,
+            camera.principal_point_x,
+            camera.principal_point_y,
+            camera.width,
+            camera.height,
+        )
         c2w = w2c_matrix_to_c2w(image.cam_from_world().matrix())
         frames.append(PosedFrame(image_name(image.name), image.name, c2w, intrinsics))
     if not frames:
@@ -258,15 +292,22 @@ def write_colmap_model(
         k = frame.intrinsics
         if k not in camera_ids:
             camera_ids[k] = len(camera_ids) + 1
-            model, params = ("SIMPLE_PINHOLE", [k.fx, k.cx, k.cy]) if k.fx == k.fy else ("PINHOLE", [k.fx, k.fy, k.cx, k.cy])
-            reconstruction.add_camera_with_trivial_rig(pycolmap.Camera(
-                camera_id=camera_ids[k], model=model, width=k.width, height=k.height, params=params))
+            model, params = (
+                ("SIMPLE_PINHOLE", [k.fx, k.cx, k.cy]) if k.fx == k.fy else ("PINHOLE", [k.fx, k.fy, k.cx, k.cy])
+            )
+            reconstruction.add_camera_with_trivial_rig(
+                pycolmap.Camera(camera_id=camera_ids[k], model=model, width=k.width, height=k.height, params=params)
+            )
         image = pycolmap.Image(name=frame.name, camera_id=camera_ids[k], image_id=image_id)
         reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(invert_pose(frame.c2w)[:3, :]))
 
     if points_xyz is not None:
         xyz = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
-        rgb = np.full(xyz.shape, 128, np.uint8) if points_rgb is None else np.asarray(points_rgb, dtype=np.uint8).reshape(-1, 3)
+        rgb = (
+            np.full(xyz.shape, 128, np.uint8)
+            if points_rgb is None
+            else np.asarray(points_rgb, dtype=np.uint8).reshape(-1, 3)
+        )
         if len(rgb) != len(xyz):
             raise ValueError(f"points_rgb has {len(rgb)} colours for {len(xyz)} points")
         for point, colour in zip(xyz, rgb):
@@ -288,6 +329,7 @@ def write_colmap_model(
 
 # --- any pose source ------------------------------------------------------------------------
 
+
 def read_poses(path: Path | str) -> list[PosedFrame]:
     """Poses from a transforms .json file or a COLMAP model folder (or one with sparse/0)."""
     path = Path(path)
@@ -298,7 +340,9 @@ def read_poses(path: Path | str) -> list[PosedFrame]:
             if is_colmap_model(folder):
                 return read_colmap_model(folder)
     problem = "does not exist" if not path.exists() else "is neither a .json file nor a COLMAP model"
-    raise Ace0Error(f"poses {path} {problem}: pass a transforms.json or a COLMAP sparse model folder (cameras/images/points3D .bin or .txt, or a folder with sparse/0)")
+    raise Ace0Error(
+        f"poses {path} {problem}: pass a transforms.json or a COLMAP sparse model folder (cameras/images/points3D .bin or .txt, or a folder with sparse/0)"
+    )
 
 
 def _check_unique_names(frames: Sequence[PosedFrame], source: Path) -> None:

@@ -84,8 +84,9 @@ def _jitter(image: np.ndarray, rng: np.random.Generator, amount: float) -> np.nd
     return np.clip(out, 0, 255).astype(np.uint8)
 
 
-def _sample_image(images: EncodedImages, index: int, passes: int, per_image: int,
-                  rng: np.random.Generator, config: BufferConfig) -> tuple[torch.Tensor, np.ndarray]:
+def _sample_image(
+    images: EncodedImages, index: int, passes: int, per_image: int, rng: np.random.Generator, config: BufferConfig
+) -> tuple[torch.Tensor, np.ndarray]:
     """`passes` augmented encodings of one image: (features (K, C) fp16, original pixels (K, 2))."""
     feats, pixels = [], []
     image, _ = images.image(index)
@@ -99,8 +100,10 @@ def _sample_image(images: EncodedImages, index: int, passes: int, per_image: int
         inverse = cv2.invertAffineTransform(affine)
         original = centres @ inverse[:, :2].T + inverse[:, 2]
         inside = np.flatnonzero(
-            (original[:, 0] >= margin) & (original[:, 0] <= width - margin)
-            & (original[:, 1] >= margin) & (original[:, 1] <= height - margin)
+            (original[:, 0] >= margin)
+            & (original[:, 0] <= width - margin)
+            & (original[:, 1] >= margin)
+            & (original[:, 1] <= height - margin)
         )
         pick = rng.choice(inside, size=min(per_image, len(inside)), replace=False)
         feats.append(fmap.flatten(1).T[torch.from_numpy(pick)].to("cpu", torch.float16))
@@ -136,7 +139,9 @@ class TrainingBufferCache:
             task = bar.add_task("filling training buffer", total=len(missing), info=f"{cfg.max_passes} passes")
             for index in missing:
                 rng = np.random.default_rng([self.seed, index])
-                self._entries[index] = _sample_image(self.images, index, cfg.max_passes, cfg.samples_per_image, rng, cfg)
+                self._entries[index] = _sample_image(
+                    self.images, index, cfg.max_passes, cfg.samples_per_image, rng, cfg
+                )
                 bar.advance(task)
         # Adaptive sampling: keep at most max_entries, the same share of every image.
         keep = max(1, cfg.max_entries // max(1, n))

@@ -100,8 +100,9 @@ class SceneCoordinateHead(nn.Module):
 
     def save(self, path: Path, extra: dict | None = None) -> None:
         """Save weights (fp16) with the config and `extra` metadata (e.g. the encoder's name)."""
-        from ace0_core.io.files import atomic_write_bytes
         import io
+
+        from ace0_core.io.files import atomic_write_bytes
 
         state = {k: (v.half() if v.is_floating_point() and k != "mean" else v) for k, v in self.state_dict().items()}
         buf = io.BytesIO()
@@ -117,9 +118,13 @@ class SceneCoordinateHead(nn.Module):
             head = cls(HeadConfig(**blob["config"]))
             head.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in blob["state_dict"].items()})
         except FileNotFoundError:
-            raise Ace0Error(f"no scene model at {path}: pass the --model folder written by `ace0 map` or `ace0 reconstruct`") from None
+            raise Ace0Error(
+                f"no scene model at {path}: pass the --model folder written by `ace0 map` or `ace0 reconstruct`"
+            ) from None
         except Exception as err:  # noqa: BLE001 - any unreadable file gets the same one-line message
-            raise Ace0Error(f"{path} is not a readable ACE0 scene model ({type(err).__name__}): re-create it with `ace0 map`") from None
+            raise Ace0Error(
+                f"{path} is not a readable ACE0 scene model ({type(err).__name__}): re-create it with `ace0 map`"
+            ) from None
         return head.to(device).eval(), blob.get("extra", {})
 
     def round_to_fp16(self) -> "SceneCoordinateHead":

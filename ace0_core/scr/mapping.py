@@ -18,9 +18,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from ace0_core.scr.buffer import TrainingBuffer
 from ace0_core.common.console import progress_bar
 from ace0_core.common.precision import Precision, autocast
+from ace0_core.scr.buffer import TrainingBuffer
 from ace0_core.scr.head import SceneCoordinateHead
 from ace0_core.scr.refiners import FocalRefiner, PoseRefiner
 
@@ -82,8 +82,14 @@ MAPPING_PRESETS = {
     "paper": MappingConfig(),
     # A CPU schedule: the paper's shape with a 10x shorter cap and a higher peak learning rate,
     # since at the paper's rate a short schedule leaves the predicted depths short of the truth.
-    "cpu": MappingConfig(lr_max=1e-2, warmup_iterations=300, max_iterations=2500, cooldown_iterations=700,
-                         min_iterations=500, early_stop_patience=50),
+    "cpu": MappingConfig(
+        lr_max=1e-2,
+        warmup_iterations=300,
+        max_iterations=2500,
+        cooldown_iterations=700,
+        min_iterations=500,
+        early_stop_patience=50,
+    ),
 }
 
 
@@ -173,6 +179,7 @@ def train_scene_model(
     def refined_poses() -> torch.Tensor:
         poses = pose_refiner()
         return poses if fixed is None else torch.where(fixed[:, None, None], poses0, poses)
+
     k = torch.as_tensor(intrinsics, dtype=torch.float32, device=device)
 
     opt = torch.optim.AdamW(head.parameters(), lr=config.lr_min, weight_decay=config.weight_decay, foreach=True)
@@ -264,9 +271,16 @@ def train_scene_model(
 
 def scaled_schedule(config: MappingConfig, factor: float) -> MappingConfig:
     """The same schedule shape with every iteration count multiplied by `factor`."""
+
     def s(v: int) -> int:
         return max(1, int(round(v * factor)))
 
-    return replace(config, warmup_iterations=s(config.warmup_iterations), max_iterations=s(config.max_iterations),
-                   cooldown_iterations=s(config.cooldown_iterations), min_iterations=s(config.min_iterations),
-                   early_stop_patience=s(config.early_stop_patience), pose_frozen_iterations=s(config.pose_frozen_iterations) if config.pose_frozen_iterations else 0)
+    return replace(
+        config,
+        warmup_iterations=s(config.warmup_iterations),
+        max_iterations=s(config.max_iterations),
+        cooldown_iterations=s(config.cooldown_iterations),
+        min_iterations=s(config.min_iterations),
+        early_stop_patience=s(config.early_stop_patience),
+        pose_frozen_iterations=s(config.pose_frozen_iterations) if config.pose_frozen_iterations else 0,
+    )

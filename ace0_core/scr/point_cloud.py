@@ -11,9 +11,17 @@ from ace0_core.common.geometry import invert_pose
 from ace0_core.scr.head import SceneCoordinateHead
 
 
-def scene_point_cloud(head: SceneCoordinateHead, images: EncodedImages, indices, poses: np.ndarray,
-                      focal_scale: float, max_error_px: float = 10.0, max_points: int = 500_000,
-                      seed: int = 0, min_texture: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+def scene_point_cloud(
+    head: SceneCoordinateHead,
+    images: EncodedImages,
+    indices,
+    poses: np.ndarray,
+    focal_scale: float,
+    max_error_px: float = 10.0,
+    max_points: int = 500_000,
+    seed: int = 0,
+    min_texture: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Predicted scene coordinates of images that reproject within `max_error_px` under their pose,
     leaving out cells flatter than `min_texture` (see `RegistrationConfig.min_cell_texture`).
 

@@ -16,10 +16,10 @@ import poselib
 import torch
 
 from ace0_core.common.console import progress_bar
-from ace0_core.common.precision import Precision, autocast
 from ace0_core.common.encoder import cell_centers
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics, invert_pose, make_pose, project
+from ace0_core.common.precision import Precision, autocast
 from ace0_core.scr.head import SceneCoordinateHead
 
 # The paper's inlier thresholds are counts for 640x480 images at 1/8: 80 x 60 = 4800 cells.
@@ -88,8 +88,9 @@ class RegistrationResult:
     """Head inference + RANSAC time per image, encoding excluded."""
 
 
-def solve_pose(pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics,
-               config: RegistrationConfig = RegistrationConfig()) -> tuple[np.ndarray, int]:
+def solve_pose(
+    pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics, config: RegistrationConfig = RegistrationConfig()
+) -> tuple[np.ndarray, int]:
     """RANSAC-PnP on (M, 2) pixels and (M, 3) world points -> (camera-to-world (4, 4), inliers)."""
     finite = np.isfinite(points).all(axis=1)
     if finite.sum() < 4:
@@ -98,8 +99,11 @@ def solve_pose(pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics,
     points = points[finite].astype(np.float64)
     threshold = config.pixel_threshold(intrinsics.width, intrinsics.height)
     camera = intrinsics.poselib_camera
-    ransac = {"max_reproj_error": threshold, "min_iterations": config.min_hypotheses,
-              "max_iterations": config.max_hypotheses}
+    ransac = {
+        "max_reproj_error": threshold,
+        "min_iterations": config.min_hypotheses,
+        "max_iterations": config.max_hypotheses,
+    }
     stride = max(1, -(-len(points) // max(4, config.ransac_max_points)))
     try:
         pose, info = poselib.estimate_absolute_pose(pixels[::stride], points[::stride], camera, ransac, {})
@@ -107,8 +111,9 @@ def solve_pose(pixels: np.ndarray, points: np.ndarray, intrinsics: Intrinsics,
         if stride > 1 and inliers >= 4:
             mask = _inlier_mask(pose, pixels, points, intrinsics, threshold)
             if mask.sum() >= 4:
-                pose, _ = poselib.refine_absolute_pose(pixels[mask], points[mask], pose, camera,
-                                                       {"loss_type": "TRUNCATED", "loss_scale": threshold})
+                pose, _ = poselib.refine_absolute_pose(
+                    pixels[mask], points[mask], pose, camera, {"loss_type": "TRUNCATED", "loss_scale": threshold}
+                )
             inliers = int(_inlier_mask(pose, pixels, points, intrinsics, threshold).sum())
     except RuntimeError:
         return np.eye(4), 0
@@ -164,7 +169,11 @@ def register_images(
             bar.update(task, info=f"{inliers[q]} inliers")
     thresholds = np.array([config.thresholds(int(c)) for c in cells]).reshape(-1, 2)
     return RegistrationResult(
-        indices=indices, poses=poses, inliers=inliers, num_cells=cells,
-        registered=inliers > thresholds[:, 0], reliable=inliers > thresholds[:, 1],
+        indices=indices,
+        poses=poses,
+        inliers=inliers,
+        num_cells=cells,
+        registered=inliers > thresholds[:, 0],
+        reliable=inliers > thresholds[:, 1],
         seconds_per_image=spent / max(1, len(indices)),
     )

@@ -9,16 +9,16 @@ from typing import Mapping, Sequence
 import numpy as np
 import torch
 
-from ace0_core.scr.buffer import build_training_buffer
-from ace0_core.scr.config import ScrConfig
 from ace0_core.common.encoder import make_encoder
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.features import EncodedImages
-from ace0_core.scr.head import SceneCoordinateHead, seeded_head
 from ace0_core.io.images import ImageCollection
+from ace0_core.io.result import MODEL_FILE
+from ace0_core.scr.buffer import build_training_buffer
+from ace0_core.scr.config import ScrConfig
+from ace0_core.scr.head import SceneCoordinateHead, seeded_head
 from ace0_core.scr.mapping import MappingResult, train_scene_model
 from ace0_core.scr.registration import RegistrationConfig, RegistrationResult, register_images
-from ace0_core.io.result import MODEL_FILE
 
 
 @dataclass
@@ -35,12 +35,16 @@ class SceneModel:
     def save(self, folder: Path) -> Path:
         """Write `folder/scene_model.pt` atomically."""
         path = Path(folder) / MODEL_FILE
-        self.head.save(path, extra={
-            "encoder": self.encoder, "short_side": self.short_side,
-            "focal_per_height": self.focal_per_height,
-            "register_inliers": self.registration.register_inliers,
-            "reliable_inliers": self.registration.reliable_inliers,
-        })
+        self.head.save(
+            path,
+            extra={
+                "encoder": self.encoder,
+                "short_side": self.short_side,
+                "focal_per_height": self.focal_per_height,
+                "register_inliers": self.registration.register_inliers,
+                "reliable_inliers": self.registration.reliable_inliers,
+            },
+        )
         return path
 
     @classmethod
@@ -51,8 +55,11 @@ class SceneModel:
             path = path / MODEL_FILE
         head, extra = SceneCoordinateHead.load(path, device)
         try:
-            registration = replace(RegistrationConfig(), register_inliers=extra["register_inliers"],
-                                   reliable_inliers=extra["reliable_inliers"])
+            registration = replace(
+                RegistrationConfig(),
+                register_inliers=extra["register_inliers"],
+                reliable_inliers=extra["reliable_inliers"],
+            )
             return cls(head, extra["encoder"], int(extra["short_side"]), float(extra["focal_per_height"]), registration)
         except KeyError as err:
             raise Ace0Error(f"{path} lacks {err} in its metadata: re-create the model with `ace0 map`") from None
@@ -79,7 +86,9 @@ def map_scene(
     """
     missing = [n for n in collection.names if n not in poses]
     if missing:
-        raise Ace0Error(f"{len(missing)} images have no pose (e.g. {missing[0]}): add them to the pose file or remove them")
+        raise Ace0Error(
+            f"{len(missing)} images have no pose (e.g. {missing[0]}): add them to the pose file or remove them"
+        )
     images = EncodedImages(collection, make_encoder("xfeat", device), device)
     indices = list(range(len(collection)))
     buffer = build_training_buffer(images, indices, preset.buffer, seed)
@@ -87,8 +96,9 @@ def map_scene(
     intrinsics = np.stack([images.intrinsics(i).vector for i in indices])
     head = seeded_head(preset.head, seed, c2w[:, :3, 3].mean(0))
     config = replace(preset.mapping, refine_poses=False, refine_focal=False, seed=seed)
-    result = train_scene_model(buffer, c2w, intrinsics, config, head=head,
-                               prior_depth=mapping_prior_depth(c2w), device=device)
+    result = train_scene_model(
+        buffer, c2w, intrinsics, config, head=head, prior_depth=mapping_prior_depth(c2w), device=device
+    )
     result.head.round_to_fp16()
     k = images.intrinsics(0)
     model = SceneModel(result.head, images.encoder.name, collection.short_side, k.fy / k.height, preset.registration)
@@ -96,12 +106,18 @@ def map_scene(
     return model, result
 
 
-def relocalize(model: SceneModel, collection: ImageCollection, device: str = "cpu",
-               indices: Sequence[int] | None = None) -> RegistrationResult:
+def relocalize(
+    model: SceneModel, collection: ImageCollection, device: str = "cpu", indices: Sequence[int] | None = None
+) -> RegistrationResult:
     """Register query images against a scene model; the collection's focal lengths are used."""
     images = EncodedImages(collection, make_encoder(model.encoder, device), device)
     try:
-        return register_images(model.head.to(device), images, range(len(collection)) if indices is None else indices,
-                               config=model.registration, description="relocalizing")
+        return register_images(
+            model.head.to(device),
+            images,
+            range(len(collection)) if indices is None else indices,
+            config=model.registration,
+            description="relocalizing",
+        )
     finally:
         images.cache.close()

@@ -17,7 +17,7 @@ def skew(v):
 def soft_l1(res: np.ndarray, scale: float) -> tuple[float, np.ndarray]:
     """Robust cost sum 2 s^2 (sqrt(1 + r^2 / s^2) - 1) over residual components, and the IRLS weights."""
     z = 1.0 + (res / scale) ** 2
-    return float((2 * scale ** 2 * (np.sqrt(z) - 1)).sum()), 1.0 / np.sqrt(z)
+    return float((2 * scale**2 * (np.sqrt(z) - 1)).sum()), 1.0 / np.sqrt(z)
 
 
 def levenberg_marquardt(blocks, x, cols, track, m, p, robust_px, max_evaluations):
@@ -32,17 +32,25 @@ def levenberg_marquardt(blocks, x, cols, track, m, p, robust_px, max_evaluations
     while evaluations < max_evaluations:
         jr = np.concatenate([camera, d_focal[:, :, None]], axis=2)  # (M, 2, 7)
         u_blocks = np.einsum("mki,mk,mkj->mij", jr, weight, jr)
-        u = np.bincount((cols[:, :, None] * size + cols[:, None, :]).ravel(), u_blocks.ravel(),
-                        minlength=size * size).reshape(size, size)
+        u = np.bincount(
+            (cols[:, :, None] * size + cols[:, None, :]).ravel(), u_blocks.ravel(), minlength=size * size
+        ).reshape(size, size)
         v = np.zeros((p, 3, 3))
         np.add.at(v, track, np.einsum("mki,mk,mkj->mij", point, weight, point))
         w_blocks = np.einsum("mki,mk,mkj->mij", jr, weight, point)  # (M, 7, 3)
         b_red = -np.bincount(cols.ravel(), np.einsum("mki,mk,mk->mi", jr, weight, res).ravel(), minlength=size)
         b_pt = np.zeros((p, 3))
         np.add.at(b_pt, track, -np.einsum("mki,mk,mk->mi", point, weight, res))
-        w_sparse = coo_matrix((w_blocks.ravel(), (np.repeat(cols, 3, axis=1).ravel(),
-                                                  (3 * track[:, None, None] + np.arange(3)[None, None]).repeat(7, 1).ravel())),
-                              shape=(size, 3 * p)).tocsr()
+        w_sparse = coo_matrix(
+            (
+                w_blocks.ravel(),
+                (
+                    np.repeat(cols, 3, axis=1).ravel(),
+                    (3 * track[:, None, None] + np.arange(3)[None, None]).repeat(7, 1).ravel(),
+                ),
+            ),
+            shape=(size, 3 * p),
+        ).tocsr()
         while True:
             v_damped = v + lam * (v * np.eye(3)) + 1e-9 * np.eye(3)
             v_inv = np.linalg.inv(v_damped)
@@ -62,7 +70,7 @@ def levenberg_marquardt(blocks, x, cols, track, m, p, robust_px, max_evaluations
             d_pt = np.einsum("pij,pj->pi", v_inv, back)
             step = np.zeros_like(x)
             step[red] = d_red
-            step[6 * m: 6 * m + 3 * p] = d_pt.ravel()
+            step[6 * m : 6 * m + 3 * p] = d_pt.ravel()
             x_new = x + step
             got = blocks(x_new)
             evaluations += 1

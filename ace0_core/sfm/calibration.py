@@ -34,7 +34,13 @@ import poselib
 
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import camera_centers, invert_pose, make_pose
-from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher, descriptor_similarity, keypoint_tracks, likely_neighbours
+from ace0_core.sfm.matching import (
+    KeypointMatcher,
+    SiftMatcher,
+    descriptor_similarity,
+    keypoint_tracks,
+    likely_neighbours,
+)
 from ace0_core.sfm.polish import PolishConfig, bundle_adjust
 from ace0_core.sfm.triangulation import pixel_rays, project_points, triangulate_rays
 
@@ -114,28 +120,39 @@ class FocalEstimate:
     def describe(self, diagonal: float, fallback: float) -> str:
         """One line for the console, focal lengths in pixels of an image with this diagonal."""
         if self.multiview is None and self.focal_per_diagonal is not None:
-            return (f"focal: {self.focal_per_diagonal * diagonal:.1f} px from {self.num_pairs} image pairs "
-                    f"(spread {self.spread:.0%}; the default guess was {fallback:.1f} px)")
+            return (
+                f"focal: {self.focal_per_diagonal * diagonal:.1f} px from {self.num_pairs} image pairs "
+                f"(spread {self.spread:.0%}; the default guess was {fallback:.1f} px)"
+            )
         if self.median_per_diagonal is None:
             pairs = f"only {self.num_pairs} image pairs gave an estimate"
         else:
-            pairs = (f"{self.num_pairs} image pairs disagree (median {self.median_per_diagonal * diagonal:.1f} px, "
-                     f"spread {self.spread:.0%})")
+            pairs = (
+                f"{self.num_pairs} image pairs disagree (median {self.median_per_diagonal * diagonal:.1f} px, "
+                f"spread {self.spread:.0%})"
+            )
         if self.multiview is None:
             return f"focal: {pairs}; starting from {fallback:.1f} px"
         clusters = ", ".join(f"{r * diagonal:.0f}" if np.isfinite(r) else "none" for r in self.multiview)
         if self.focal_per_diagonal is not None:
-            return (f"focal: {pairs}; {self.focal_per_diagonal * diagonal:.1f} px from the multi-view sweep "
-                    f"(clusters: {clusters} px; the default guess was {fallback:.1f} px)")
-        return f"focal: {pairs}; the multi-view sweep's clusters disagree ({clusters} px); starting from {fallback:.1f} px"
+            return (
+                f"focal: {pairs}; {self.focal_per_diagonal * diagonal:.1f} px from the multi-view sweep "
+                f"(clusters: {clusters} px; the default guess was {fallback:.1f} px)"
+            )
+        return (
+            f"focal: {pairs}; the multi-view sweep's clusters disagree ({clusters} px); starting from {fallback:.1f} px"
+        )
 
 
 def pair_focal(x1: np.ndarray, x2: np.ndarray, principal: np.ndarray, config: CalibrationConfig) -> float | None:
     """Shared focal length (pixels) of two views of one camera from matches (M, 2) in each, or None."""
     if len(x1) < config.min_inliers:
         return None
-    ransac = {"max_epipolar_error": config.max_epipolar_error, "max_iterations": config.max_ransac_iterations,
-              "real_focal_check": True}
+    ransac = {
+        "max_epipolar_error": config.max_epipolar_error,
+        "max_iterations": config.max_ransac_iterations,
+        "real_focal_check": True,
+    }
     pair, info = poselib.estimate_shared_focal_relative_pose(x1, x2, principal, ransac, {})
     focal = float(pair.camera1.focal())
     if info["num_inliers"] < config.min_inliers or not np.isfinite(focal) or focal <= 0:
@@ -143,8 +160,13 @@ def pair_focal(x1: np.ndarray, x2: np.ndarray, principal: np.ndarray, config: Ca
     return focal
 
 
-def self_calibrate(images: EncodedImages, matcher: KeypointMatcher, config: CalibrationConfig = CalibrationConfig(),
-                   multiview: MultiViewConfig = MultiViewConfig(), track_matcher: KeypointMatcher | None = None) -> FocalEstimate:
+def self_calibrate(
+    images: EncodedImages,
+    matcher: KeypointMatcher,
+    config: CalibrationConfig = CalibrationConfig(),
+    multiview: MultiViewConfig = MultiViewConfig(),
+    track_matcher: KeypointMatcher | None = None,
+) -> FocalEstimate:
     """Estimate one focal length (as a share of the image diagonal) from pairs of the collection.
 
     `matcher` matches the pairs; the multi-view sweep's tracks use `track_matcher` (default SIFT:
@@ -190,8 +212,9 @@ def _clusters(images: EncodedImages, config: MultiViewConfig) -> list[list[int]]
     return out
 
 
-def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[float, float, int, int],
-                    config: MultiViewConfig) -> float:
+def _reconstruct_at(
+    focal: float, tracks, cluster: list[int], camera: tuple[float, float, int, int], config: MultiViewConfig
+) -> float:
     """Score of one focal (network pixels) on a cluster's tracks: the truncated mean squared
     reprojection error after a small reconstruction and bundle adjustment at that fixed focal.
     tracks: `_ClusterTracks` (what does not depend on the focal, prepared once per cluster)."""
@@ -203,8 +226,9 @@ def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[floa
     n = int(image.max()) + 1
     c2w = np.tile(np.eye(4), (n, 1, 1))
     first, second = tracks.pair
-    pose, info = poselib.estimate_relative_pose(tracks.pair_x1, tracks.pair_x2, cam, cam,
-                                                dict(ransac, max_epipolar_error=config.verify_px), {})
+    pose, info = poselib.estimate_relative_pose(
+        tracks.pair_x1, tracks.pair_x2, cam, cam, dict(ransac, max_epipolar_error=config.verify_px), {}
+    )
     if info["num_inliers"] < config.min_inliers:
         return float("inf")
     c2w[second] = invert_pose(make_pose(pose.R, pose.t))
@@ -228,8 +252,9 @@ def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[floa
             ok = np.isfinite(points[ts, 0])
             if ok.sum() < config.min_inliers:
                 continue
-            absolute, ainfo = poselib.estimate_absolute_pose(uv[rows[ok]], points[ts[ok]], cam,
-                                                             dict(ransac, max_reproj_error=config.pnp_px), {})
+            absolute, ainfo = poselib.estimate_absolute_pose(
+                uv[rows[ok]], points[ts[ok]], cam, dict(ransac, max_reproj_error=config.pnp_px), {}
+            )
             if ainfo["num_inliers"] >= config.min_inliers and (best is None or ainfo["num_inliers"] > best[1]):
                 best = (c, ainfo["num_inliers"], absolute)
         if best is None:
@@ -240,8 +265,16 @@ def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[floa
         return float("inf")
     sel = np.isin(image, posed)
     intrinsics = np.tile([focal, focal, cx, cy], (n, 1))
-    adjusted = bundle_adjust(c2w, intrinsics, track[sel], image[sel], uv[sel], refine_focal=False, quiet=True,
-                             config=PolishConfig(min_observations=10, min_images=2, max_evaluations=config.max_evaluations))
+    adjusted = bundle_adjust(
+        c2w,
+        intrinsics,
+        track[sel],
+        image[sel],
+        uv[sel],
+        refine_focal=False,
+        quiet=True,
+        config=PolishConfig(min_observations=10, min_images=2, max_evaluations=config.max_evaluations),
+    )
     # Every observation of the cluster counts, an image that did not register with the full cap.
     points = triangulate(adjusted.poses, posed)
     proj, depth = project_points(points[track[sel]], invert_pose(adjusted.poses)[image[sel]], focal, np.array([cx, cy]))
@@ -249,7 +282,7 @@ def _reconstruct_at(focal: float, tracks, cluster: list[int], camera: tuple[floa
     err = np.where(np.isfinite(err) & (depth > 0), err, np.inf)
     capped = np.minimum(err, config.truncate_px) ** 2
     missing = (len(cluster) - len(posed)) * len(track) / max(len(cluster), 1) / max(len(posed), 1)
-    return float((capped.sum() + missing * config.truncate_px ** 2) / (len(capped) + missing))
+    return float((capped.sum() + missing * config.truncate_px**2) / (len(capped) + missing))
 
 
 @dataclass
@@ -274,21 +307,23 @@ class _ClusterTracks:
             rows = np.flatnonzero(image == c)
             order = np.argsort(track[rows], kind="stable")
             seen[c] = (track[rows][order], rows[order])
-        pairs = [(a, b) for ai, a in enumerate(cluster) for b in cluster[ai + 1:]]
+        pairs = [(a, b) for ai, a in enumerate(cluster) for b in cluster[ai + 1 :]]
         pair = max(pairs, key=lambda p: len(np.intersect1d(seen[p[0]][0], seen[p[1]][0])))
         (t1, r1), (t2, r2) = seen[pair[0]], seen[pair[1]]
         _, i1, i2 = np.intersect1d(t1, t2, assume_unique=True, return_indices=True)
         return cls(track, image, uv, seen, pair, uv[r1[i1]], uv[r2[i2]])
 
 
-def cluster_focal(images: EncodedImages, matcher: KeypointMatcher, cluster: list[int],
-                  config: MultiViewConfig = MultiViewConfig()) -> tuple[float | None, np.ndarray]:
+def cluster_focal(
+    images: EncodedImages, matcher: KeypointMatcher, cluster: list[int], config: MultiViewConfig = MultiViewConfig()
+) -> tuple[float | None, np.ndarray]:
     """The focal (share of the diagonal) that best explains one cluster's keypoint tracks, or None
     if the best grid focal is at the grid's end or the scores are flat; also each grid focal's score."""
     grid = np.geomspace(config.min_focal, config.max_focal, config.steps)
-    pairs = [(a, b) for ai, a in enumerate(cluster) for b in cluster[ai + 1:]]
-    tracks = keypoint_tracks(images, matcher, pairs, config.min_inliers, config.verify_px, None,
-                             max_iterations=config.max_ransac_iterations)
+    pairs = [(a, b) for ai, a in enumerate(cluster) for b in cluster[ai + 1 :]]
+    tracks = keypoint_tracks(
+        images, matcher, pairs, config.min_inliers, config.verify_px, None, max_iterations=config.max_ransac_iterations
+    )
     scores = np.full(len(grid), np.inf)
     if tracks is None:
         return None, scores
@@ -308,14 +343,15 @@ def cluster_focal(images: EncodedImages, matcher: KeypointMatcher, cluster: list
     if scores[best] > config.min_contrast * min(scores[0], scores[-1]):
         return None, scores
     # Parabola through the best score and its neighbours, in log focal (the grid is geometric).
-    s0, s1, s2 = scores[best - 1: best + 2]
+    s0, s1, s2 = scores[best - 1 : best + 2]
     curvature = s0 - 2 * s1 + s2
     step = 0.5 * (s0 - s2) / curvature if curvature > 0 else 0.0
     return float(grid[best] * (grid[1] / grid[0]) ** np.clip(step, -0.5, 0.5)), scores
 
 
-def multiview_focal(images: EncodedImages, matcher: KeypointMatcher,
-                    config: MultiViewConfig = MultiViewConfig()) -> tuple[float | None, tuple[float, ...]]:
+def multiview_focal(
+    images: EncodedImages, matcher: KeypointMatcher, config: MultiViewConfig = MultiViewConfig()
+) -> tuple[float | None, tuple[float, ...]]:
     """Focal (share of the diagonal) from clusters of similar images (see the module docstring):
     the median of the clusters' estimates if at least two agree, else None; also each cluster's."""
     per_cluster = []

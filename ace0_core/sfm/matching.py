@@ -73,7 +73,6 @@ class KeypointMatcher:
         return self.keypoints(images, index)[0][keypoints].double().numpy().reshape(-1, 2) + 0.5
 
 
-
 class SiftMatcher(KeypointMatcher):
     """OpenCV SIFT keypoints (RootSIFT descriptors) with mutual nearest neighbours and Lowe's ratio
     test: the same interface as `KeypointMatcher`, for the polish's tracks.
@@ -95,7 +94,9 @@ class SiftMatcher(KeypointMatcher):
             if self._sift is None:
                 self._sift = cv2.SIFT_create(nfeatures=self.num_keypoints)
             image, _ = images.image(index)
-            found, desc = self._sift.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY), None)
+            found, desc = self._sift.detectAndCompute(
+                cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY), None
+            )
             # OpenCV's sub-pixel positions put pixel centres at integers, as XFeat's: `pixels` adds 0.5.
             if desc is None:
                 points, desc = np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
@@ -111,6 +112,7 @@ class SiftMatcher(KeypointMatcher):
         _, d2 = self.keypoints(images, second)
         if len(d1) < 2 or len(d2) < 2:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
+
         def best(sim):  # unit descriptors: distance = sqrt(2 - 2 similarity)
             top, index = sim.topk(2, dim=1)
             dist = torch.sqrt(torch.clamp(2.0 - 2.0 * top, min=0.0))
@@ -150,8 +152,16 @@ def likely_neighbours(images: EncodedImages, count: int) -> list[tuple[int, int]
     return sorted(pairs)
 
 
-def relative_pose(images: EncodedImages, matcher: KeypointMatcher, first: int, second: int, focal_scale: float = 1.0,
-                  max_error_px: float = 2.0, min_matches: int = 8, max_iterations: int = 100000):
+def relative_pose(
+    images: EncodedImages,
+    matcher: KeypointMatcher,
+    first: int,
+    second: int,
+    focal_scale: float = 1.0,
+    max_error_px: float = 2.0,
+    min_matches: int = 8,
+    max_iterations: int = 100000,
+):
     """Calibrated relative pose of two images from their mutual-nearest-neighbour matches (poselib
     RANSAC, each image's focal times `focal_scale`).
 
@@ -164,14 +174,27 @@ def relative_pose(images: EncodedImages, matcher: KeypointMatcher, first: int, s
         return None
     k1 = images.intrinsics(first).with_focal_scale(focal_scale)
     k2 = images.intrinsics(second).with_focal_scale(focal_scale)
-    pose, info = poselib.estimate_relative_pose(matcher.pixels(images, first, i1), matcher.pixels(images, second, i2),
-                                                k1.poselib_camera, k2.poselib_camera,
-                                                {"max_epipolar_error": max_error_px, "max_iterations": max_iterations}, {})
+    pose, info = poselib.estimate_relative_pose(
+        matcher.pixels(images, first, i1),
+        matcher.pixels(images, second, i2),
+        k1.poselib_camera,
+        k2.poselib_camera,
+        {"max_epipolar_error": max_error_px, "max_iterations": max_iterations},
+        {},
+    )
     return make_pose(np.asarray(pose.R), np.asarray(pose.t)), np.asarray(info["inliers"], dtype=bool), i1, i2
 
 
-def keypoint_tracks(images: EncodedImages, matcher: KeypointMatcher, pairs, min_inliers: int, max_error_px: float,
-                    focal_scale: float | None = None, label: str | None = None, max_iterations: int = 100000):
+def keypoint_tracks(
+    images: EncodedImages,
+    matcher: KeypointMatcher,
+    pairs,
+    min_inliers: int,
+    max_error_px: float,
+    focal_scale: float | None = None,
+    label: str | None = None,
+    max_iterations: int = 100000,
+):
     """Verified matches of image pairs joined into tracks: (track id (M,), image index (M,), pixel (M, 2)), or None.
 
     A pair's mutual-nearest-neighbour matches are verified by RANSAC: a calibrated relative pose
@@ -191,11 +214,14 @@ def keypoint_tracks(images: EncodedImages, matcher: KeypointMatcher, pairs, min_
                 i1, i2 = matcher.match_indices(images, first, second)
                 if len(i1) < min_inliers:
                     continue
-                _, info = poselib.estimate_fundamental(matcher.pixels(images, first, i1),
-                                                       matcher.pixels(images, second, i2), ransac, {})
+                _, info = poselib.estimate_fundamental(
+                    matcher.pixels(images, first, i1), matcher.pixels(images, second, i2), ransac, {}
+                )
                 inl = np.asarray(info["inliers"], dtype=bool)
             else:
-                got = relative_pose(images, matcher, first, second, focal_scale, max_error_px, min_inliers, max_iterations)
+                got = relative_pose(
+                    images, matcher, first, second, focal_scale, max_error_px, min_inliers, max_iterations
+                )
                 if got is None:
                     continue
                 _, inl, i1, i2 = got
@@ -214,7 +240,7 @@ def keypoint_tracks(images: EncodedImages, matcher: KeypointMatcher, pairs, min_
     nodes = np.unique(edges)
     owner = np.empty(counts, np.int64)
     for index, start in offsets.items():
-        owner[start:start + len(matcher.keypoints(images, index)[0])] = index
+        owner[start : start + len(matcher.keypoints(images, index)[0])] = index
     track, image = component[nodes], owner[nodes]
     order = np.lexsort((image, track))
     track, image, nodes = track[order], image[order], nodes[order]

@@ -110,9 +110,17 @@ def _pairs(c2w: np.ndarray, indices: np.ndarray, config: PolishConfig) -> list[t
     return sorted(pairs)
 
 
-def polish_poses(images: EncodedImages, matcher: KeypointMatcher, c2w: np.ndarray, indices, focal_scale: float,
-                 refine_focal: bool = True, fixed=None, config: PolishConfig = PolishConfig(),
-                 unposed=()) -> PolishResult:
+def polish_poses(
+    images: EncodedImages,
+    matcher: KeypointMatcher,
+    c2w: np.ndarray,
+    indices,
+    focal_scale: float,
+    refine_focal: bool = True,
+    fixed=None,
+    config: PolishConfig = PolishConfig(),
+    unposed=(),
+) -> PolishResult:
     """Bundle-adjust the poses of `indices` (posed images) on keypoint tracks; see the module docstring.
 
     c2w: (N, 4, 4) poses of all images; focal_scale: factor on `images`' focal lengths.
@@ -129,12 +137,15 @@ def polish_poses(images: EncodedImages, matcher: KeypointMatcher, c2w: np.ndarra
     unposed = np.setdiff1d(np.asarray(unposed, dtype=np.int64), indices)
     intrinsics = np.stack([images.intrinsics(i).vector for i in range(n)])
     if len(indices) < config.min_images:
-        return _unchanged(c2w, focal_scale, f"polish skipped: {len(indices)} posed images, it needs {config.min_images}")
+        return _unchanged(
+            c2w, focal_scale, f"polish skipped: {len(indices)} posed images, it needs {config.min_images}"
+        )
     pairs = _pairs(c2w, indices, config)
     if len(unposed):
         pairs = sorted(set(pairs) | set(_unposed_pairs(images, unposed, indices, config.neighbours)))
-    got = keypoint_tracks(images, matcher, pairs, config.min_pair_inliers, config.verify_px, focal_scale,
-                          label="polish: matching")
+    got = keypoint_tracks(
+        images, matcher, pairs, config.min_pair_inliers, config.verify_px, focal_scale, label="polish: matching"
+    )
     if got is None:
         return _unchanged(c2w, focal_scale, "polish skipped: no image pair has enough verified keypoint matches")
     track, image, uv = got
@@ -144,8 +155,18 @@ def polish_poses(images: EncodedImages, matcher: KeypointMatcher, c2w: np.ndarra
     result, poses, scale = None, c2w, focal_scale
     for pass_ in range(config.max_resection_passes + 1):
         seen = posed[image]
-        attempt = bundle_adjust(poses, intrinsics, track[seen], image[seen], uv[seen], focal_scale=scale,
-                                refine_focal=refine_focal, fixed=fixed, config=config, quiet=pass_ > 0)
+        attempt = bundle_adjust(
+            poses,
+            intrinsics,
+            track[seen],
+            image[seen],
+            uv[seen],
+            focal_scale=scale,
+            refine_focal=refine_focal,
+            fixed=fixed,
+            config=config,
+            quiet=pass_ > 0,
+        )
         if not attempt.polished.any():
             if result is None:
                 return attempt
@@ -163,9 +184,14 @@ def polish_poses(images: EncodedImages, matcher: KeypointMatcher, c2w: np.ndarra
     resected &= result.polished
     out = result.poses.copy()
     out[unposed[~resected[unposed]]] = c2w[unposed[~resected[unposed]]]
-    message = result.message + (f"; {int(resected.sum())} of {len(unposed)} images without a pose joined by PnP on "
-                                 f"the tracks" if len(unposed) else "")
-    return dataclasses.replace(result, poses=out, polished=result.polished & ~resected, resected=resected, message=message)
+    message = result.message + (
+        f"; {int(resected.sum())} of {len(unposed)} images without a pose joined by PnP on the tracks"
+        if len(unposed)
+        else ""
+    )
+    return dataclasses.replace(
+        result, poses=out, polished=result.polished & ~resected, resected=resected, message=message
+    )
 
 
 def _unposed_pairs(images: EncodedImages, unposed: np.ndarray, posed: np.ndarray, count: int) -> list[tuple[int, int]]:
@@ -202,8 +228,9 @@ def _resect(c2w, intrinsics, focal_scale, track, image, uv, posed, candidates, i
         if obs.sum() < config.min_resection_inliers:
             continue
         camera = images.intrinsics(int(u)).with_focal_scale(focal_scale).poselib_camera
-        pose, info = poselib.estimate_absolute_pose(uv[obs], points[track[obs]], camera,
-                                                    {"max_reproj_error": config.resection_px}, {})
+        pose, info = poselib.estimate_absolute_pose(
+            uv[obs], points[track[obs]], camera, {"max_reproj_error": config.resection_px}, {}
+        )
         if info["num_inliers"] >= config.min_resection_inliers:
             joined[int(u)] = invert_pose(make_pose(np.asarray(pose.R), np.asarray(pose.t)))
     return joined
@@ -211,12 +238,23 @@ def _resect(c2w, intrinsics, focal_scale, track, image, uv, posed, candidates, i
 
 def _unchanged(c2w: np.ndarray, focal_scale: float, why: str) -> PolishResult:
     n = len(c2w)
-    return PolishResult(c2w.copy(), focal_scale, np.zeros(n, bool), np.zeros(n, bool), 0, 0, float("nan"), float("nan"), why)
+    return PolishResult(
+        c2w.copy(), focal_scale, np.zeros(n, bool), np.zeros(n, bool), 0, 0, float("nan"), float("nan"), why
+    )
 
 
-def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, image: np.ndarray, uv: np.ndarray,
-                  focal_scale: float = 1.0, refine_focal: bool = True, fixed=None,
-                  config: PolishConfig = PolishConfig(), quiet: bool = False) -> PolishResult:
+def bundle_adjust(
+    c2w: np.ndarray,
+    intrinsics: np.ndarray,
+    track: np.ndarray,
+    image: np.ndarray,
+    uv: np.ndarray,
+    focal_scale: float = 1.0,
+    refine_focal: bool = True,
+    fixed=None,
+    config: PolishConfig = PolishConfig(),
+    quiet: bool = False,
+) -> PolishResult:
     """Triangulate tracks with the given poses, then refine poses, points and the shared focal.
 
     c2w: (N, 4, 4); intrinsics: (N, 4) fx, fy, cx, cy before `focal_scale`; observations: track
@@ -259,9 +297,12 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
     free = np.flatnonzero((per_image >= config.min_observations) & ~fixed)
     anchored = (per_image[fixed] >= config.min_observations).sum() >= 2
     if len(free) == 0 or (not anchored and len(free) < config.min_images):
-        return unchanged(f"polish skipped: only {len(free)} images have {config.min_observations} or more track "
-                         f"observations")
-    before = float(np.median(np.linalg.norm(project_points(points[track], invert_pose(c2w)[image], f0, principal)[0] - uv, axis=1)))
+        return unchanged(
+            f"polish skipped: only {len(free)} images have {config.min_observations} or more track observations"
+        )
+    before = float(
+        np.median(np.linalg.norm(project_points(points[track], invert_pose(c2w)[image], f0, principal)[0] - uv, axis=1))
+    )
 
     # Parameters: per free image a rotation vector (delta on its world-to-camera rotation) and
     # its translation, the points, and log of the focal factor.
@@ -274,8 +315,8 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
         rot = Rotation.from_rotvec(x[: 3 * m].reshape(m, 3)).as_matrix() @ w2c0[free, :3, :3]
         w2c = w2c0.copy()
         w2c[free, :3, :3] = rot
-        w2c[free, :3, 3] = x[3 * m: 6 * m].reshape(m, 3)
-        pts = x[6 * m: 6 * m + 3 * p].reshape(p, 3)
+        w2c[free, :3, 3] = x[3 * m : 6 * m].reshape(m, 3)
+        pts = x[6 * m : 6 * m + 3 * p].reshape(p, 3)
         log_f = x[-1] if refine_focal else 0.0
         return w2c, pts, log_f
 
@@ -300,8 +341,11 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
         small = theta < 1e-8
         theta = np.where(small, 1.0, theta)
         hat = skew(phi)
-        left = (np.eye(3)[None] + np.where(small, 0.5, (1 - np.cos(theta)) / theta ** 2) * hat
-                + np.where(small, 1.0 / 6.0, (theta - np.sin(theta)) / theta ** 3) * hat @ hat)
+        left = (
+            np.eye(3)[None]
+            + np.where(small, 0.5, (1 - np.cos(theta)) / theta**2) * hat
+            + np.where(small, 1.0 / 6.0, (theta - np.sin(theta)) / theta**3) * hat @ hat
+        )
         camera = np.zeros((len(track), 2, 6))
         camera[moving, :, :3] = d_cam[moving] @ (-skew(rotated[moving]) @ left)
         camera[moving, :, 3:] = d_cam[moving]
@@ -324,8 +368,9 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
     x = np.concatenate([np.zeros(3 * m), w2c0[free, :3, 3].ravel(), points.ravel(), [0.0]])
     for pass_ in range(2):
         args = (track, image, uv, f0, principal)
-        x, res = levenberg_marquardt(lambda x: blocks(x, *args), x, columns(image), track, m, p,
-                                      config.robust_px, config.max_evaluations)
+        x, res = levenberg_marquardt(
+            lambda x: blocks(x, *args), x, columns(image), track, m, p, config.robust_px, config.max_evaluations
+        )
         err = np.linalg.norm(res, axis=1)
         if pass_ == 0:
             keep = err < config.reprojection_px
@@ -351,7 +396,10 @@ def bundle_adjust(c2w: np.ndarray, intrinsics: np.ndarray, track: np.ndarray, im
             return unchanged("polish skipped: the refined cameras collapsed")
         out[free] = sim.apply_to_poses(new[free])
     points = len(np.unique(track))
-    message = (f"polish: {len(free)} images, {points} points, {len(track)} observations; median reprojection "
-               f"error {before:.2f} -> {after:.2f} px, focal x{np.exp(log_f):.4f}")
-    return PolishResult(out, focal_scale * float(np.exp(log_f)), polished, np.zeros(n, bool), points, len(track),
-                        before, after, message)
+    message = (
+        f"polish: {len(free)} images, {points} points, {len(track)} observations; median reprojection "
+        f"error {before:.2f} -> {after:.2f} px, focal x{np.exp(log_f):.4f}"
+    )
+    return PolishResult(
+        out, focal_scale * float(np.exp(log_f)), polished, np.zeros(n, bool), points, len(track), before, after, message
+    )

@@ -49,10 +49,15 @@ def triangulate_pair(x1: np.ndarray, x2: np.ndarray, k1: Intrinsics, k2: Intrins
     """Linear triangulation of pixel pairs (M, 2) with camera 1 at the origin -> points (M, 3)."""
     p1 = k1.matrix @ np.eye(4)[:3]
     p2 = k2.matrix @ w2c2[:3]
-    a = np.stack([
-        x1[:, 0:1] * p1[2] - p1[0], x1[:, 1:2] * p1[2] - p1[1],
-        x2[:, 0:1] * p2[2] - p2[0], x2[:, 1:2] * p2[2] - p2[1],
-    ], axis=1)  # (M, 4, 4)
+    a = np.stack(
+        [
+            x1[:, 0:1] * p1[2] - p1[0],
+            x1[:, 1:2] * p1[2] - p1[1],
+            x2[:, 0:1] * p2[2] - p2[0],
+            x2[:, 1:2] * p2[2] - p2[1],
+        ],
+        axis=1,
+    )  # (M, 4, 4)
     _, _, vt = np.linalg.svd(a)
     h = vt[:, -1]
     return h[:, :3] / h[:, 3:4]
