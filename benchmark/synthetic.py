@@ -246,7 +246,8 @@ def _face_texture(rng: np.random.Generator, width: int, height: int, brightness:
             angles = np.sort(rng.uniform(0.0, 2 * np.pi, corners))
             lengths = r * rng.uniform(0.5, 1.0, corners)
             draw.polygon(
-                [(cx + length * np.cos(a), cy + length * np.sin(a)) for a, length in zip(angles, lengths)], fill=_random_colour(rng)
+                [(cx + length * np.cos(a), cy + length * np.sin(a)) for a, length in zip(angles, lengths)],
+                fill=_random_colour(rng),
             )
         else:
             a = rng.uniform(0.0, np.pi)
