@@ -29,7 +29,7 @@ from ace0_nerfstudio.dataset import write_nerfstudio_dataset
 from ace0_nerfstudio.process_data import ProcessAce0, extract_video_frames
 from benchmark.synthetic import make_scene
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 # Odd sizes: nerfstudio's downscaled cameras are floor(size / factor), and so must the images be.
 WIDTH, HEIGHT = 81, 61
 UNRELIABLE = (2, 5)
