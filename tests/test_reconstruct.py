@@ -15,16 +15,14 @@ from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.common.geometry import parse_pose_line
 from ace0_core.io.poses import read_transforms
 from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
-from benchmark.synthetic import make_scene, write_scene_folder
 
 # Small and short: CI runs this on two CPU cores.
 QUICK = ReconstructionConfig(short_side=240, schedule_scale=0.3, buffer_passes=4, num_seeds=2, max_rounds=6)
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    scene = make_scene(24, 320, 240, trajectory="orbit", seed=1, arc_deg=120, shuffle=True)
-    return scene, write_scene_folder(scene, tmp_path_factory.mktemp("recon") / "scene")
+def scene(synthetic_scene):
+    return synthetic_scene(24, 320, 240, trajectory="orbit", seed=1, arc_deg=120, shuffle=True)
 
 
 @pytest.fixture(scope="module")

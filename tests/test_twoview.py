@@ -7,13 +7,11 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from ace0_core.common.encoder import cell_centers, make_encoder
+from ace0_core.common.encoder import cell_centers
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics, camera_centers, invert_pose, rotation_angle_deg
-from ace0_core.io.images import load_image_collection, with_cameras
 from ace0_core.sfm.matching import KeypointMatcher
 from ace0_core.twoview import TwoViewCheckConfig, TwoViewChecker, translation_for_rotation
-from benchmark.synthetic import make_scene, write_scene_folder
 
 
 def test_translation_for_a_known_rotation_is_exact_and_ignores_outliers():
@@ -47,14 +45,10 @@ class _TrueCoordinates(torch.nn.Module):
 
 
 @pytest.fixture(scope="module")
-def orbit(tmp_path_factory):
+def orbit(synthetic_scene, encode):
     """6 views along 40 deg of an orbit at their true focal (320x240, 400 px)."""
-    scene = make_scene(6, 320, 240, trajectory="orbit", seed=3, arc_deg=40, focal=400.0)
-    folder = write_scene_folder(scene, tmp_path_factory.mktemp("twoview") / "scene")
-    collection = load_image_collection(folder / "images", short_side=240)
-    collection = with_cameras(collection, {name: scene.intrinsics for name in collection.names})
-    images = EncodedImages(collection, make_encoder("xfeat", "cpu"), "cpu")
-    return scene, images
+    scene, folder = synthetic_scene(6, 320, 240, trajectory="orbit", seed=3, arc_deg=40, focal=400.0)
+    return scene, encode(folder, short_side=240, scene=scene)
 
 
 def test_a_registration_off_in_rotation_is_corrected_a_right_one_kept(orbit):

@@ -28,16 +28,14 @@ from benchmark.accuracy import pose_accuracy
 from benchmark.methods import MethodResult, ReferenceMethod, run_method
 from benchmark.nerf import PRESETS, nerf_frames, normalisation, resized_images, run_view_synthesis
 from benchmark.scenes import is_metric_source, load_scene, subsample_evenly
-from benchmark.synthetic import make_scene, write_scene_folder
 
 NUM_IMAGES = 17  # test images at sorted indices 0, 8, 16
 
 
 @pytest.fixture(scope="module")
-def scene_folder(tmp_path_factory) -> Path:
+def scene_folder(synthetic_scene) -> Path:
     """17 views of 160 x 120 on a 120 degree arc, exact poses in reference.json."""
-    scene = make_scene(NUM_IMAGES, 160, 120, trajectory="orbit", seed=3, arc_deg=120.0)
-    return write_scene_folder(scene, tmp_path_factory.mktemp("scenes") / "synthetic")
+    return synthetic_scene(NUM_IMAGES, 160, 120, trajectory="orbit", seed=3, arc_deg=120.0)[1]
 
 
 @pytest.fixture(scope="module")

@@ -12,16 +12,13 @@ from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.io.images import load_image_collection, with_cameras
 from ace0_core.presets import PRESETS
 from ace0_core.scr.relocalizer import SceneModel, map_scene, relocalize
-from benchmark.synthetic import make_scene, write_scene_folder
 
 
 @pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory):
+def scene_dir(synthetic_scene):
     # 640 x 480: the spec's network resolution (4800 feature cells per image); at a smaller size
     # the held-out views' centre errors miss the 2deg/2% bar below.
-    scene = make_scene(40, 640, 480, trajectory="orbit", seed=0, arc_deg=180)
-    folder = write_scene_folder(scene, tmp_path_factory.mktemp("engine") / "scene")
-    return scene, folder
+    return synthetic_scene(40, 640, 480, trajectory="orbit", seed=0, arc_deg=180)
 
 
 @pytest.fixture(scope="module")

@@ -55,11 +55,10 @@ def test_self_calibration_finds_a_focal_far_from_the_default_guess(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def orbit_images(tmp_path_factory):
+def orbit_images(synthetic_scene, encode):
     """8 views along 60 deg of an orbit, focal 560 px on 320x240 (1.4 x the diagonal; the default guess is 280)."""
-    scene = make_scene(8, 320, 240, trajectory="orbit", seed=3, arc_deg=60, focal=560.0)
-    folder = write_scene_folder(scene, tmp_path_factory.mktemp("orbit") / "scene")
-    return EncodedImages(load_image_collection(folder / "images", short_side=240), make_encoder("xfeat", "cpu"), "cpu")
+    _, folder = synthetic_scene(8, 320, 240, trajectory="orbit", seed=3, arc_deg=60, focal=560.0)
+    return encode(folder, short_side=240)
 
 
 def _disagreeing_pairs(monkeypatch):

@@ -15,12 +15,10 @@ from benchmark.synthetic import make_scene, write_scene_folder
 
 
 @pytest.fixture(scope="module")
-def orbit(tmp_path_factory):
+def orbit(synthetic_scene, encode):
     """12 views of a 120-degree orbit with their true poses, encoded at the rendered size."""
-    scene = make_scene(12, 320, 240, trajectory="orbit", seed=5, arc_deg=120)
-    folder = write_scene_folder(scene, tmp_path_factory.mktemp("polish") / "scene")
-    collection = load_image_collection(folder / "images", short_side=240, focal=scene.intrinsics.fx)
-    return scene, EncodedImages(collection, make_encoder("xfeat", "cpu"), "cpu")
+    scene, folder = synthetic_scene(12, 320, 240, trajectory="orbit", seed=5, arc_deg=120)
+    return scene, encode(folder, short_side=240, focal=scene.intrinsics.fx)
 
 
 def _distorted(scene, degrees: float, shift: float) -> np.ndarray:

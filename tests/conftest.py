@@ -1,0 +1,45 @@
+"""Shared fixtures: synthetic scenes rendered once per session, written to a folder, and encoded."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from ace0_core.common.encoder import make_encoder
+from ace0_core.common.features import EncodedImages
+from ace0_core.io.images import load_image_collection, with_cameras
+from benchmark.synthetic import SyntheticScene, make_scene, write_scene_folder
+
+
+@pytest.fixture(scope="session")
+def synthetic_scene(tmp_path_factory):
+    """`make(num_images, width, height, **make_scene_kwargs) -> (scene, folder)`: rendered and written once
+    per session for each set of arguments (folder/images/*.png, folder/reference.json)."""
+    made: dict[tuple, tuple[SyntheticScene, Path]] = {}
+
+    def make(num_images: int, width: int, height: int, **kwargs) -> tuple[SyntheticScene, Path]:
+        key = (num_images, width, height, tuple(sorted(kwargs.items())))
+        if key not in made:
+            scene = make_scene(num_images, width, height, **kwargs)
+            made[key] = scene, write_scene_folder(scene, tmp_path_factory.mktemp("synthetic") / "scene")
+        return made[key]
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def encode():
+    """`encode(folder, short_side=None, focal=None, scene=None) -> EncodedImages` of folder/images on the CPU;
+    with `scene`, every image gets the scene's true camera."""
+
+    def encode(
+        folder: Path, short_side: int | None = None, focal: float | None = None, scene: SyntheticScene | None = None
+    ) -> EncodedImages:
+        kwargs = {} if short_side is None else {"short_side": short_side}
+        collection = load_image_collection(Path(folder) / "images", focal=focal, **kwargs)
+        if scene is not None:
+            collection = with_cameras(collection, {name: scene.intrinsics for name in collection.names})
+        return EncodedImages(collection, make_encoder("xfeat", "cpu"), "cpu")
+
+    return encode
