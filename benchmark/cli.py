@@ -28,7 +28,7 @@ from benchmark.accuracy import pose_accuracy
 from benchmark.methods import Method, run_method
 from benchmark.nerf import PRESETS, NerfPreset, run_view_synthesis
 from benchmark.registry import make_methods
-from benchmark.report import PLOTS, RESULTS_MD, plot_trajectory, write_report
+from benchmark.report import PLOTS, RESULTS_MD, machine_description, plot_trajectory, write_report
 from benchmark.scenes import Scene, load_scene
 
 
@@ -120,6 +120,7 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
             "nerf": describe(preset),
             "nerf_preset": config.nerf_preset,
             "device": config.device,
+            "machine": machine_description(config.device),
             "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         },
         "scenes": {},

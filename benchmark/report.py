@@ -50,6 +50,34 @@ def _percent(value: float | None) -> float | None:
     return None if value is None else 100.0 * value
 
 
+def machine_description(device: str) -> dict:
+    """Where a benchmark ran: CPU model or GPU, threads, torch version and the code's commit."""
+    import subprocess
+
+    import torch
+
+    from ace0_core.common.precision import device_name
+
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parent,
+            timeout=10,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return {
+        "device": device,
+        "hardware": device_name(device),
+        "cpu": device_name("cpu"),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "commit": commit or "unknown",
+    }
+
+
 def write_report(results: dict, output: Path) -> None:
     """results.json, results.md and the bar charts into `output` (trajectories are drawn as
     the methods finish, by `plot_trajectory`)."""
@@ -109,6 +137,12 @@ def results_markdown(results: dict) -> str:
     settings = results["benchmark"]
     methods = settings["methods"]
     lines = ["# ACE0 benchmark", "", f"Methods: {', '.join(methods)}. View synthesis: {settings['nerf']}.", ""]
+    if machine := settings.get("machine"):
+        lines += [
+            f"Run {settings.get('started', '')} at commit {machine['commit']} on {machine['hardware']} "
+            f"({machine['device']}, {machine['threads']} threads, torch {machine['torch']}).",
+            "",
+        ]
 
     lines += [
         "## Summary",

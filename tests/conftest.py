@@ -14,15 +14,15 @@ from benchmark.synthetic import SyntheticScene, make_scene, write_scene_folder
 
 @pytest.fixture(scope="session")
 def synthetic_scene(tmp_path_factory):
-    """`make(num_images, width, height, **make_scene_kwargs) -> (scene, folder)`: rendered and written once
-    per session for each set of arguments (folder/images/*.png, folder/reference.json)."""
+    """`make(num_images, width, height, name="scene", **make_scene_kwargs) -> (scene, folder)`: rendered and
+    written once per session for each set of arguments (folder `name`: images/*.png, reference.json)."""
     made: dict[tuple, tuple[SyntheticScene, Path]] = {}
 
-    def make(num_images: int, width: int, height: int, **kwargs) -> tuple[SyntheticScene, Path]:
-        key = (num_images, width, height, tuple(sorted(kwargs.items())))
+    def make(num_images: int, width: int, height: int, name: str = "scene", **kwargs) -> tuple[SyntheticScene, Path]:
+        key = (num_images, width, height, name, tuple(sorted(kwargs.items())))
         if key not in made:
             scene = make_scene(num_images, width, height, **kwargs)
-            made[key] = scene, write_scene_folder(scene, tmp_path_factory.mktemp("synthetic") / "scene")
+            made[key] = scene, write_scene_folder(scene, tmp_path_factory.mktemp("synthetic") / name)
         return made[key]
 
     return make

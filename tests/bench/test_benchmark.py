@@ -35,7 +35,7 @@ NUM_IMAGES = 17  # test images at sorted indices 0, 8, 16
 @pytest.fixture(scope="module")
 def scene_folder(synthetic_scene) -> Path:
     """17 views of 160 x 120 on a 120 degree arc, exact poses in reference.json."""
-    return synthetic_scene(NUM_IMAGES, 160, 120, trajectory="orbit", seed=3, arc_deg=120.0)[1]
+    return synthetic_scene(NUM_IMAGES, 160, 120, name="synthetic", trajectory="orbit", seed=3, arc_deg=120.0)[1]
 
 
 @pytest.fixture(scope="module")
@@ -323,6 +323,7 @@ def test_benchmark_writes_the_report_and_skips_finished_work(scene_folder, tmp_p
     assert json.loads((out / "results.json").read_text()) == results
     markdown = (out / "results.md").read_text()
     assert "| synthetic | perturbed | 16/17 (94%) |" in markdown and "## Summary" in markdown
+    assert " at commit " in markdown and " threads, torch " in markdown  # the machine it ran on
     for plot in (
         "trajectory_synthetic_reference",
         "trajectory_synthetic_perturbed",
