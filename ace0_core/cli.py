@@ -16,11 +16,12 @@ from ace0_core.common.device import check_device, default_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.common.geometry import Intrinsics
 from ace0_core.common.precision import PrecisionChoice, resolve_precision
+from ace0_core.config import ReconstructionConfig, StartOptions
 from ace0_core.io.files import prepare_output_folder
 from ace0_core.io.images import load_image_collection, with_cameras
 from ace0_core.io.poses import PosedFrame, read_poses, write_transforms
 from ace0_core.presets import PRESETS
-from ace0_core.reconstruct import ReconstructionConfig, StartOptions, run_reconstruction
+from ace0_core.reconstruct import run_reconstruction
 
 
 @dataclass

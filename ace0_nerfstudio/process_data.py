@@ -27,10 +27,11 @@ from typing_extensions import Annotated
 
 from ace0_core.common.console import CONSOLE
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
+from ace0_core.config import ReconstructionConfig, StartOptions
 from ace0_core.io.images import list_images, load_image_collection
 from ace0_core.io.poses import read_poses
 from ace0_core.io.result import POINT_CLOUD_FILE, Reconstruction
-from ace0_core.reconstruct import ReconstructionConfig, StartOptions, run_reconstruction
+from ace0_core.reconstruct import run_reconstruction
 from ace0_nerfstudio.dataset import COLMAP_MODEL_FOLDER, training_frames, write_colmap_export, write_nerfstudio_dataset
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mts")

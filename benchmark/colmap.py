@@ -122,7 +122,8 @@ class SparseColmapAce0Method:
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
         from ace0_core.checkpoint import STATE_DIR
-        from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
+        from ace0_core.config import ReconstructionConfig
+        from ace0_core.reconstruct import run_reconstruction
 
         subset = dataclasses.replace(scene, images=scene.images[:: self.every])
         start = time.perf_counter()

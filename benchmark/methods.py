@@ -156,7 +156,8 @@ class Ace0Method:
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
         from ace0_core.checkpoint import STATE_DIR
-        from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
+        from ace0_core.config import ReconstructionConfig
+        from ace0_core.reconstruct import run_reconstruction
 
         output = workdir / "reconstruction"
         resumed = (output / STATE_DIR).is_dir()

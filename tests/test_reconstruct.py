@@ -13,8 +13,9 @@ from ace0_core.checkpoint import LoopState
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.common.geometry import parse_pose_line
+from ace0_core.config import ReconstructionConfig
 from ace0_core.io.poses import read_transforms
-from ace0_core.reconstruct import ReconstructionConfig, run_reconstruction
+from ace0_core.reconstruct import run_reconstruction
 
 # Small and short: CI runs this on two CPU cores.
 QUICK = ReconstructionConfig(short_side=240, schedule_scale=0.3, buffer_passes=4, num_seeds=2, max_rounds=6)

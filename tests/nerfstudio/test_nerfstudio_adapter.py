@@ -20,10 +20,10 @@ import pytest
 from PIL import Image
 
 from ace0_core.common.geometry import c2w_to_nerfstudio
+from ace0_core.config import ReconstructionConfig
 from ace0_core.io.images import read_image
 from ace0_core.io.poses import read_colmap_model
 from ace0_core.io.result import POINT_CLOUD_FILE, Reconstruction
-from ace0_core.reconstruct import ReconstructionConfig
 from ace0_nerfstudio import process_data
 from ace0_nerfstudio.dataset import write_nerfstudio_dataset
 from ace0_nerfstudio.process_data import ProcessAce0, extract_video_frames

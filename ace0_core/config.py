@@ -1,0 +1,102 @@
+"""The options of a reconstruction, declared once: `ace0 reconstruct` and `ns-process-data ace0` nest them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Literal, Optional
+
+from ace0_core.common.device import default_device
+from ace0_core.common.errors import Ace0Error
+from ace0_core.common.precision import PrecisionChoice
+from ace0_core.presets import PRESETS, EnginePreset
+from ace0_core.scr.mapping import scaled_schedule
+
+
+@dataclass(frozen=True)
+class ReconstructionConfig:
+    """Settings of an ACE0 reconstruction (the options of `ace0 reconstruct` and `ns-process-data ace0`)."""
+
+    preset: Optional[Literal["cpu", "paper"]] = None
+    """paper: the published schedules (for a GPU); cpu: 256-wide head, 10x shorter schedules (default without cuda)."""
+    device: str = field(default_factory=default_device)
+    """Torch device, e.g. cuda, cuda:1 or cpu (default: cuda if available)."""
+    precision: PrecisionChoice = "auto"
+    """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
+    focal: Optional[float] = None
+    """Initial focal length in pixels of the original images (default: self-calibrated from image pairs)."""
+    self_calibrate: bool = True
+    """Without --focal, estimate the initial focal from image pairs, or a multi-view sweep where they disagree."""
+    fixed_focal: bool = False
+    """Keep the focal length fixed instead of refining it."""
+    max_images: Optional[int] = None
+    """Use at most this many images, spread evenly over the sorted names."""
+    seed: int = 0
+    """Random seed; the same seed on the same machine gives the same result."""
+    depth_prior: Literal["two-view", "constant"] = "two-view"
+    """Seed depth: triangulated with the best-matching partner image, or a constant depth."""
+    num_seeds: Optional[int] = None
+    """Seed images to try (default: the preset's, 3 for cpu, 5 for paper)."""
+    short_side: int = 480
+    """Images are resized so their shorter side has this many pixels for the network."""
+    max_rounds: int = 50
+    """Safety cap on mapping/registration rounds."""
+    skip_corrupt: bool = False
+    """Leave out unreadable images with a warning instead of stopping."""
+    schedule_scale: float = 1.0
+    """Multiply every mapping iteration count (below 1: a quicker, rougher result)."""
+    refit_scale: Optional[float] = None
+    """The final refit's iterations relative to a round's (default: the preset's, 0.5 for cpu, 1 for paper)."""
+    refit_from_scratch: Optional[bool] = None
+    """Final refit with a new head or with the last round's head trained further (default: the preset's)."""
+    buffer_passes: Optional[int] = None
+    """Augmented passes per image in the training buffer (default: the preset's)."""
+    refine_poses: Optional[bool] = None
+    """Train ACE0's pose refiner with the head (default: only with --refine-only; it bends two-view-checked poses)."""
+    two_view_check: bool = True
+    """Turn a new registration to the two-view rotation to its nearest mapped image if they disagree (not in the paper)."""
+    polish: bool = True
+    """After ACE0, bundle-adjust the poses and focal on SIFT keypoint tracks (not in the paper)."""
+    polish_register: bool = True
+    """The polish also poses the images ACE0 left unregistered, by PnP on its tracks (not in the paper)."""
+
+    @property
+    def preset_name(self) -> str:
+        return self.preset or ("paper" if self.device.startswith("cuda") else "cpu")
+
+    @property
+    def engine(self) -> EnginePreset:
+        """The preset with this config's schedule, buffer and (once resolved) precision."""
+        preset = PRESETS[self.preset_name]
+        mapping = scaled_schedule(preset.mapping, self.schedule_scale) if self.schedule_scale != 1.0 else preset.mapping
+        buffer = replace(preset.buffer, max_passes=self.buffer_passes) if self.buffer_passes else preset.buffer
+        registration = preset.registration
+        if self.precision != "auto":
+            mapping = replace(mapping, precision=self.precision)
+            registration = replace(registration, precision=self.precision)
+        return replace(preset, mapping=mapping, buffer=buffer, registration=registration)
+
+
+@dataclass(frozen=True)
+class StartOptions:
+    """How a run starts: from scratch, from given poses, or where a killed run stopped."""
+
+    init_from: Optional[Path] = None
+    """Register onto given poses (COLMAP sparse model folder or transforms.json), kept as given with their cameras."""
+    refine_only: bool = False
+    """With --init-from: refine the given poses and focal instead of keeping them; add no other images."""
+    resume: bool = False
+    """Continue a killed run in the output folder from its last finished round."""
+    overwrite: bool = False
+    """Write into a non-empty output folder, replacing the files of an earlier run; other files are kept."""
+
+    def check(self) -> "StartOptions":
+        """One-line errors for combinations that cannot work."""
+        if self.refine_only and self.init_from is None:
+            raise Ace0Error("--refine-only needs --init-from: pass the COLMAP model or transforms.json to refine")
+        if self.resume and self.overwrite:
+            raise Ace0Error(
+                "--resume and --overwrite exclude each other: resume continues the run in the output "
+                "folder, overwrite starts it again"
+            )
+        return self
