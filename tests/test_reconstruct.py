@@ -193,7 +193,7 @@ def test_a_run_killed_in_the_final_refit_resumes_with_the_refit(scene, tmp_path,
     assert saved.loop_done
     resumed = run_reconstruction(folder / "images", tmp_path / "out", config, resume=True)
     # No mapping round is added after the loop ended: the stats are the saved ones plus the refit.
-    assert [r["round"] for r in resumed.rounds] == [r["round"] for r in saved.stats] + ["refit", "polish"]
+    assert [r["round"] for r in resumed.rounds] == [s.round for s in saved.stats] + ["refit", "polish"]
 
 
 def test_bad_input_gives_one_line_errors(scene, tmp_path):
