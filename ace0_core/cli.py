@@ -15,13 +15,13 @@ from ace0_core.common.console import CONSOLE
 from ace0_core.common.device import check_device, default_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.common.geometry import Intrinsics
-from ace0_core.common.precision import PrecisionChoice, resolve_precision
 from ace0_core.config import ReconstructionConfig, StartOptions
 from ace0_core.io.files import prepare_output_folder
 from ace0_core.io.images import load_image_collection, with_cameras
 from ace0_core.io.poses import PosedFrame, read_poses, write_transforms
 from ace0_core.presets import PRESETS
 from ace0_core.reconstruct import run_reconstruction
+from ace0_core.scr.precision import PrecisionChoice, resolve_precision
 
 
 @dataclass
@@ -67,14 +67,8 @@ class Map:
         collection = with_cameras(collection, {n: f.intrinsics for n, f in frames.items()})
         output = prepare_output_folder(self.output, self.overwrite)
         CONSOLE.print(f"mapping {len(collection)} images with known poses (preset {self.preset}, {self.device})")
+        preset = PRESETS[self.preset].with_precision(resolve_precision(self.precision, self.device))
         start = time.perf_counter()
-        precision = resolve_precision(self.precision, self.device)
-        preset = PRESETS[self.preset]
-        preset = replace(
-            preset,
-            mapping=replace(preset.mapping, precision=precision),
-            registration=replace(preset.registration, precision=precision),
-        )
         model, result = map_scene(collection, {n: f.c2w for n, f in frames.items()}, preset, self.device, self.seed)
         path = model.save(output)
         CONSOLE.print(

@@ -8,9 +8,9 @@ from typing import Literal, Optional
 
 from ace0_core.common.device import default_device
 from ace0_core.common.errors import Ace0Error
-from ace0_core.common.precision import PrecisionChoice
 from ace0_core.presets import PRESETS, EnginePreset
 from ace0_core.scr.mapping import scaled_schedule
+from ace0_core.scr.precision import PrecisionChoice
 
 
 @dataclass(frozen=True)
@@ -70,11 +70,8 @@ class ReconstructionConfig:
         preset = PRESETS[self.preset_name]
         mapping = scaled_schedule(preset.mapping, self.schedule_scale) if self.schedule_scale != 1.0 else preset.mapping
         buffer = replace(preset.buffer, max_passes=self.buffer_passes) if self.buffer_passes else preset.buffer
-        registration = preset.registration
-        if self.precision != "auto":
-            mapping = replace(mapping, precision=self.precision)
-            registration = replace(registration, precision=self.precision)
-        return replace(preset, mapping=mapping, buffer=buffer, registration=registration)
+        engine = replace(preset, mapping=mapping, buffer=buffer)
+        return engine if self.precision == "auto" else engine.with_precision(self.precision)
 
 
 @dataclass(frozen=True)

@@ -29,12 +29,11 @@ import torch
 
 from ace0_core.checkpoint import STATE_DIR, LoopState
 from ace0_core.common.console import CONSOLE
-from ace0_core.common.device import check_device
+from ace0_core.common.device import check_device, device_name
 from ace0_core.common.encoder import make_encoder
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics
-from ace0_core.common.precision import device_name, resolve_precision
 from ace0_core.config import ReconstructionConfig
 from ace0_core.io.files import prepare_output_folder
 from ace0_core.io.images import ImageCollection, load_image_collection, with_cameras
@@ -46,6 +45,7 @@ from ace0_core.scr.buffer import TrainingBufferCache
 from ace0_core.scr.head import seeded_head
 from ace0_core.scr.mapping import MappingConfig, MappingResult, scaled_schedule, train_scene_model
 from ace0_core.scr.point_cloud import scene_point_cloud
+from ace0_core.scr.precision import resolve_precision
 from ace0_core.scr.refiners import FocalRefiner
 from ace0_core.scr.registration import RegistrationResult, register_images
 from ace0_core.scr.relocalizer import SceneModel, mapping_prior_depth
@@ -70,11 +70,9 @@ class _Run:
     check: TwoViewChecker | None
     init_frames: list
     refine_only: bool
+    engine: EnginePreset
+    """`config.engine`, derived once."""
     seconds: dict[str, float] = field(default_factory=dict)
-
-    @property
-    def engine(self) -> EnginePreset:
-        return self.config.engine
 
     def timed(self, stage: str, start: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
@@ -118,12 +116,13 @@ def _start(images, output, config: ReconstructionConfig, init_from, refine_only,
     output = prepare_output_folder(output, overwrite, resume)
     encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
     matcher, sift = KeypointMatcher(), SiftMatcher()  # each detects an image's keypoints once
-    check = TwoViewChecker(matcher, config.engine.two_view) if config.two_view_check else None
+    engine = config.engine
+    check = TwoViewChecker(matcher, engine.two_view) if config.two_view_check else None
     CONSOLE.print(
         f"ACE0: {len(collection)} images, preset {config.preset_name}, {config.device} "
         f"({device_name(config.device)}, {torch.get_num_threads()} threads), {precision}"
     )
-    return _Run(config, output, collection, encoded, matcher, sift, check, init_frames, refine_only)
+    return _Run(config, output, collection, encoded, matcher, sift, check, init_frames, refine_only, engine)
 
 
 def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) -> tuple[LoopState, TrainingBufferCache]:
@@ -343,9 +342,6 @@ def _export(
     points, colors = scene_point_cloud(
         head, run.encoded, cloud_images, head_poses, head_focal_scale, min_texture=engine.registration.min_cell_texture
     )
-    info = RunInfo(
-        config.device, device_name(config.device), torch.get_num_threads(), str(config.precision), run.seconds
-    )
     rec = Reconstruction(
         names=collection.names,
         paths=list(collection.paths),
@@ -358,12 +354,16 @@ def _export(
         points=points,
         colors=colors,
         rounds=[stats_to_dict(s) for s in state.stats],
-        run=dataclasses.asdict(info),
     )
     k = run.encoded.intrinsics(0).with_focal_scale(head_focal_scale)
     SceneModel(head, run.encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(run.output)
     run.timed("export", export_start)
     run.seconds["total"] = time.perf_counter() - start
+    # After the timings, so that stats.json has the export and the total too.
+    info = RunInfo(
+        config.device, device_name(config.device), torch.get_num_threads(), str(config.precision), run.seconds
+    )
+    rec.run = dataclasses.asdict(info)
     write_reconstruction(rec, run.output)
     run.encoded.cache.close()
     stages = ", ".join(f"{name} {s:.0f} s" for name, s in run.seconds.items() if name != "total")

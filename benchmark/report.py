@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import subprocess
 from pathlib import Path
 
 import matplotlib
@@ -19,7 +20,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
+from ace0_core.common.device import device_name  # noqa: E402
 from ace0_core.common.evaluation import PoseMetrics  # noqa: E402
 from ace0_core.common.geometry import camera_centers  # noqa: E402
 from ace0_core.io.files import atomic_write_bytes, atomic_write_text  # noqa: E402
@@ -52,12 +55,6 @@ def _percent(value: float | None) -> float | None:
 
 def machine_description(device: str) -> dict:
     """Where a benchmark ran: CPU model or GPU, threads, torch version and the code's commit."""
-    import subprocess
-
-    import torch
-
-    from ace0_core.common.precision import device_name
-
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"],

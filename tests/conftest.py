@@ -12,6 +12,14 @@ from ace0_core.io.images import load_image_collection, with_cameras
 from benchmark.synthetic import SyntheticScene, make_scene, write_scene_folder
 
 
+@pytest.fixture(scope="session", autouse=True)
+def precision_cache(tmp_path_factory):
+    """The precision measurement is cached in a temporary folder, not in the user's ~/.cache."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("ACE0_CACHE_DIR", str(tmp_path_factory.mktemp("ace0_cache")))
+        yield
+
+
 @pytest.fixture(scope="session")
 def synthetic_scene(tmp_path_factory):
     """`make(num_images, width, height, name="scene", **make_scene_kwargs) -> (scene, folder)`: rendered and

@@ -1,6 +1,9 @@
-"""Torch devices: the default one, and a clear error for one the machine lacks."""
+"""Torch devices: the default one, a clear error for one the machine lacks, and the hardware's name."""
 
 from __future__ import annotations
+
+import platform
+from pathlib import Path
 
 import torch
 
@@ -17,3 +20,17 @@ def check_device(device: str) -> str:
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise Ace0Error(f"--device {device} asked for, but no CUDA GPU is available: pass --device cpu")
     return device
+
+
+def device_name(device: str | torch.device) -> str:
+    """A name for the hardware behind `device`: the GPU's name, else the CPU model."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from ace0_core.scr.buffer import BufferConfig
 from ace0_core.scr.head import HeadConfig
 from ace0_core.scr.mapping import MappingConfig
+from ace0_core.scr.precision import Precision
 from ace0_core.scr.registration import RegistrationConfig
 
 
@@ -18,3 +19,11 @@ class ScrConfig:
     mapping: MappingConfig
     buffer: BufferConfig = BufferConfig()
     registration: RegistrationConfig = RegistrationConfig()
+
+    def with_precision(self, precision: Precision):
+        """The same settings with the head trained (mapping) and applied (registration) in `precision`."""
+        return replace(
+            self,
+            mapping=replace(self.mapping, precision=precision),
+            registration=replace(self.registration, precision=precision),
+        )

@@ -19,9 +19,9 @@ import numpy as np
 import torch
 
 from ace0_core.common.console import progress_bar
-from ace0_core.common.precision import Precision, autocast
 from ace0_core.scr.buffer import TrainingBuffer
 from ace0_core.scr.head import SceneCoordinateHead
+from ace0_core.scr.precision import Precision, autocast
 from ace0_core.scr.refiners import FocalRefiner, PoseRefiner
 
 

@@ -19,8 +19,8 @@ from ace0_core.common.console import progress_bar
 from ace0_core.common.encoder import cell_centers
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics, invert_pose, make_pose, project
-from ace0_core.common.precision import Precision, autocast
 from ace0_core.scr.head import SceneCoordinateHead
+from ace0_core.scr.precision import Precision, autocast
 
 # The paper's inlier thresholds are counts for 640x480 images at 1/8: 80 x 60 = 4800 cells.
 REFERENCE_CELLS = 4800

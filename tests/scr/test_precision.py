@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from ace0_core.common import precision as precision_module
-from ace0_core.common.precision import BF16_MARGIN, autocast, resolve_precision
+from ace0_core.scr import precision as precision_module
 from ace0_core.scr.head import HeadConfig, seeded_head
+from ace0_core.scr.precision import BF16_MARGIN, autocast, resolve_precision
 
 
 def _fit(precision: str, steps: int = 150):
@@ -80,5 +80,9 @@ def test_an_explicit_precision_is_used_as_given_without_measuring(tmp_path, monk
 
 
 def test_the_timer_measures_both_precisions():
-    assert 0 < precision_module.time_head_steps("cpu", "fp32", steps=1, batch=64, width=16, depth=1)
-    assert 0 < precision_module.time_head_steps("cpu", "bf16", steps=1, batch=64, width=16, depth=1)
+    assert 0 < precision_module.time_head_steps(
+        "cpu", "fp32", steps=1, batch=64, config=HeadConfig(width=16, num_blocks=1)
+    )
+    assert 0 < precision_module.time_head_steps(
+        "cpu", "bf16", steps=1, batch=64, config=HeadConfig(width=16, num_blocks=1)
+    )

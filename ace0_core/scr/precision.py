@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import platform
 import time
 from pathlib import Path
 from typing import Callable, Literal
@@ -19,7 +18,9 @@ from typing import Callable, Literal
 import torch
 
 from ace0_core.common.console import CONSOLE
+from ace0_core.common.device import device_name
 from ace0_core.io.files import atomic_write_text
+from ace0_core.scr.head import HeadConfig, seeded_head
 
 Precision = Literal["fp32", "bf16"]
 PrecisionChoice = Literal["auto", "fp32", "bf16"]
@@ -35,20 +36,6 @@ def autocast(device: str | torch.device, precision: Precision):
     return contextlib.nullcontext()
 
 
-def device_name(device: str | torch.device) -> str:
-    """A name for the hardware behind `device`: the GPU's name, else the CPU model."""
-    device = torch.device(device)
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _cache_file() -> Path:
     root = os.environ.get("ACE0_CACHE_DIR") or Path.home() / ".cache" / "ace0"
     return Path(root) / "precision.json"
@@ -59,27 +46,22 @@ def time_head_steps(
     precision: Precision,
     steps: int = 3,
     batch: int = 2560,
-    width: int = 256,
-    depth: int = 4,
-    channels: int = 64,
+    config: HeadConfig = HeadConfig(),
 ) -> float:
-    """Seconds per head step (forward + backward + AdamW, then one inference pass) at `precision`."""
-    layers = [torch.nn.Linear(channels, width), torch.nn.ReLU()]
-    for _ in range(depth):
-        layers += [torch.nn.Linear(width, width), torch.nn.ReLU()]
-    net = torch.nn.Sequential(*layers, torch.nn.Linear(width, 3)).to(device)
-    opt = torch.optim.AdamW(net.parameters(), 1e-3)
-    x = torch.randn(batch, channels, device=device)
+    """Seconds per step of a scene coordinate head (forward + backward + AdamW, then one inference pass)."""
+    head = seeded_head(config, 0).to(device)
+    opt = torch.optim.AdamW(head.parameters(), 1e-3)
+    x = torch.randn(batch, config.in_dim, device=device)
     spent = 0.0
     for step in range(steps + 1):  # the first step warms up kernels and allocations
         start = time.perf_counter()
         with autocast(device, precision):
-            loss = net(x).float().square().mean()
+            loss = head(x).float().square().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
         with torch.no_grad(), autocast(device, precision):
-            net(x)
+            head(x)
         if torch.device(device).type == "cuda":
             torch.cuda.synchronize()
         if step:
