@@ -1,1 +1,1 @@
-"""Shared layer: console, errors, devices and precision, geometry, the frozen encoder, encoded images, evaluation."""
+"""Shared layer: console, errors, devices, geometry, the frozen encoder, encoded images, evaluation."""
