@@ -12,16 +12,15 @@ from typing import Annotated, Literal, Optional, Union
 import tyro
 
 from ace0_core.common.console import CONSOLE
-from ace0_core.common.device import check_device, default_device
+from ace0_core.common.device import check_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.common.geometry import Intrinsics
-from ace0_core.config import ReconstructionConfig, StartOptions
+from ace0_core.config import ComputeOptions, ReconstructionConfig, StartOptions
 from ace0_core.io.files import prepare_output_folder
 from ace0_core.io.images import load_image_collection, with_cameras
 from ace0_core.io.poses import PosedFrame, read_poses, write_transforms
 from ace0_core.presets import PRESETS
 from ace0_core.reconstruct import run_reconstruction
-from ace0_core.scr.precision import PrecisionChoice, resolve_precision
 
 
 @dataclass
@@ -35,11 +34,8 @@ class Map:
     output: Path
     """Model folder to write (scene_model.pt)."""
     preset: Literal["cpu", "paper"] = "cpu"
-    """cpu: 256-wide head and a 10x shorter schedule (minutes on a CPU); paper: the published settings."""
-    device: str = field(default_factory=default_device)
-    """Torch device (cuda if available, else cpu)."""
-    precision: PrecisionChoice = "auto"
-    """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
+    """cpu: 128-wide head and a 25x shorter schedule (minutes on a CPU); paper: the published settings."""
+    compute: Annotated[ComputeOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=ComputeOptions)
     seed: int = 0
     """Random seed (buffer sampling, initialisation)."""
     skip_unposed: bool = False
@@ -52,7 +48,7 @@ class Map:
     def main(self) -> None:
         from ace0_core.scr.relocalizer import map_scene
 
-        check_device(self.device)
+        check_device(self.compute.device)
         frames = {f.name: f for f in read_poses(self.poses)}
         collection = load_image_collection(self.images, skip_corrupt=self.skip_corrupt)
         unposed = [n for n in collection.names if n not in frames]
@@ -66,10 +62,13 @@ class Map:
             collection = load_image_collection(posed, skip_corrupt=self.skip_corrupt)
         collection = with_cameras(collection, {n: f.intrinsics for n, f in frames.items()})
         output = prepare_output_folder(self.output, self.overwrite)
-        CONSOLE.print(f"mapping {len(collection)} images with known poses (preset {self.preset}, {self.device})")
-        preset = PRESETS[self.preset].with_precision(resolve_precision(self.precision, self.device))
+        precision, device = self.compute.resolve(), self.compute.device
+        CONSOLE.print(
+            f"mapping {len(collection)} images with known poses (preset {self.preset}, {device}, {precision})"
+        )
+        preset = PRESETS[self.preset].for_map().with_precision(precision)
         start = time.perf_counter()
-        model, result = map_scene(collection, {n: f.c2w for n, f in frames.items()}, preset, self.device, self.seed)
+        model, result = map_scene(collection, {n: f.c2w for n, f in frames.items()}, preset, device, self.seed)
         path = model.save(output)
         CONSOLE.print(
             f"trained {result.iterations} iterations in {time.perf_counter() - start:.0f} s, "
@@ -89,10 +88,7 @@ class Relocalize:
     """nerfstudio-style transforms file to write (OpenGL c2w, intrinsics, per-frame confidence)."""
     focal: Optional[float] = None
     """Focal length of the queries in pixels; default: the model's focal, scaled to each query's height."""
-    device: str = field(default_factory=default_device)
-    """Torch device (cuda if available, else cpu)."""
-    precision: PrecisionChoice = "auto"
-    """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
+    compute: Annotated[ComputeOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=ComputeOptions)
     skip_corrupt: bool = False
     """Leave out unreadable images instead of stopping."""
     overwrite: bool = False
@@ -101,10 +97,10 @@ class Relocalize:
     def main(self) -> None:
         from ace0_core.scr.relocalizer import SceneModel, relocalize
 
-        check_device(self.device)
         if self.output.exists() and not self.overwrite:
             raise Ace0Error(f"{self.output} exists: choose another --output, or pass --overwrite")
-        model = SceneModel.load(self.model, self.device)
+        check_device(self.compute.device)
+        model = SceneModel.load(self.model, self.compute.device)
         collection = load_image_collection(
             self.images, short_side=model.short_side, focal=self.focal, skip_corrupt=self.skip_corrupt, min_images=1
         )
@@ -116,9 +112,9 @@ class Relocalize:
                     for n, (w, h) in zip(collection.names, collection.sizes)
                 },
             )
-        precision = resolve_precision(self.precision, self.device)
+        precision = self.compute.resolve()
         model = replace(model, registration=replace(model.registration, precision=precision))
-        result = relocalize(model, collection, self.device)
+        result = relocalize(model, collection, self.compute.device)
         out_dir = self.output.resolve().parent
         frames = [
             PosedFrame(

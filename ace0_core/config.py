@@ -6,23 +6,34 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal, Optional
 
-from ace0_core.common.device import default_device
+from ace0_core.common.device import check_device, default_device
 from ace0_core.common.errors import Ace0Error
 from ace0_core.presets import PRESETS, EnginePreset
 from ace0_core.scr.mapping import scaled_schedule
-from ace0_core.scr.precision import PrecisionChoice
+from ace0_core.scr.precision import Precision, PrecisionChoice, resolve_precision
 
 
 @dataclass(frozen=True)
-class ReconstructionConfig:
-    """Settings of an ACE0 reconstruction (the options of `ace0 reconstruct` and `ns-process-data ace0`)."""
+class ComputeOptions:
+    """Where the head runs and in which precision (every `ace0` command and `ns-process-data ace0`)."""
 
-    preset: Optional[Literal["cpu", "paper"]] = None
-    """paper: the published schedules (for a GPU); cpu: 256-wide head, 10x shorter schedules (default without cuda)."""
     device: str = field(default_factory=default_device)
     """Torch device, e.g. cuda, cuda:1 or cpu (default: cuda if available)."""
     precision: PrecisionChoice = "auto"
     """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
+
+    def resolve(self) -> Precision:
+        """Check the device (a one-line error if it is unusable) and settle `auto` by measurement."""
+        check_device(self.device)
+        return resolve_precision(self.precision, self.device)
+
+
+@dataclass(frozen=True)
+class ReconstructionConfig(ComputeOptions):
+    """Settings of an ACE0 reconstruction (the options of `ace0 reconstruct` and `ns-process-data ace0`)."""
+
+    preset: Optional[Literal["cpu", "paper"]] = None
+    """paper: the published schedules (for a GPU); cpu: 128-wide head, 25x shorter schedules (default without cuda)."""
     focal: Optional[float] = None
     """Initial focal length in pixels of the original images (default: self-calibrated from image pairs)."""
     self_calibrate: bool = True

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from ace0_core.scr.config import ScrConfig
 from ace0_core.scr.head import HEAD_PRESETS
-from ace0_core.scr.mapping import MAPPING_PRESETS
+from ace0_core.scr.mapping import MAPPING_PRESETS, scaled_schedule
 from ace0_core.twoview import TwoViewCheckConfig
 
 
@@ -23,20 +23,31 @@ class EnginePreset(ScrConfig):
     """The final refit's iteration counts relative to a mapping round's."""
     seed_batch_size: int | None = None
     """Mapping batch of the seed trials (None: the rounds' batch). A seed maps one or two images."""
+    map_scale: float = 1.0
+    """`ace0 map`'s iteration counts relative to a round's: a map is trained once and no polish follows."""
+
+    def for_map(self) -> "EnginePreset":
+        """The settings `ace0 map` trains a supervised scene model with."""
+        if self.map_scale == 1.0:
+            return self
+        return replace(self, mapping=scaled_schedule(self.mapping, self.map_scale))
 
 
 PRESETS = {
-    # The cpu preset: a 10x shorter schedule (scr.mapping), the refit warm and half a round long
+    # The cpu preset: a 128-wide head (scr.head), a 25x shorter schedule at half the batch
+    # (scr.mapping), the refit warm and half a round long
     # (at this schedule a new head ends less converged than the last round's, and the polish
     # carries the final accuracy), 3 seeds whose trials map at half the batch (a seed maps one
-    # or two images). Measurements behind these choices: docs/experiments.md.
+    # or two images); `ace0 map`, with no polish after it, trains 2.5 rounds' schedule.
+    # Measurements behind these choices: docs/experiments.md.
     "cpu": EnginePreset(
         head=HEAD_PRESETS["cpu"],
         mapping=MAPPING_PRESETS["cpu"],
         refit_from_scratch=False,
         num_seeds=3,
         refit_scale=0.5,
-        seed_batch_size=2560,
+        seed_batch_size=1280,
+        map_scale=2.5,
     ),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),
 }

@@ -45,7 +45,6 @@ from ace0_core.scr.buffer import TrainingBufferCache
 from ace0_core.scr.head import seeded_head
 from ace0_core.scr.mapping import MappingConfig, MappingResult, scaled_schedule, train_scene_model
 from ace0_core.scr.point_cloud import scene_point_cloud
-from ace0_core.scr.precision import resolve_precision
 from ace0_core.scr.refiners import FocalRefiner
 from ace0_core.scr.registration import RegistrationResult, register_images
 from ace0_core.scr.relocalizer import SceneModel, mapping_prior_depth
@@ -109,18 +108,17 @@ def run_reconstruction(
 def _start(images, output, config: ReconstructionConfig, init_from, refine_only, overwrite, resume) -> _Run:
     """Check the inputs, choose the precision, load the collection and prepare the output folder."""
     check_device(config.device)
-    precision = resolve_precision(config.precision, config.device)
-    config = replace(config, precision=precision)
     init_frames = read_poses(init_from) if init_from is not None else []
     collection = _collection(images, config, init_frames)
     output = prepare_output_folder(output, overwrite, resume)
+    config = replace(config, precision=config.resolve())
     encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
     matcher, sift = KeypointMatcher(), SiftMatcher()  # each detects an image's keypoints once
     engine = config.engine
     check = TwoViewChecker(matcher, engine.two_view) if config.two_view_check else None
     CONSOLE.print(
         f"ACE0: {len(collection)} images, preset {config.preset_name}, {config.device} "
-        f"({device_name(config.device)}, {torch.get_num_threads()} threads), {precision}"
+        f"({device_name(config.device)}, {torch.get_num_threads()} threads), {config.precision}"
     )
     return _Run(config, output, collection, encoded, matcher, sift, check, init_frames, refine_only, engine)
 

@@ -48,6 +48,8 @@ class BenchmarkConfig:
     """View synthesis: none (pose accuracy only); cpu-quick (reduced Nerfacto, 3000 iterations, 320 px, CPU, sized for about 30 min per scene and method on 2 free cores); paper (Nerfacto, 30k iterations, 640 px, GPU)."""
     device: str = default_device()
     """Torch device of ACE0 (cuda if available, else cpu)."""
+    nerf_scenes: Optional[tuple[str, ...]] = None
+    """Train Nerfacto only on these scenes (folder names; default: every scene). The others get pose accuracy only."""
     nerf_device: Optional[str] = None
     """Run Nerfacto on this device (cuda or cpu) instead of the preset's."""
     nerf_iterations: Optional[int] = None
@@ -109,6 +111,13 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
             f"two scene folders share a name ({', '.join(sorted({n for n in names if names.count(n) > 1}))}): "
             "scenes are told apart by folder name, rename one"
         )
+    nerf_scenes = set(names) if config.nerf_scenes is None else set(config.nerf_scenes)
+    unknown = sorted(nerf_scenes - set(names))
+    if unknown:
+        raise Ace0Error(
+            f"--nerf-scenes names {', '.join(unknown)}, not among --scenes ({', '.join(names)}): "
+            "pass scene folder names"
+        )
     output = config.output
     if output.exists() and not output.is_dir():
         raise Ace0Error(f"output {output} exists and is not a folder: choose another --output")
@@ -125,15 +134,18 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
         },
         "scenes": {},
     }
-    steps_per_pair = 2 if preset is not None else 1
+    if preset is not None:
+        results["benchmark"]["nerf_scenes"] = [name for name in names if name in nerf_scenes]
     with progress_bar(transient=False) as progress:
-        overall = progress.add_task("benchmark", total=len(scenes) * len(methods) * steps_per_pair, info="")
-        for scene in scenes:
+        steps = [2 if preset is not None and scene.name in nerf_scenes else 1 for scene in scenes]
+        overall = progress.add_task("benchmark", total=sum(steps) * len(methods), info="")
+        for scene, steps_per_pair in zip(scenes, steps):
+            scene_preset = preset if scene.name in nerf_scenes else None
             entries = {}
             results["scenes"][scene.name] = scene_summary(scene, entries)
             for method in methods:
                 progress.update(overall, info=f"{scene.name} / {method.name}")
-                entries[method.name] = benchmark_method(scene, method, preset, output, progress)
+                entries[method.name] = benchmark_method(scene, method, scene_preset, output, progress)
                 progress.advance(overall, steps_per_pair)
                 write_report(results, output)
     print_summary(results, output)

@@ -18,7 +18,7 @@ from ace0_core.io.poses import read_transforms
 from ace0_core.reconstruct import run_reconstruction
 
 # Small and short: CI runs this on two CPU cores.
-QUICK = ReconstructionConfig(short_side=240, schedule_scale=0.3, buffer_passes=4, num_seeds=2, max_rounds=6)
+QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6)
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +108,7 @@ def test_outputs_are_written_and_consistent(reconstruction):
 
 def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, monkeypatch):
     _, folder = scene
-    config = ReconstructionConfig(short_side=240, schedule_scale=0.15, buffer_passes=2, num_seeds=1, max_rounds=2)
+    config = ReconstructionConfig(short_side=240, schedule_scale=0.4, buffer_passes=2, num_seeds=1, max_rounds=2)
     real_register = reconstruct_module._register
 
     def crash_in_round_two(*args, **kwargs):
@@ -164,7 +164,7 @@ def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_
 
     monkeypatch.setattr(reconstruct_module, "train_scene_model", train)
     monkeypatch.setattr(reconstruct_module, "polish_poses", polish)
-    config = ReconstructionConfig(short_side=240, schedule_scale=0.1, buffer_passes=2, num_seeds=1, max_rounds=1)
+    config = ReconstructionConfig(short_side=240, schedule_scale=0.25, buffer_passes=2, num_seeds=1, max_rounds=1)
     run_reconstruction(folder / "images", tmp_path / "out", config)
 
     def refined(step):
@@ -177,7 +177,7 @@ def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_
 
 def test_a_run_killed_in_the_final_refit_resumes_with_the_refit(scene, tmp_path, monkeypatch):
     _, folder = scene
-    config = ReconstructionConfig(short_side=240, schedule_scale=0.1, buffer_passes=2, num_seeds=1, max_rounds=8)
+    config = ReconstructionConfig(short_side=240, schedule_scale=0.25, buffer_passes=2, num_seeds=1, max_rounds=8)
     real_map = reconstruct_module._map
 
     def crash_in_refit(*args, **kwargs):
@@ -281,7 +281,7 @@ def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, t
         PosedFrame(n, f"images/{n}", truth.c2w[i], truth.intrinsics) for i, n in enumerate(truth.names) if n in known
     ]
     write_colmap_model(tmp_path / "sparse", frames)
-    config = ReconstructionConfig(short_side=240, schedule_scale=0.3, buffer_passes=4, max_rounds=2)
+    config = ReconstructionConfig(short_side=240, schedule_scale=0.75, buffer_passes=4, max_rounds=2)
     rec = run_reconstruction(folder / "images", tmp_path / "out", config, init_from=tmp_path / "sparse")
     new = [n for n in truth.names if n not in known]
     est = {n: rec.poses[rec.names.index(n)] for n in new if rec.registered[rec.names.index(n)]}

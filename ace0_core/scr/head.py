@@ -39,8 +39,9 @@ class HeadConfig:
 
 
 HEAD_PRESETS = {
-    # 9 layers of 256: about 3-4x cheaper than the paper's head, what a CPU trains in minutes.
-    "cpu": HeadConfig(width=256, num_blocks=3),
+    # 9 layers of 128: about 10x cheaper than the paper's head per step, what a CPU without
+    # bf16 hardware trains in minutes.
+    "cpu": HeadConfig(width=128, num_blocks=3),
     # The paper's head: 9 layers, 512 channels (~4 MB in fp16).
     "paper": HeadConfig(width=512, num_blocks=3),
 }

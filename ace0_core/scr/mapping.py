@@ -80,14 +80,16 @@ class MappingConfig:
 MAPPING_PRESETS = {
     # The paper's schedule.
     "paper": MappingConfig(),
-    # A CPU schedule: the paper's shape with a 10x shorter cap and a higher peak learning rate,
-    # since at the paper's rate a short schedule leaves the predicted depths short of the truth.
+    # A CPU schedule: the paper's shape with a 25x shorter cap, half the batch and a higher peak
+    # learning rate, since at the paper's rate a short schedule leaves the predicted depths short
+    # of the truth. The polish, not the rounds, carries the final accuracy at this schedule.
     "cpu": MappingConfig(
         lr_max=1e-2,
-        warmup_iterations=300,
-        max_iterations=2500,
-        cooldown_iterations=700,
-        min_iterations=500,
+        batch_size=2560,
+        warmup_iterations=150,
+        max_iterations=1000,
+        cooldown_iterations=300,
+        min_iterations=250,
         early_stop_patience=50,
     ),
 }

@@ -366,6 +366,14 @@ def test_bad_input_is_a_one_line_error(scene_folder, tmp_path, monkeypatch, caps
         ("--scenes", str(tmp_path / "missing")): "is not a folder",
         ("--scenes", str(scene_folder), "--methods", "ace0", "nope"): "unknown method 'nope'",
         ("--scenes", str(scene_folder), "--nerf-preset", "cpu-quick", "--nerf-iterations", "0"): "not positive",
+        (
+            "--scenes",
+            str(scene_folder),
+            "--nerf-preset",
+            "cpu-quick",
+            "--nerf-scenes",
+            "elsewhere",
+        ): "not among --scenes",
     }
     if not torch.cuda.is_available():
         cases[("--scenes", str(scene_folder), "--nerf-preset", "paper")] = "none is available"

@@ -28,8 +28,9 @@ def trained(scene_dir):
     cams = {n: scene.intrinsics for n in scene.names}
     train = with_cameras(load_image_collection(paths[0::2]), cams)
     query = with_cameras(load_image_collection(paths[1::2]), cams)
-    # The cpu preset's own schedule (2500 iterations), 6 buffer passes instead of 10.
-    preset = replace(PRESETS["cpu"], buffer=replace(PRESETS["cpu"].buffer, max_passes=6))
+    # `ace0 map`'s cpu settings, 6 buffer passes instead of 10.
+    preset = PRESETS["cpu"].for_map()
+    preset = replace(preset, buffer=replace(preset.buffer, max_passes=6))
     poses = dict(zip(scene.names, scene.c2w))
     model, result = map_scene(train, poses, preset, seed=0)
     return scene, train, query, model, result, poses
