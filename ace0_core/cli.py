@@ -34,7 +34,7 @@ class Map:
     output: Path
     """Model folder to write (scene_model.pt)."""
     preset: Literal["cpu", "paper"] = "cpu"
-    """cpu: 128-wide head and a 25x shorter schedule (minutes on a CPU); paper: the published settings."""
+    """cpu: 128-wide head and a 10x shorter schedule (minutes on a CPU); paper: the published settings."""
     compute: Annotated[ComputeOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=ComputeOptions)
     seed: int = 0
     """Random seed (buffer sampling, initialisation)."""
