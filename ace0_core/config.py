@@ -46,6 +46,8 @@ class ReconstructionConfig(ComputeOptions):
     """Random seed; the same seed on the same machine gives the same result."""
     depth_prior: Literal["two-view", "constant"] = "two-view"
     """Seed depth: triangulated with the best-matching partner image, or a constant depth."""
+    seed_choice: Literal["random", "connected"] = "random"
+    """Seed images to try: random (the paper), or the best-connected images of the largest part of the keypoint-match view graph (not in the paper)."""
     num_seeds: Optional[int] = None
     """Seed images to try (default: the preset's, 3 for cpu, 5 for paper)."""
     short_side: int = 480
@@ -66,6 +68,8 @@ class ReconstructionConfig(ComputeOptions):
     """Train ACE0's pose refiner with the head (default: only with --refine-only; it bends two-view-checked poses)."""
     two_view_check: bool = True
     """Turn a new registration to the two-view rotation to its nearest mapped image if they disagree (not in the paper)."""
+    match_register: bool = False
+    """Each round, pose the images the head cannot register from keypoint matches to mapped images, with the head's scene coordinates there (not in the paper)."""
     polish: bool = True
     """After ACE0, bundle-adjust the poses and focal on SIFT keypoint tracks (not in the paper)."""
     polish_register: bool = True

@@ -52,6 +52,7 @@ from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
 from ace0_core.sfm.calibration import self_calibrate
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from ace0_core.sfm.polish import polish_poses
+from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph
 from ace0_core.stats import PolishStats, RefitStats, RoundStats, RunInfo, SeedTrialStats, finite_or_none, stats_to_dict
 from ace0_core.twoview import TwoViewChecker
 
@@ -67,14 +68,27 @@ class _Run:
     matcher: KeypointMatcher
     sift: SiftMatcher
     check: TwoViewChecker | None
+    """The two-view check of new registrations (None: --no-two-view-check)."""
+    match: TwoViewChecker | None
+    """Registration from keypoint matches (None: without --match-register)."""
     init_frames: list
     refine_only: bool
     engine: EnginePreset
     """`config.engine`, derived once."""
     seconds: dict[str, float] = field(default_factory=dict)
 
+    graph: ViewGraph | None = None
+
     def timed(self, stage: str, start: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
+
+    def view_graph(self) -> ViewGraph:
+        """The keypoint-match view graph of the collection, built once when first needed."""
+        if self.graph is None:
+            start = time.perf_counter()
+            self.graph = build_view_graph(self.encoded, self.matcher)
+            self.timed("view graph", start)
+        return self.graph
 
 
 def run_reconstruction(
@@ -116,11 +130,12 @@ def _start(images, output, config: ReconstructionConfig, init_from, refine_only,
     matcher, sift = KeypointMatcher(), SiftMatcher()  # each detects an image's keypoints once
     engine = config.engine
     check = TwoViewChecker(matcher, engine.two_view) if config.two_view_check else None
+    match = (check or TwoViewChecker(matcher, engine.two_view)) if config.match_register else None
     CONSOLE.print(
         f"ACE0: {len(collection)} images, preset {config.preset_name}, {config.device} "
         f"({device_name(config.device)}, {torch.get_num_threads()} threads), {config.precision}"
     )
-    return _Run(config, output, collection, encoded, matcher, sift, check, init_frames, refine_only, engine)
+    return _Run(config, output, collection, encoded, matcher, sift, check, match, init_frames, refine_only, engine)
 
 
 def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) -> tuple[LoopState, TrainingBufferCache]:
@@ -144,7 +159,14 @@ def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) ->
     # One buffer cache for the seed trials and the rounds: a seed's entries are not sampled twice.
     buffers = TrainingBufferCache(run.encoded, run.engine.buffer, config.seed)
     start = time.perf_counter()
-    state = seed_reconstruction(run.encoded, config, prior, buffers, run.check)
+    candidates = None
+    if config.seed_choice == "connected":
+        candidates = run.view_graph().best_connected(config.num_seeds or run.engine.num_seeds)
+        CONSOLE.print(
+            f"view graph: {len(run.view_graph().edges)} verified pairs; seeds from the best-connected "
+            f"of its largest part ({len(run.view_graph().components()[0])} images)"
+        )
+    state = seed_reconstruction(run.encoded, config, prior, buffers, run.check, candidates)
     run.timed("seed", start)
     state.focal_per_diagonal, state.focal_from_sweep = ratio, from_sweep
     state.save(run.output)
@@ -197,6 +219,7 @@ def _grow(
         )
         state.head = result.head
         reg_start = time.perf_counter()
+        mapped = np.flatnonzero(state.registered)
         _, corrected = _register(
             result.head,
             run.encoded,
@@ -207,6 +230,7 @@ def _grow(
             np.flatnonzero(state.registered) if run.refine_only else None,
             run.check,
         )
+        matched = _match_register(run, state, result.head, mapped, focal().item()) if run.match else 0
         after = int(state.registered.sum())
         state.round = round_
         state.stats.append(
@@ -219,6 +243,7 @@ def _grow(
                 focal().item(),
                 corrected,
                 time.perf_counter() - reg_start,
+                matched,
             )
         )
         # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
@@ -227,8 +252,24 @@ def _grow(
         CONSOLE.print(
             f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}, "
             f"{result.seconds:.0f} s mapping + {time.perf_counter() - reg_start:.0f} s registering"
+            + (f" ({matched} from keypoint matches)" if run.match else "")
         )
     run.timed("grow", start)
+
+
+def _match_register(run: _Run, state: LoopState, head, mapped: np.ndarray, focal_scale: float) -> int:
+    """Pose the images the round left unregistered from keypoint matches to the images it mapped
+    (--match-register); returns how many joined."""
+    if run.refine_only:
+        return 0
+    candidates = np.flatnonzero(~state.registered)
+    found = run.match.register(head, run.encoded, state.poses, candidates, mapped, focal_scale)
+    joined = candidates[found.posed]
+    state.poses[joined] = found.poses[found.posed]
+    state.inliers[joined] = found.support[found.posed]
+    state.registered[joined] = True
+    state.joined_round[joined] = state.round + 1
+    return len(joined)
 
 
 def _refit(run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: MappingConfig, refine_in_mapping: bool):
@@ -335,8 +376,9 @@ def _export(
     start: float,
 ) -> Reconstruction:
     """Write the reconstruction's folder; the point cloud comes from the head at ACE0's own poses."""
-    export_start = time.perf_counter()
     config, engine, collection, n = run.config, run.engine, run.collection, len(run.collection)
+    parts = _report_parts(run, state) if (~state.registered).sum() >= 2 and not run.init_frames else []
+    export_start = time.perf_counter()
     points, colors = scene_point_cloud(
         head, run.encoded, cloud_images, head_poses, head_focal_scale, min_texture=engine.registration.min_cell_texture
     )
@@ -362,6 +404,7 @@ def _export(
         config.device, device_name(config.device), torch.get_num_threads(), str(config.precision), run.seconds
     )
     rec.run = dataclasses.asdict(info)
+    rec.parts = [[collection.names[i] for i in part] for part in parts]
     write_reconstruction(rec, run.output)
     run.encoded.cache.close()
     stages = ", ".join(f"{name} {s:.0f} s" for name, s in run.seconds.items() if name != "total")
@@ -370,6 +413,22 @@ def _export(
         f"focal {rec.intrinsics[0].fx:.1f} px, {run.seconds['total']:.0f} s ({stages}); results in {run.output}"
     )
     return rec
+
+
+def _report_parts(run: _Run, state: LoopState) -> list[np.ndarray]:
+    """Say which unregistered images form parts of their own (no shared views with the reconstruction)."""
+    parts = run.view_graph().separate_parts(state.registered)
+    if parts:
+        names = run.collection.names
+        listed = "; ".join(
+            f"{len(p)} images ({', '.join(names[i] for i in p[:3])}{', ...' if len(p) > 3 else ''})" for p in parts
+        )
+        CONSOLE.print(
+            f"[yellow]the collection falls apart[/yellow]: the reconstruction holds {int(state.registered.sum())} "
+            f"images, and {len(parts)} other part{'s' if len(parts) > 1 else ''} share no verified matches with it: "
+            f"{listed}. They are left out (stats.json: separate_parts); reconstruct each part's images on their own."
+        )
+    return parts
 
 
 def _collection(images, config: ReconstructionConfig, init_frames) -> ImageCollection:
@@ -482,13 +541,15 @@ def seed_reconstruction(
     prior: DepthPrior,
     buffers: TrainingBufferCache,
     check: TwoViewChecker | None = None,
+    candidates: np.ndarray | None = None,
 ) -> LoopState:
-    """Try a few seed images; keep the one whose seed model registers the most other images
-    (their registrations checked against the seed round's images by `check`)."""
+    """Try a few seed images (`candidates`, default: random ones); keep the one whose seed model
+    registers the most other images (their registrations checked against the seed round's images by `check`)."""
     n = len(images)
     num_seeds = config.num_seeds or config.engine.num_seeds
     rng = np.random.default_rng(config.seed)
-    candidates = rng.permutation(n)[: min(num_seeds, n)]
+    random_seeds = rng.permutation(n)[: min(num_seeds, n)]  # drawn either way: the rng stays in step
+    candidates = random_seeds if candidates is None else np.asarray(candidates)
     engine = config.engine
     mapping_cfg = replace(
         engine.mapping,

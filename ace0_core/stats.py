@@ -44,6 +44,8 @@ class RoundStats:
     two_view_corrected: int
     """New registrations the two-view check turned."""
     registration_seconds: float = 0.0
+    match_registered: int = 0
+    """Images posed from keypoint matches to mapped images (--match-register), included in `registered`."""
 
 
 @dataclass

@@ -11,6 +11,11 @@ So each new registration is compared with that two-view rotation. Where they dis
 than `max_rotation_deg` and the pair has `min_inliers` verified matches, the two-view rotation
 replaces ACE0's, and the camera centre is solved for that rotation from the verified matches
 whose 3D positions the head predicts in the mapped image (a view it was trained on).
+
+The same construction registers, during the loop, images the head cannot register at all
+(`--match-register`, also not in the paper): where a collection's views are far apart, the head's
+predictions for an unmapped view are too poor for RANSAC, but its keypoint matches to a mapped
+neighbour still fix the rotation, and the head's coordinates of the neighbour the centre.
 """
 
 from __future__ import annotations
@@ -39,6 +44,10 @@ class TwoViewCheckConfig:
     """Epipolar threshold of the two-view RANSAC (network pixels)."""
     reprojection_px: float = 10.0
     """Matches farther than this from the corrected pose do not count towards its centre."""
+    register_min_support: int = 50
+    """`--match-register`: a pose from keypoint matches needs this many of them within `reprojection_px`."""
+    register_ransac_iterations: int = 10000
+    """`--match-register`: RANSAC iterations per pair (a pair with `min_inliers` matches has a high inlier ratio)."""
 
 
 @dataclass
@@ -61,6 +70,18 @@ class TwoViewCheck:
             f"their most similar mapped image's two-view rotation (they were "
             f"{np.median(self.disagreement_deg[self.corrected]):.1f} deg off, median)"
         )
+
+
+@dataclass
+class MatchRegistration:
+    """Images posed from keypoint matches to mapped images (`TwoViewChecker.register`)."""
+
+    poses: np.ndarray
+    """(Q, 4, 4) camera-to-world of the candidates; as given where not posed."""
+    posed: np.ndarray
+    """(Q,) bool."""
+    support: np.ndarray
+    """(Q,) matches within the reprojection threshold of the chosen pose (0: not posed)."""
 
 
 def _coordinate_grid(head: SceneCoordinateHead, images: EncodedImages, index: int) -> np.ndarray:
@@ -157,25 +178,100 @@ class TwoViewChecker:
         grids: dict[int, np.ndarray] = {}  # a partner often serves several new images
         for q, index in enumerate(new):
             partner = int(mapped[np.argmax(sims[index, mapped])])
-            got = relative_pose(
-                images, self.matcher, partner, int(index), focal_scale, config.epipolar_px, config.min_inliers
-            )
-            if got is None or got[1].sum() < config.min_inliers:
+            pair = self._two_view(images, poses, partner, int(index), focal_scale)
+            if pair is None:
                 continue
-            relative, inliers, i_partner, i_new = got
-            w2c_partner = invert_pose(poses[partner])
-            rotation = relative[:3, :3] @ w2c_partner[:3, :3]  # the new image's world-to-camera rotation
+            rotation = pair[0]
             disagreement[q] = float(rotation_angle_deg(rotation, invert_pose(poses[index])[:3, :3]))
             if disagreement[q] <= config.max_rotation_deg:
                 continue
-            uv_partner = self.matcher.pixels(images, partner, i_partner[inliers])
-            uv_new = self.matcher.pixels(images, int(index), i_new[inliers])
-            if partner not in grids:
-                grids[partner] = _coordinate_grid(head, images, partner)
-            points = _bilinear(grids[partner], uv_partner, images.encoder.stride)
-            k = images.intrinsics(int(index)).with_focal_scale(focal_scale)
-            solved = translation_for_rotation(rotation, uv_new, points, k, config.reprojection_px)
-            if solved is None or solved[1] < config.min_inliers // 2:
-                continue
-            out[q], corrected[q] = invert_pose(make_pose(rotation, solved[0])), True
+            solved = self._centre(head, images, grids, partner, int(index), pair, focal_scale)
+            if solved is not None:
+                out[q], corrected[q] = solved[0], True
         return TwoViewCheck(out, corrected, disagreement)
+
+    def register(
+        self,
+        head: SceneCoordinateHead,
+        images: EncodedImages,
+        poses: np.ndarray,
+        candidates: np.ndarray,
+        mapped: np.ndarray,
+        focal_scale: float,
+        partners: int = 3,
+    ) -> MatchRegistration:
+        """Pose images the head could not register from keypoint matches to mapped images.
+
+        For each candidate, its `partners` most similar mapped images (global descriptors) are
+        tried: the two-view rotation to a partner with `min_inliers` verified matches, and the
+        centre solved for it from those matches whose 3D positions the head predicts in the
+        partner (a view it was trained on). The partner giving the most matches within
+        `reprojection_px` wins. Returns the poses and which candidates were posed.
+        """
+        out = poses[candidates].copy()
+        support = np.zeros(len(candidates), int)
+        if len(mapped) == 0 or len(candidates) == 0:
+            return MatchRegistration(out, support > 0, support)
+        sims = self.similarity(images)
+        grids: dict[int, np.ndarray] = {}
+        for q, index in enumerate(candidates):
+            order = mapped[np.argsort(-sims[index, mapped])[:partners]]
+            for partner in order:
+                pair = self._two_view(
+                    images, poses, int(partner), int(index), focal_scale, self.config.register_ransac_iterations
+                )
+                if pair is None:
+                    continue
+                solved = self._centre(
+                    head, images, grids, int(partner), int(index), pair, focal_scale, self.config.register_min_support
+                )
+                if solved is not None and solved[1] > support[q]:
+                    out[q], support[q] = solved
+        return MatchRegistration(out, support > 0, support)
+
+    def _two_view(
+        self,
+        images: EncodedImages,
+        poses: np.ndarray,
+        partner: int,
+        index: int,
+        focal_scale: float,
+        ransac_iterations: int = 100000,
+    ):
+        """World-to-camera rotation of `index` from its verified matches to `partner`, with the
+        matched pixels in both -> (rotation, uv_partner, uv_index), or None below `min_inliers`."""
+        config = self.config
+        got = relative_pose(
+            images, self.matcher, partner, index, focal_scale, config.epipolar_px, config.min_inliers, ransac_iterations
+        )
+        if got is None or got[1].sum() < config.min_inliers:
+            return None
+        relative, inliers, i_partner, i_new = got
+        rotation = relative[:3, :3] @ invert_pose(poses[partner])[:3, :3]
+        uv_partner = self.matcher.pixels(images, partner, i_partner[inliers])
+        return rotation, uv_partner, self.matcher.pixels(images, index, i_new[inliers])
+
+    def _centre(
+        self,
+        head,
+        images: EncodedImages,
+        grids: dict,
+        partner: int,
+        index: int,
+        pair,
+        focal_scale: float,
+        min_support: int | None = None,
+    ):
+        """The camera-to-world pose of `index` for the two-view rotation, its centre solved from the
+        head's scene coordinates at the partner's matched pixels -> (pose, matches that fit), or
+        None where fewer than `min_support` (default: half of `min_inliers`) fit."""
+        rotation, uv_partner, uv_new = pair
+        if partner not in grids:
+            grids[partner] = _coordinate_grid(head, images, partner)
+        points = _bilinear(grids[partner], uv_partner, images.encoder.stride)
+        k = images.intrinsics(index).with_focal_scale(focal_scale)
+        solved = translation_for_rotation(rotation, uv_new, points, k, self.config.reprojection_px)
+        min_support = self.config.min_inliers // 2 if min_support is None else min_support
+        if solved is None or solved[1] < min_support:
+            return None
+        return invert_pose(make_pose(rotation, solved[0])), solved[1]

@@ -150,9 +150,12 @@ class Ace0Method:
     """The seed's depth prior (`ace0 reconstruct --depth-prior`)."""
     polish: bool = True
     """Bundle-adjust the final poses on keypoint tracks (`ace0 reconstruct --no-polish` when False)."""
+    match_register: bool = False
+    """Register images from keypoint matches to mapped images during the loop (`--match-register`)."""
 
     def settings(self) -> dict:
-        return {"device": self.device, "depth_prior": self.depth_prior, "polish": self.polish}
+        extra = {"match_register": True} if self.match_register else {}  # earlier caches stay valid
+        return {"device": self.device, "depth_prior": self.depth_prior, "polish": self.polish, **extra}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
         from ace0_core.checkpoint import STATE_DIR
@@ -161,7 +164,9 @@ class Ace0Method:
 
         output = workdir / "reconstruction"
         resumed = (output / STATE_DIR).is_dir()
-        config = ReconstructionConfig(device=self.device, depth_prior=self.depth_prior, polish=self.polish)
+        config = ReconstructionConfig(
+            device=self.device, depth_prior=self.depth_prior, polish=self.polish, match_register=self.match_register
+        )
         rec = run_reconstruction(scene.images, output, config, resume=True)
         return reconstruction_result(self.name, rec, {"resumed": resumed})
 

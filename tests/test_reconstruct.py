@@ -297,3 +297,28 @@ def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, t
     given = [rec.names.index(n) for n in known]
     exact = np.array([truth.c2w[truth.names.index(rec.names[i])] for i in given])
     assert np.abs(rec.poses[given] - exact).max() < 1e-6 and rec.reliable[given].all()
+
+
+def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_larger(synthetic_scene, tmp_path):
+    """16 views of one world and 6 of another with no shared views: with connected seeds, the larger
+    world is reconstructed and the other is reported as a separate part, not forced into the model."""
+    import shutil
+
+    folder = tmp_path / "two_worlds" / "images"
+    folder.mkdir(parents=True)
+    worlds = {"a": synthetic_scene(16, 320, 240, name="world_a", trajectory="orbit", seed=1, arc_deg=120)}
+    worlds["b"] = synthetic_scene(6, 320, 240, name="world_b", trajectory="orbit", seed=7, arc_deg=60)
+    for prefix, (_, source) in worlds.items():
+        for path in sorted((source / "images").iterdir()):
+            shutil.copy(path, folder / f"{prefix}_{path.name}")
+    config = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6, seed_choice="connected")
+    rec = run_reconstruction(folder, tmp_path / "out", config)
+    registered = {n for n, ok in zip(rec.names, rec.registered) if ok}
+    assert {n[0] for n in registered} == {"a"} and len(registered) >= 15
+    truth_a, _ = worlds["a"]
+    metrics = evaluate_poses(
+        {n[2:]: rec.poses[i] for i, n in enumerate(rec.names) if n in registered}, dict(zip(truth_a.names, truth_a.c2w))
+    )
+    assert metrics.median_rotation_deg < 2.0
+    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
+    assert stats["separate_parts"] == [sorted(n for n in rec.names if n.startswith("b_"))]

@@ -1,4 +1,4 @@
-"""The two-view check of new registrations: a wrong rotation is turned to the two-view one, a right one is kept."""
+"""The two-view check of new registrations (a wrong rotation is turned to the two-view one, a right one is kept) and registration from keypoint matches."""
 
 from __future__ import annotations
 
@@ -82,3 +82,25 @@ def test_too_few_verified_matches_leave_the_registration_alone(orbit):
     result = checker.check(_TrueCoordinates(scene, images), images, poses, np.array([3]), np.array([0, 1, 2]), 1.0)
     assert not result.corrected.any() and np.isnan(result.disagreement_deg).all()
     assert np.array_equal(result.poses[0], poses[3])
+
+
+def test_images_the_head_cannot_register_are_posed_from_matches_to_mapped_images(orbit):
+    scene, images = orbit
+    poses = scene.c2w.copy()
+    poses[[4, 5]] = np.eye(4)  # unregistered: no pose yet
+    checker = TwoViewChecker(KeypointMatcher(), TwoViewCheckConfig(min_inliers=60))
+    found = checker.register(
+        _TrueCoordinates(scene, images), images, poses, np.array([4, 5]), np.array([0, 1, 2, 3]), 1.0
+    )
+    assert found.posed.all() and (found.support >= 30).all()
+    baseline = np.linalg.norm(camera_centers(scene.c2w[[3]]) - camera_centers(scene.c2w[[4]]))
+    for q, index in enumerate([4, 5]):
+        truth = invert_pose(scene.c2w[index])[:3, :3]
+        assert rotation_angle_deg(invert_pose(found.poses[q])[:3, :3], truth) < 1.0
+        assert np.linalg.norm(camera_centers(found.poses[[q]]) - camera_centers(scene.c2w[[index]])) < 0.1 * baseline
+
+    strict = TwoViewChecker(KeypointMatcher(), TwoViewCheckConfig(min_inliers=100000))
+    none = strict.register(
+        _TrueCoordinates(scene, images), images, poses, np.array([4, 5]), np.array([0, 1, 2, 3]), 1.0
+    )
+    assert not none.posed.any() and (none.support == 0).all() and np.array_equal(none.poses, poses[[4, 5]])

@@ -153,6 +153,7 @@ def write_reconstruction(rec: Reconstruction, folder: Path) -> None:
         "images": len(rec),
         "focal": [k.fx for k in rec.intrinsics][:1],
         "run": rec.run,
+        "separate_parts": rec.parts,
         "rounds": rec.rounds,
     }
     atomic_write_text(folder / STATS_FILE, json.dumps(stats, indent=2) + "\n")

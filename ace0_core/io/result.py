@@ -50,6 +50,9 @@ class Reconstruction:
     """Per-stage statistics: seed trials (round 0), rounds, the refit and the polish."""
     run: dict = field(default_factory=dict)
     """Where it ran (device, CPU or GPU, threads, precision) and seconds per stage."""
+    parts: list[list[str]] = field(default_factory=list)
+    """Groups of unregistered images with verified matches among themselves and none to the
+    reconstruction (parts of the collection with no shared views), largest first."""
 
     def __len__(self) -> int:
         return len(self.names)

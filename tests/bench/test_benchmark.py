@@ -258,6 +258,9 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     unpolished, _ = run_method(registry.METHODS["ace0-no-polish"]("cpu"), scene, tmp_path / "unpolished")
     assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", polish=False)
     assert unpolished.method == "ace0-no-polish"
+    matched, _ = run_method(registry.METHODS["ace0-match-register"]("cpu"), scene, tmp_path / "matched")
+    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", match_register=True)
+    assert matched.method == "ace0-match-register"
 
 
 def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, tmp_path, monkeypatch):
