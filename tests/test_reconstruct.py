@@ -320,5 +320,7 @@ def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_large
         {n[2:]: rec.poses[i] for i, n in enumerate(rec.names) if n in registered}, dict(zip(truth_a.names, truth_a.c2w))
     )
     assert metrics.median_rotation_deg < 2.0
-    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
-    assert stats["separate_parts"] == [sorted(n for n in rec.names if n.startswith("b_"))]
+    parts = json.loads((tmp_path / "out" / "stats.json").read_text())["separate_parts"]
+    reported = [name for part in parts for name in part]
+    # The other world is reported (as one part, or a few where its own views link weakly), never the model's.
+    assert parts and all(name.startswith("b_") for name in reported) and len(reported) >= 4

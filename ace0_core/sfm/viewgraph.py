@@ -23,8 +23,9 @@ class ViewGraphConfig:
 
     neighbours: int = 5
     """Each image is matched with this many most similar others."""
-    min_inliers: int = 60
-    """A pair is an edge with this many matches (of 2048 keypoints) consistent with one fundamental matrix."""
+    min_inliers: int = 120
+    """A pair is an edge with this many matches (of 2048 keypoints) consistent with one fundamental matrix
+    (a fundamental matrix, with 7 degrees of freedom, finds up to about 90 such matches between unrelated views)."""
     epipolar_px: float = 2.0
     """Epipolar threshold of the fundamental-matrix RANSAC (network pixels)."""
 
