@@ -28,6 +28,8 @@ class ViewGraphConfig:
     (a fundamental matrix, with 7 degrees of freedom, finds up to about 90 such matches between unrelated views)."""
     epipolar_px: float = 2.0
     """Epipolar threshold of the fundamental-matrix RANSAC (network pixels)."""
+    ransac_iterations: int = 10000
+    """RANSAC iterations per pair (an edge's inlier ratio is high; unrelated pairs need not run long)."""
 
 
 @dataclass
@@ -97,7 +99,7 @@ def build_view_graph(
         _, info = poselib.estimate_fundamental(
             matcher.pixels(images, i, i1),
             matcher.pixels(images, j, i2),
-            {"max_epipolar_error": config.epipolar_px},
+            {"max_epipolar_error": config.epipolar_px, "max_iterations": config.ransac_iterations},
             {},
         )
         inliers = int(np.sum(info["inliers"]))
