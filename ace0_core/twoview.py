@@ -78,10 +78,13 @@ class MatchRegistration:
 
     poses: np.ndarray
     """(Q, 4, 4) camera-to-world of the candidates; as given where not posed."""
-    posed: np.ndarray
-    """(Q,) bool."""
     support: np.ndarray
     """(Q,) matches within the reprojection threshold of the chosen pose (0: not posed)."""
+
+    @property
+    def posed(self) -> np.ndarray:
+        """(Q,) bool."""
+        return self.support > 0
 
 
 def _coordinate_grid(head: SceneCoordinateHead, images: EncodedImages, index: int) -> np.ndarray:
@@ -211,7 +214,7 @@ class TwoViewChecker:
         out = poses[candidates].copy()
         support = np.zeros(len(candidates), int)
         if len(mapped) == 0 or len(candidates) == 0:
-            return MatchRegistration(out, support > 0, support)
+            return MatchRegistration(out, support)
         sims = self.similarity(images)
         grids: dict[int, np.ndarray] = {}
         for q, index in enumerate(candidates):
@@ -227,7 +230,7 @@ class TwoViewChecker:
                 )
                 if solved is not None and solved[1] > support[q]:
                     out[q], support[q] = solved
-        return MatchRegistration(out, support > 0, support)
+        return MatchRegistration(out, support)
 
     def _two_view(
         self,
