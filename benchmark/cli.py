@@ -25,11 +25,11 @@ from ace0_core.common.device import default_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.io.files import atomic_write_text
 from benchmark.accuracy import pose_accuracy
-from benchmark.methods import Method, run_method
+from benchmark.methods import Method, MethodFailed, OverBudget, run_method
 from benchmark.nerf import PRESETS, NerfPreset, run_view_synthesis
 from benchmark.registry import make_methods
 from benchmark.report import PLOTS, RESULTS_MD, machine_description, plot_trajectory, write_report
-from benchmark.scenes import Scene, load_scene
+from benchmark.scenes import Scene, load_scene, subset_scene
 
 
 @dataclass
@@ -60,6 +60,10 @@ class BenchmarkConfig:
     """Without a split.json, every this-many-th image (by sorted name, starting with the first) is a test image."""
     max_test_views: int = 2000
     """Larger test sets are sub-sampled evenly to this many views."""
+    sizes: Optional[tuple[int, ...]] = None
+    """Scaling run: benchmark each scene at these image counts instead (evenly spaced subsets by sorted name, reported as <scene>@<count>), each method in its own process with its peak memory measured; the report adds time and memory against the image count (table, log-log plot, fitted slopes)."""
+    time_budget: Optional[float] = None
+    """Stop a method still running after this many seconds and report it as over budget with the time it ran (a rerun with the same budget does not retry it). Runs each method in its own process, as --sizes does."""
 
     def nerf(self) -> NerfPreset | None:
         """The NeRF preset with the overrides applied; None for "none"."""
@@ -102,9 +106,20 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
         raise Ace0Error(f"--max-test-views {config.max_test_views} is not positive: pass at least 1")
     if not config.scenes:
         raise Ace0Error("no scenes given: pass --scenes with one or more scene folders")
+    if config.time_budget is not None and config.time_budget <= 0:
+        raise Ace0Error(f"--time-budget {config.time_budget} is not positive: pass seconds, e.g. 3600")
+    if config.sizes is not None and (not config.sizes or len(set(config.sizes)) != len(config.sizes)):
+        raise Ace0Error("--sizes needs distinct image counts, e.g. --sizes 90 180 360")
     methods = make_methods(config.methods, config.device)
     preset = config.nerf()
     scenes = [load_scene(folder, config.test_interval, config.max_test_views) for folder in config.scenes]
+    if config.sizes is not None:
+        scenes = [
+            subset_scene(scene, size, config.test_interval, config.max_test_views)
+            for scene in scenes
+            for size in sorted(config.sizes)
+        ]
+    isolate = config.sizes is not None or config.time_budget is not None
     names = [scene.name for scene in scenes]
     if len(set(names)) != len(names):
         raise Ace0Error(
@@ -131,6 +146,8 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
             "device": config.device,
             "machine": machine_description(config.device),
             "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "sizes": None if config.sizes is None else sorted(config.sizes),
+            "time_budget_s": config.time_budget,
         },
         "scenes": {},
     }
@@ -145,7 +162,9 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
             results["scenes"][scene.name] = scene_summary(scene, entries)
             for method in methods:
                 progress.update(overall, info=f"{scene.name} / {method.name}")
-                entries[method.name] = benchmark_method(scene, method, scene_preset, output, progress)
+                entries[method.name] = benchmark_method(
+                    scene, method, scene_preset, output, progress, isolate, config.time_budget
+                )
                 progress.advance(overall, steps_per_pair)
                 write_report(results, output)
     print_summary(results, output)
@@ -156,6 +175,7 @@ def scene_summary(scene: Scene, entries: dict) -> dict:
     """A scene's part of results.json; `entries` (method -> entry) fills as methods finish."""
     return {
         "folder": str(scene.folder),
+        **({"subset_of": scene.subset_of} if scene.subset_of else {}),
         "num_images": len(scene.images),
         "reference": scene.reference is not None,
         "reference_source": scene.reference_source,
@@ -165,16 +185,33 @@ def scene_summary(scene: Scene, entries: dict) -> dict:
     }
 
 
-def benchmark_method(scene: Scene, method: Method, preset: NerfPreset | None, output: Path, progress) -> dict:
+def benchmark_method(
+    scene: Scene,
+    method: Method,
+    preset: NerfPreset | None,
+    output: Path,
+    progress,
+    isolate: bool = False,
+    time_budget: float | None = None,
+) -> dict:
     """One method on one scene: poses (cached), pose accuracy, trajectory plot, view synthesis (cached).
 
     A method or NeRF that fails is recorded with its error (traceback in error.log beside its
-    cache) and the benchmark goes on.
+    cache) and the benchmark goes on; so is a method stopped at its time budget (isolated runs).
     """
     folder = output / scene.name / method.name
     label = f"{scene.name} / {method.name}"
     try:
-        result, cached = run_method(method, scene, folder)
+        result, cached = run_method(method, scene, folder, isolate, time_budget)
+    except OverBudget as over:
+        CONSOLE.log(f"[yellow]{label}[/yellow]: {over}{' (cached)' if over.cached else ''}")
+        return {
+            "status": "over_budget",
+            "cached": over.cached,
+            "seconds": over.seconds,
+            "budget_s": over.budget,
+            "peak_rss_bytes": over.peak_rss_bytes,
+        }
     except Exception as err:  # noqa: BLE001 (any method failure is a result, not the benchmark's end)
         return {"status": "failed", "error": _failure(err, folder, label)}
 
@@ -189,6 +226,8 @@ def benchmark_method(scene: Scene, method: Method, preset: NerfPreset | None, ou
         "nerf": None,
     }
     line = f"{len(result.poses)}/{len(scene.images)} posed in {result.seconds:.0f} s{' (cached)' if cached else ''}"
+    if peak := result.details.get("peak_rss_bytes"):
+        line += f", peak memory {peak / (1 << 30):.2f} GiB"
     reference = scene.reference_poses
     aligned = None
     if reference:
@@ -230,8 +269,11 @@ def benchmark_method(scene: Scene, method: Method, preset: NerfPreset | None, ou
 
 def _failure(err: Exception, folder: Path, label: str) -> str:
     """Log a failure and keep its traceback in folder/error.log -> the one-line error."""
-    message = f"{type(err).__name__}: {' '.join(str(err).split())}"
-    atomic_write_text(folder / "error.log", "".join(traceback.format_exception(err)))
+    if isinstance(err, MethodFailed):  # raised in the method's own process: its message and traceback
+        message, trace = str(err), err.traceback_text
+    else:
+        message, trace = f"{type(err).__name__}: {' '.join(str(err).split())}", "".join(traceback.format_exception(err))
+    atomic_write_text(folder / "error.log", trace)
     CONSOLE.log(f"[red]{label} failed[/red]: {message} (traceback in {folder / 'error.log'})")
     return message
 
@@ -244,7 +286,8 @@ def print_summary(results: dict, output: Path) -> None:
     for scene_name, scene in results["scenes"].items():
         for method, entry in scene["methods"].items():
             if entry["status"] != "ok":
-                table.add_row(scene_name, method, "[red]failed[/red]", "", "", "")
+                status = "[yellow]over budget[/yellow]" if entry["status"] == "over_budget" else "[red]failed[/red]"
+                table.add_row(scene_name, method, status, "", "", f"{entry.get('seconds') or 0:.0f} s")
                 continue
             poses, nerf = entry["poses"], entry["nerf"] or {}
             table.add_row(
@@ -268,7 +311,7 @@ def entrypoint() -> None:
         f"{s}/{m}"
         for s, scene in results["scenes"].items()
         for m, e in scene["methods"].items()
-        if e["status"] != "ok" or "error" in (e["nerf"] or {})
+        if e["status"] == "failed" or "error" in (e.get("nerf") or {})
     ]
     if failed:
         raise SystemExit(f"{len(failed)} run(s) failed: {', '.join(failed)}; see the report")

@@ -1,10 +1,19 @@
-"""COLMAP through pycolmap: SIFT, exhaustive matching, incremental mapping, one SIMPLE_PINHOLE camera.
+"""COLMAP through pycolmap: SIFT, matching, a mapper, one SIMPLE_PINHOLE camera.
 
-`colmap` runs pycolmap's defaults. `colmap-fast` stands for the paper's faster COLMAP variant
-and uses COLMAP's own "low quality" settings (`OptionManager::ModifyForLowQuality`) for the
-steps we run: SIFT on images of at most 1000 px with at most 2048 features, and a mapper
-with half the bundle adjustment iterations (local 12, global 25), global bundle adjustment
-1.2x less often and at most 2 global refinements. Matching is exhaustive in both.
+`colmap` runs pycolmap's defaults: exhaustive matching and the incremental mapper.
+`colmap-fast` stands for the paper's faster COLMAP variant and uses COLMAP's own "low quality"
+settings (`OptionManager::ModifyForLowQuality`) for the steps we run: SIFT on images of at most
+1000 px with at most 2048 features, and a mapper with half the bundle adjustment iterations
+(local 12, global 25), global bundle adjustment 1.2x less often and at most 2 global
+refinements; matching exhaustive.
+The choices a user makes for large collections:
+- `colmap-sequential`: sequential matching (each image with the next 10 by sorted name and
+  with quadratically spaced ones beyond, `pycolmap.match_sequential`), for video and ordered
+  captures, then the incremental mapper. Loop detection is off: it needs a vocabulary tree
+  file, which COLMAP downloads, and this benchmark must run offline.
+- `colmap-global`: exhaustive matching, then COLMAP's global mapper (formerly GLOMAP,
+  `pycolmap.global_mapping`: rotation averaging and global positioning, then bundle adjustment).
+- `colmap-sequential-global`: sequential matching, then the global mapper.
 
 Only the largest model counts. A pose's confidence is the number of 3D points its image
 observes; every registered image is reliable.
@@ -29,17 +38,28 @@ from benchmark.scenes import Scene
 
 SEED = 0
 """COLMAP's random seed, so that a rerun gives the same model."""
+SEQUENTIAL_OVERLAP = 10
+"""Sequential matching: each image with this many following images (and quadratically spaced ones)."""
 
 
 @dataclass
 class ColmapMethod:
-    """pycolmap's incremental SfM; `fast` selects the quicker settings of the module docstring."""
+    """pycolmap's SfM; `fast` selects the quicker settings of the module docstring."""
 
     name: str
     fast: bool = False
+    matching: str = "exhaustive"
+    """"exhaustive" (every pair) or "sequential" (neighbours by sorted name)."""
+    mapper: str = "incremental"
+    """"incremental" or "global"."""
 
     def settings(self) -> dict:
-        return {"fast": self.fast, "pycolmap": pycolmap.__version__}
+        extra = {}  # only what differs from the first variant, so earlier caches stay valid
+        if self.matching != "exhaustive":
+            extra["matching"] = self.matching
+        if self.mapper != "incremental":
+            extra["mapper"] = self.mapper
+        return {"fast": self.fast, "pycolmap": pycolmap.__version__, **extra}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
         colmap_dir = workdir / "colmap"
@@ -72,8 +92,18 @@ class ColmapMethod:
                 reader_options=reader,
                 extraction_options=extraction,
             )
-            pycolmap.match_exhaustive(database)
-            models = pycolmap.incremental_mapping(database, image_dir, sparse, options=mapping)
+            if self.matching == "sequential":
+                pairing = pycolmap.SequentialPairingOptions()
+                pairing.overlap = SEQUENTIAL_OVERLAP
+                pycolmap.match_sequential(database, pairing_options=pairing)
+            else:
+                pycolmap.match_exhaustive(database)
+            if self.mapper == "global":
+                options = pycolmap.GlobalPipelineOptions()
+                options.random_seed = SEED
+                models = pycolmap.global_mapping(database, image_dir, sparse, options=options)
+            else:
+                models = pycolmap.incremental_mapping(database, image_dir, sparse, options=mapping)
 
         details = {
             "models": len(models),

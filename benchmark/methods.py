@@ -5,12 +5,23 @@ OpenCV axes), intrinsics and confidences, for the images of its largest componen
 goes to `OUT/<scene>/<method>/result.json`, written atomically and last, so a rerun that finds
 it (for the same images and method settings) skips the method; anything else the method
 writes lives beside it in that folder.
+
+`run_method(..., isolate=True)` runs the method in a child process instead: its peak memory
+(resident set size of the whole process tree, sampled twice a second, and at least the
+method process's own peak) is measured and kept in
+the result's details, and with a time budget a method still running when it is spent is
+stopped and reported as over budget (`OverBudget`), remembered in `over_budget.json` so that a
+rerun with the same budget does not spend it again.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
+import resource
+import threading
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -23,6 +34,27 @@ from ace0_core.io.files import atomic_write_text
 from benchmark.scenes import Scene
 
 RESULT_FILE = "result.json"
+OVER_BUDGET_FILE = "over_budget.json"
+CHILD_ERROR_FILE = "child_error.json"
+CHILD_RSS_FILE = "child_maxrss"
+RSS_INTERVAL_S = 0.5
+"""How often the memory of an isolated method is sampled."""
+
+
+class OverBudget(Exception):
+    """An isolated method was stopped at its time budget."""
+
+    def __init__(self, seconds: float, budget: float, peak_rss_bytes: int | None, cached: bool = False) -> None:
+        super().__init__(f"over its time budget of {budget:.0f} s (stopped after {seconds:.0f} s)")
+        self.seconds, self.budget, self.peak_rss_bytes, self.cached = seconds, budget, peak_rss_bytes, cached
+
+
+class MethodFailed(Exception):
+    """An isolated method raised: its one-line error, with the child's traceback kept."""
+
+    def __init__(self, message: str, traceback_text: str) -> None:
+        super().__init__(message)
+        self.traceback_text = traceback_text
 
 
 @dataclass
@@ -97,9 +129,15 @@ class Method(Protocol):
         """Pose `scene.images`; `workdir` exists and may hold an interrupted earlier run."""
 
 
-def run_method(method: Method, scene: Scene, folder: Path) -> tuple[MethodResult, bool]:
+def run_method(
+    method: Method, scene: Scene, folder: Path, isolate: bool = False, time_budget: float | None = None
+) -> tuple[MethodResult, bool]:
     """`method`'s result for `scene`, from `folder/result.json` if it is there for the same
-    images and settings, else by running it (timed) and writing that file. -> (result, cached)."""
+    images and settings, else by running it (timed) and writing that file. -> (result, cached).
+
+    isolate: run it in a child process and measure its peak memory (details["peak_rss_bytes"]);
+    time_budget (seconds, isolated runs only): stop it then and raise `OverBudget`.
+    """
     fingerprint = {"method": method.name, "settings": method.settings(), "names": scene.names}
     marker = folder / RESULT_FILE
     if marker.is_file():
@@ -107,11 +145,123 @@ def run_method(method: Method, scene: Scene, folder: Path) -> tuple[MethodResult
         if data.get("fingerprint") == fingerprint:
             return MethodResult.from_json(data), True
     folder.mkdir(parents=True, exist_ok=True)
+    if not isolate:
+        return _run_and_write(method, scene, folder, fingerprint), False
+    over = folder / OVER_BUDGET_FILE
+    if time_budget is not None and over.is_file():
+        data = json.loads(over.read_text(encoding="utf-8"))
+        if data.get("fingerprint") == fingerprint and data["budget_s"] >= time_budget:
+            raise OverBudget(data["seconds"], data["budget_s"], data.get("peak_rss_bytes"), cached=True)
+    seconds, peak, finished = _run_isolated(method, scene, folder, fingerprint, time_budget)
+    if not finished:
+        record = {"fingerprint": fingerprint, "budget_s": time_budget, "seconds": seconds, "peak_rss_bytes": peak}
+        atomic_write_text(over, json.dumps(record, indent=1) + "\n")
+        raise OverBudget(seconds, time_budget, peak)
+    error = folder / CHILD_ERROR_FILE
+    if error.is_file():
+        data = json.loads(error.read_text(encoding="utf-8"))
+        error.unlink()
+        raise MethodFailed(data["message"], data["traceback"])
+    if not marker.is_file():
+        raise MethodFailed(f"the method's process ended after {seconds:.0f} s without a result (killed?)", "")
+    over.unlink(missing_ok=True)
+    own = folder / CHILD_RSS_FILE
+    if own.is_file():
+        peak = max(peak, int(own.read_text()))
+        own.unlink()
+    data = json.loads(marker.read_text(encoding="utf-8"))
+    data["details"]["peak_rss_bytes"] = peak
+    atomic_write_text(marker, json.dumps(data, indent=1) + "\n")
+    return MethodResult.from_json(data), False
+
+
+def _run_and_write(method: Method, scene: Scene, folder: Path, fingerprint: dict) -> MethodResult:
     start = time.perf_counter()
     result = method.run(scene, folder)
     result.seconds = time.perf_counter() - start
-    atomic_write_text(marker, json.dumps({"fingerprint": fingerprint, **result.to_json()}, indent=1) + "\n")
-    return result, False
+    atomic_write_text(
+        folder / RESULT_FILE, json.dumps({"fingerprint": fingerprint, **result.to_json()}, indent=1) + "\n"
+    )
+    return result
+
+
+def _child(method: Method, scene: Scene, folder: Path, fingerprint: dict) -> None:
+    """The child process of an isolated run: the result goes to result.json, an error to child_error.json."""
+    try:
+        _run_and_write(method, scene, folder, fingerprint)
+        # The process's own peak, which the parent's sampling can miss for a short run.
+        atomic_write_text(folder / CHILD_RSS_FILE, str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024))
+    except BaseException as err:  # noqa: BLE001 (reported to the parent, which decides)
+        message = f"{type(err).__name__}: {' '.join(str(err).split())}"
+        record = {"message": message, "traceback": "".join(traceback.format_exception(err))}
+        atomic_write_text(folder / CHILD_ERROR_FILE, json.dumps(record) + "\n")
+        raise SystemExit(1) from None
+
+
+def _run_isolated(method, scene, folder, fingerprint, time_budget) -> tuple[float, int, bool]:
+    """Run `_child` in a fresh process, sampling its tree's memory. -> (seconds, peak RSS bytes, finished)."""
+    import psutil
+
+    process = multiprocessing.get_context("spawn").Process(target=_child, args=(method, scene, folder, fingerprint))
+    start = time.perf_counter()
+    process.start()
+    peak, done = 0, threading.Event()
+
+    def sample() -> None:
+        nonlocal peak
+        try:
+            root = psutil.Process(process.pid)
+        except psutil.NoSuchProcess:
+            return
+        while not done.is_set():
+            peak = max(peak, tree_rss(root))
+            done.wait(RSS_INTERVAL_S)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    process.join(time_budget)
+    finished = not process.is_alive()
+    if not finished:
+        kill_tree(process.pid)
+        process.join()
+    seconds = time.perf_counter() - start
+    done.set()
+    sampler.join()
+    return seconds, peak, finished
+
+
+def tree_rss(root) -> int:
+    """Resident set size (bytes) of a psutil process and all its descendants (0 for those gone)."""
+    import psutil
+
+    total = 0
+    try:
+        members = [root, *root.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return 0
+    for member in members:
+        try:
+            total += member.memory_info().rss
+        except psutil.NoSuchProcess:
+            pass
+    return total
+
+
+def kill_tree(pid: int) -> None:
+    """Kill a process and its descendants."""
+    import psutil
+
+    try:
+        root = psutil.Process(pid)
+        members = [*root.children(recursive=True), root]
+    except psutil.NoSuchProcess:
+        return
+    for member in members:
+        try:
+            member.kill()
+        except psutil.NoSuchProcess:
+            pass
+    psutil.wait_procs(members, timeout=30)
 
 
 # --- the methods ------------------------------------------------------------------------------

@@ -16,6 +16,11 @@ METHODS: dict[str, Callable[[str], Method]] = {
     "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
     "colmap": lambda device: ColmapMethod("colmap", fast=False),
     "colmap-fast": lambda device: ColmapMethod("colmap-fast", fast=True),
+    "colmap-sequential": lambda device: ColmapMethod("colmap-sequential", matching="sequential"),
+    "colmap-global": lambda device: ColmapMethod("colmap-global", mapper="global"),
+    "colmap-sequential-global": lambda device: ColmapMethod(
+        "colmap-sequential-global", matching="sequential", mapper="global"
+    ),
     "reference": lambda device: ReferenceMethod(),
 }
 """Method name -> its constructor, given the torch device for the methods that use one."""

@@ -2,7 +2,7 @@
 
 `results` is the dictionary `benchmark.cli.run_benchmark` builds:
 {"benchmark": {...settings...}, "scenes": {scene: {..., "methods": {method: entry}}}}, where an
-entry has "status" ("ok" or "failed"), "error", "seconds", "num_posed", "num_reliable",
+entry has "status" ("ok", "failed" or "over_budget": stopped at --time-budget), "error", "seconds", "num_posed", "num_reliable",
 "poses" (`PoseMetrics.to_dict()` or None without a reference) and "nerf" (the metrics of
 `benchmark.nerf.run_view_synthesis` or None without view synthesis).
 """
@@ -26,6 +26,7 @@ from ace0_core.common.device import device_name  # noqa: E402
 from ace0_core.common.evaluation import PoseMetrics  # noqa: E402
 from ace0_core.common.geometry import camera_centers  # noqa: E402
 from ace0_core.io.files import atomic_write_bytes, atomic_write_text  # noqa: E402
+from benchmark import scaling  # noqa: E402
 
 RESULTS_JSON = "results.json"
 RESULTS_MD = "results.md"
@@ -78,10 +79,15 @@ def machine_description(device: str) -> dict:
 def write_report(results: dict, output: Path) -> None:
     """results.json, results.md and the bar charts into `output` (trajectories are drawn as
     the methods finish, by `plot_trajectory`)."""
+    summary = scaling.summary(results)
+    if summary:
+        results["scaling"] = summary
     atomic_write_text(output / RESULTS_JSON, json.dumps(results, indent=1, allow_nan=False) + "\n")
     atomic_write_text(output / RESULTS_MD, results_markdown(results))
     for name in BAR_METRICS:
         plot_bars(results, name, output / PLOTS / f"{name}.png")
+    for scene, methods in summary.items():
+        plot_scaling(scene, methods, output / PLOTS / f"scaling_{scene}.png")
 
 
 # --- markdown -----------------------------------------------------------------------------------
@@ -115,6 +121,8 @@ def _entries(results: dict):
 
 
 def _summary_cell(entry: dict, num_images: int) -> str:
+    if entry["status"] == "over_budget":
+        return f"over budget ({_duration(entry['seconds'])})"
     if entry["status"] != "ok":
         return "failed"
     parts = []
@@ -245,10 +253,17 @@ def results_markdown(results: dict) -> str:
         )
         lines += [""] + [f"LPIPS unavailable: {reason}" for reason in reasons]
 
+    lines += scaling_markdown(results.get("scaling") or {})
     failures = [
         f"- {name} / {method}: {entry['error']}"
         for name, _, method, entry in _entries(results)
-        if entry["status"] != "ok"
+        if entry["status"] == "failed"
+    ]
+    failures += [
+        f"- {name} / {method}: over its time budget of {_duration(entry['budget_s'])} (stopped after "
+        f"{_duration(entry['seconds'])})"
+        for name, _, method, entry in _entries(results)
+        if entry["status"] == "over_budget"
     ]
     failures += [
         f"- {name} / {method} view synthesis: {nerf['error']}"
@@ -355,6 +370,88 @@ def plot_trajectory(
     ax.grid(alpha=0.3)
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_scaling(scene: str, methods: dict, path: Path) -> None:
+    """Time and peak memory against the image count, log-log, one line per method (its slope in the
+    legend); over-budget runs drawn as open markers at the time they had run."""
+    fig, axes = plt.subplots(1, 2, figsize=(10.0, 4.0))
+    for (method, data), colour in zip(methods.items(), plt.rcParams["axes.prop_cycle"].by_key()["color"] * 4):
+        rows = data["rows"]
+        for ax, key, slope in (
+            (axes[0], "seconds", data["time_slope"]),
+            (axes[1], "peak_rss_gib", data["memory_slope"]),
+        ):
+            done = [(r["n"], r[key]) for r in rows if r["status"] == "ok" and r[key]]
+            over = [(r["n"], r[key]) for r in rows if r["status"] == "over_budget" and r[key]]
+            label = method if slope is None else f"{method} (slope {slope:.2f})"
+            if done:
+                ax.plot(*zip(*done), "o-", color=colour, label=label)
+            if over:
+                ax.plot(*zip(*over), "o", color=colour, mfc="none", label=f"{method} over budget")
+    for ax, label in ((axes[0], "wall time (s)"), (axes[1], "peak memory, process tree RSS (GiB)")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("images")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, which="both")
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle(f"{scene}: time and memory against the number of images")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def scaling_markdown(summary_: dict) -> list[str]:
+    """The report's scaling section (empty without a scaling run)."""
+    if not summary_:
+        return []
+    lines = [
+        "",
+        "## Scaling",
+        "",
+        "Each method at each size in its own process: wall time, peak memory (resident set size of its whole "
+        "process tree, sampled every 0.5 s), registered images and accuracy against the reference. Slopes are "
+        "least-squares fits of log(time) and log(memory) against log(images) over the finished sizes "
+        "(1: linear, 2: quadratic).",
+    ]
+    for scene, methods in summary_.items():
+        lines += ["", f"### {scene}", ""]
+        rows = []
+        for method, data in methods.items():
+            for row in data["rows"]:
+                status = {"ok": "", "over_budget": " (over budget)", "failed": " (failed)"}.get(row["status"], "")
+                rows.append(
+                    [
+                        method,
+                        str(row["n"]),
+                        _duration(row["seconds"]) + status,
+                        _fmt(row["peak_rss_gib"]),
+                        "–" if row["registered"] is None else f"{row['registered']}/{row['n']}",
+                        _fmt(_percent(row["share_5cm_5deg"]), 1, "%"),
+                        _fmt(_percent(row["share_5deg_5pct"]), 1, "%"),
+                        _fmt(row["median_rotation_deg"]),
+                        _fmt(row["median_centre_error_abs"], 3),
+                    ]
+                )
+        header = ["Method", "Images", "Time", "Peak RSS (GiB)", "Registered", "5cm/5°", "5°/5%", "Rot. (°)"]
+        lines += _table([*header, "Centre (abs)"], rows)
+        lines += [""]
+        lines += _table(
+            ["Method", "Time slope", "without the smallest", "Memory slope", "without the smallest"],
+            [
+                [
+                    method,
+                    _fmt(data["time_slope"]),
+                    _fmt(data["time_slope_without_smallest"]),
+                    _fmt(data["memory_slope"]),
+                    _fmt(data["memory_slope_without_smallest"]),
+                ]
+                for method, data in methods.items()
+            ],
+        )
+        lines += ["", f"![scaling](plots/scaling_{scene}.png)"]
+    return lines
 
 
 def _save(fig, path: Path) -> None:

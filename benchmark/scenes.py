@@ -50,6 +50,8 @@ class Scene:
     """Names of the test images (after sub-sampling)."""
     split_source: str
     """How the split was made: "split.json" or "every 8th"."""
+    subset_of: str | None = None
+    """For a subset of a scene's images (`subset_scene`), that scene's name."""
 
     @property
     def names(self) -> list[str]:
@@ -99,6 +101,35 @@ def load_scene(folder: Path | str, test_interval: int = 8, max_test_views: int =
         train,
         subsample_evenly(test, max_test_views),
         split_source,
+    )
+
+
+def subset_scene(scene: Scene, size: int, test_interval: int = 8, max_test_views: int = 2000) -> Scene:
+    """`size` of the scene's images, evenly spaced over the names (sorted, first and last kept), as
+    a scene of its own named `<scene>@<size>`: its reference and split cover only those images."""
+    if not 2 <= size <= len(scene.images):
+        raise Ace0Error(
+            f"size {size} for scene {scene.name}, which has {len(scene.images)} images: "
+            f"pass sizes from 2 to {len(scene.images)}"
+        )
+    picks = np.round(np.linspace(0, len(scene.images) - 1, size)).astype(int)
+    images = [scene.images[i] for i in picks]
+    kept = {path.name for path in images}
+    reference = None
+    if scene.reference:
+        reference = [frame for frame in scene.reference if frame.name in kept] or None
+    train, test = interval_split(sorted(kept), test_interval)
+    return Scene(
+        f"{scene.name}@{size}",
+        scene.folder,
+        images,
+        reference,
+        scene.reference_source,
+        scene.metric,
+        train,
+        subsample_evenly(test, max_test_views),
+        f"every {_ordinal(test_interval)} of the subset",
+        subset_of=scene.name,
     )
 
 
