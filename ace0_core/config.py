@@ -74,6 +74,8 @@ class ReconstructionConfig(ComputeOptions):
     """After ACE0, bundle-adjust the poses and focal on SIFT keypoint tracks (not in the paper)."""
     polish_register: bool = True
     """The polish also poses the images ACE0 left unregistered, by PnP on its tracks (not in the paper)."""
+    polish_solver: Literal["colmap", "own"] = "colmap"
+    """The polish's least-squares solver: colmap (COLMAP's sparse Ceres bundle adjuster, via pycolmap) or own (a dense Levenberg-Marquardt in numpy, whose steps cost the cube of the images)."""
 
     @property
     def preset_name(self) -> str:

@@ -51,7 +51,7 @@ from ace0_core.scr.relocalizer import SceneModel, mapping_prior_depth
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
 from ace0_core.sfm.calibration import self_calibrate
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
-from ace0_core.sfm.polish import polish_poses
+from ace0_core.sfm.polish import PolishConfig, polish_poses
 from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph
 from ace0_core.stats import PolishStats, RefitStats, RoundStats, RunInfo, SeedTrialStats, finite_or_none, stats_to_dict
 from ace0_core.twoview import TwoViewChecker
@@ -341,6 +341,7 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         refine_focal=refine_focal,
         fixed=state.anchored,
         unposed=unposed,
+        config=PolishConfig(solver=run.config.polish_solver),
     )
     CONSOLE.print(polished.message)
     state.poses = polished.poses

@@ -37,6 +37,7 @@ from ace0_core.common.console import CONSOLE
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import camera_centers, fit_similarity, invert_pose, make_pose
 from ace0_core.sfm.bundle_adjustment import levenberg_marquardt, skew
+from ace0_core.sfm.colmap_ba import colmap_bundle_adjust
 from ace0_core.sfm.matching import KeypointMatcher, descriptor_similarity, keypoint_tracks
 from ace0_core.sfm.triangulation import pixel_rays, project_points, ray_spread, triangulate_rays
 
@@ -73,6 +74,9 @@ class PolishConfig:
     """RANSAC threshold of that PnP (network pixels)."""
     max_resection_passes: int = 6
     """Passes of resection and adjustment: an image can join once its neighbours have."""
+    solver: str = "colmap"
+    """The least-squares solver: "own" (Levenberg-Marquardt on the dense reduced camera system, numpy) or
+    "colmap" (COLMAP's Ceres bundle adjuster through pycolmap, sparse)."""
 
 
 @dataclass
@@ -363,19 +367,40 @@ def bundle_adjust(
         cols[:, 6] = 6 * m if refine_focal else spare
         return cols
 
+    solver = config.solver
+    if solver == "colmap" and not (
+        np.ptp(f0, axis=0).max() <= 1e-9 * f0.max() and np.ptp(principal, axis=0).max() <= 1e-9
+    ):
+        solver = "own"  # COLMAP's adjuster here shares one camera; per-image cameras go to our own
     if not quiet:
         CONSOLE.print(f"polish: adjusting {m} poses and {p} points on {len(track)} observations")
     x = np.concatenate([np.zeros(3 * m), w2c0[free, :3, 3].ravel(), points.ravel(), [0.0]])
+    w2c, log_f = w2c0, 0.0
     for pass_ in range(2):
-        args = (track, image, uv, f0, principal)
-        x, res = levenberg_marquardt(
-            lambda x: blocks(x, *args), x, columns(image), track, m, p, config.robust_px, config.max_evaluations
-        )
+        if solver == "colmap":
+            fx, fy = f0[0] * np.exp(log_f)
+            cx, cy = principal[0]
+            camera = (fx, fy, cx, cy, max(1, round(2 * cx)), max(1, round(2 * cy)))
+            w2c, points, factor = colmap_bundle_adjust(
+                w2c, points, track, image, uv, camera, free, refine_focal, config.robust_px, config.max_evaluations
+            )
+            log_f += np.log(factor)
+            res = project_points(points[track], w2c[image], f0 * np.exp(log_f), principal)[0] - uv
+        else:
+            args = (track, image, uv, f0, principal)
+            x, res = levenberg_marquardt(
+                lambda x: blocks(x, *args), x, columns(image), track, m, p, config.robust_px, config.max_evaluations
+            )
+            w2c, _, log_f = unpack(x)
         err = np.linalg.norm(res, axis=1)
         if pass_ == 0:
             keep = err < config.reprojection_px
+            if solver == "colmap":  # a point left with one observation has no depth: it goes
+                keep &= np.bincount(track[keep], minlength=len(points))[track] >= 2
             track, image, uv, f0, principal = track[keep], image[keep], uv[keep], f0[keep], principal[keep]
-    w2c, _, log_f = unpack(x)
+            if solver == "colmap":
+                used, track = np.unique(track, return_inverse=True)
+                points = points[used]
     after = float(np.median(err))
     if not after < before:
         return unchanged(f"polish skipped: the adjustment did not lower the reprojection error ({before:.2f} px)")

@@ -10,7 +10,7 @@ from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import make_pose, project
 from ace0_core.io.images import load_image_collection
 from ace0_core.sfm.matching import SiftMatcher
-from ace0_core.sfm.polish import bundle_adjust, polish_poses
+from ace0_core.sfm.polish import PolishConfig, bundle_adjust, polish_poses
 from benchmark.synthetic import make_scene, write_scene_folder
 
 
@@ -39,11 +39,16 @@ def _metrics(c2w, scene):
     )
 
 
-def test_polish_undoes_a_smooth_distortion_of_the_poses_and_the_focal(orbit):
+SOLVERS = pytest.mark.parametrize("solver", ["own", "colmap"])
+
+
+@SOLVERS
+def test_polish_undoes_a_smooth_distortion_of_the_poses_and_the_focal(orbit, solver):
     scene, images = orbit
     start = _distorted(scene, degrees=3.0, shift=0.04)
     before = _metrics(start, scene)
-    result = polish_poses(images, SiftMatcher(), start, np.arange(len(scene)), focal_scale=1.04)
+    config = PolishConfig(solver=solver)
+    result = polish_poses(images, SiftMatcher(), start, np.arange(len(scene)), focal_scale=1.04, config=config)
     after = _metrics(result.poses, scene)
     print(result.message, "|", before.summary(), "->", after.summary())
     assert result.polished.all()
@@ -55,7 +60,8 @@ def test_polish_undoes_a_smooth_distortion_of_the_poses_and_the_focal(orbit):
     assert result.focal_scale == pytest.approx(1.0, abs=0.02)
 
 
-def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit):
+@SOLVERS
+def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit, solver):
     scene, _ = orbit
     rng = np.random.default_rng(0)
     track, image, uv = [], [], []
@@ -71,14 +77,17 @@ def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit):
     _, track = np.unique(np.array(track), return_inverse=True)
     intrinsics = np.tile(scene.intrinsics.vector, (len(scene), 1))
     start = _distorted(scene, degrees=3.0, shift=0.04)
-    result = bundle_adjust(start, intrinsics, track, np.array(image), np.concatenate(uv), focal_scale=1.04)
+    result = bundle_adjust(
+        start, intrinsics, track, np.array(image), np.concatenate(uv), 1.04, config=PolishConfig(solver=solver)
+    )
     after = _metrics(result.poses, scene)
     print(result.message, "|", after.summary())
     assert after.median_rotation_deg < 0.4 and after.median_centre_error < 0.015
     assert result.focal_scale == pytest.approx(1.0, abs=0.01)
 
 
-def test_anchored_images_keep_their_poses_and_hold_the_frame(orbit):
+@SOLVERS
+def test_anchored_images_keep_their_poses_and_hold_the_frame(orbit, solver):
     scene, images = orbit
     start = _distorted(scene, degrees=2.0, shift=0.02)
     fixed = np.zeros(len(scene), bool)
@@ -86,7 +95,14 @@ def test_anchored_images_keep_their_poses_and_hold_the_frame(orbit):
     fixed[order[:4]] = True
     start[fixed] = scene.c2w[fixed]
     result = polish_poses(
-        images, SiftMatcher(), start, np.arange(len(scene)), focal_scale=1.0, refine_focal=False, fixed=fixed
+        images,
+        SiftMatcher(),
+        start,
+        np.arange(len(scene)),
+        focal_scale=1.0,
+        refine_focal=False,
+        fixed=fixed,
+        config=PolishConfig(solver=solver),
     )
     assert np.array_equal(result.poses[fixed], start[fixed])
     assert not result.polished[fixed].any() and result.polished[~fixed].all()
@@ -112,7 +128,8 @@ def test_polish_keeps_the_poses_when_there_is_nothing_to_match(tmp_path):
     assert np.array_equal(result.poses, scene.c2w) and not result.polished.any()
 
 
-def test_images_without_a_pose_join_by_pnp_on_the_tracks(orbit):
+@SOLVERS
+def test_images_without_a_pose_join_by_pnp_on_the_tracks(orbit, solver):
     """Three consecutive views of the orbit's end, given no pose (identity), join one after the
     other through their neighbours and come out near their true poses; the rest stay polished."""
     scene, images = orbit
@@ -121,7 +138,8 @@ def test_images_without_a_pose_join_by_pnp_on_the_tracks(orbit):
     start = _distorted(scene, degrees=2.0, shift=0.02)
     start[missing] = np.eye(4)
     posed = np.setdiff1d(np.arange(len(scene)), missing)
-    result = polish_poses(images, SiftMatcher(), start, posed, focal_scale=1.0, unposed=missing)
+    config = PolishConfig(solver=solver)
+    result = polish_poses(images, SiftMatcher(), start, posed, focal_scale=1.0, unposed=missing, config=config)
     print(result.message)
     assert result.resected[missing].all() and not result.resected[posed].any()
     assert result.polished[posed].all() and not result.polished[missing].any()

@@ -1,0 +1,90 @@
+"""COLMAP's bundle adjuster (Ceres, through pycolmap) on the polish's tracks.
+
+The problem is the one `polish.bundle_adjust` sets up: world-to-camera poses, triangulated
+points, their observations, one camera whose focal length may be refined. It becomes a
+`pycolmap.Reconstruction` (one camera on a trivial rig, every observing image on its own frame,
+one 3D point per track) and `pycolmap.create_default_bundle_adjuster(...).solve()` refines it
+with a soft-L1 loss; images that are not free keep their pose (constant rig-from-world). Ceres
+solves the reduced camera system sparsely (or iteratively for thousands of images), so the cost
+of a step grows with the number of observations, not with the cube of the images.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+
+
+def colmap_bundle_adjust(
+    w2c: np.ndarray,
+    points: np.ndarray,
+    track: np.ndarray,
+    image: np.ndarray,
+    uv: np.ndarray,
+    camera: tuple[float, float, float, float, int, int],
+    free: np.ndarray,
+    refine_focal: bool,
+    robust_px: float,
+    max_iterations: int,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Refine `free` poses, all points and (optionally) the focal length.
+
+    w2c: (N, 4, 4) world-to-camera of every image; points: (P, 3); observations: track (M,),
+    image (M,), pixel uv (M, 2); camera: (fx, fy, cx, cy, width, height) shared by every image;
+    free: image indices whose pose is refined (every other observing image stays fixed).
+    -> (w2c (N, 4, 4), points (P, 3), focal factor).
+    """
+    fx, fy, cx, cy, width, height = camera
+    simple = abs(fx - fy) <= 1e-9 * fx
+    model = "SIMPLE_PINHOLE" if simple else "PINHOLE"
+    params = [fx, cx, cy] if simple else [fx, fy, cx, cy]
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera.create_from_model_name(1, model, fx, int(width), int(height))
+    cam.params = np.asarray(params, dtype=np.float64)
+    rec.add_camera_with_trivial_rig(cam)
+
+    observing = np.unique(image)
+    order = np.argsort(image, kind="stable")
+    starts = np.searchsorted(image[order], observing)
+    ends = np.r_[starts[1:], len(order)]
+    point2d_index = np.empty(len(image), np.int64)  # observation -> its index among its image's points2D
+    for k, (i, start, end) in enumerate(zip(observing, starts, ends)):
+        rows = order[start:end]
+        point2d_index[rows] = np.arange(len(rows))
+        img = pycolmap.Image(name=str(i), keypoints=uv[rows].astype(np.float64), camera_id=1, image_id=int(i) + 1)
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(np.asarray(w2c[i, :3, :4], dtype=np.float64)))
+
+    by_track = np.argsort(track, kind="stable")
+    bounds = np.searchsorted(track[by_track], np.arange(len(points) + 1))
+    point_ids = np.empty(len(points), np.int64)
+    for p in range(len(points)):
+        rows = by_track[bounds[p] : bounds[p + 1]]
+        elements = [pycolmap.TrackElement(int(image[r]) + 1, int(point2d_index[r])) for r in rows]
+        point_ids[p] = rec.add_point3D(points[p].astype(np.float64), pycolmap.Track(elements))
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = refine_focal
+    options.refine_principal_point = False
+    options.refine_extra_params = False
+    options.print_summary = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
+    options.ceres.loss_function_scale = robust_px
+    options.ceres.solver_options.max_num_iterations = max_iterations
+    config = pycolmap.BundleAdjustmentConfig()
+    free_set = set(int(i) for i in free)
+    for i in observing:
+        config.add_image(int(i) + 1)
+        if int(i) not in free_set:
+            config.set_constant_rig_from_world_pose(rec.image(int(i) + 1).frame_id)
+    if not refine_focal:
+        config.set_constant_cam_intrinsics(1)
+    if len(free_set) == len(observing):  # nothing holds the frame: COLMAP fixes the gauge by two cameras
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+
+    out = np.asarray(w2c, dtype=np.float64).copy()
+    for i in observing:
+        out[i, :3, :4] = rec.image(int(i) + 1).cam_from_world().matrix()
+    refined = np.stack([rec.point3D(int(pid)).xyz for pid in point_ids])
+    factor = float(rec.camera(1).params[0] / fx)
+    return out, refined, factor
