@@ -25,7 +25,7 @@ from ace0_core.common.device import default_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.io.files import atomic_write_text
 from benchmark.accuracy import pose_accuracy
-from benchmark.methods import Method, MethodFailed, OverBudget, run_method
+from benchmark.methods import Method, MethodFailed, NotRun, OverBudget, run_method
 from benchmark.nerf import PRESETS, NerfPreset, run_view_synthesis
 from benchmark.registry import make_methods
 from benchmark.report import PLOTS, RESULTS_MD, machine_description, plot_trajectory, write_report
@@ -62,6 +62,8 @@ class BenchmarkConfig:
     """Larger test sets are sub-sampled evenly to this many views."""
     sizes: Optional[tuple[int, ...]] = None
     """Scaling run: benchmark each scene at these image counts instead (evenly spaced subsets by sorted name, reported as <scene>@<count>), each method in its own process with its peak memory measured; the report adds time and memory against the image count (table, log-log plot, fitted slopes)."""
+    report_only: bool = False
+    """Run nothing: write the report from what earlier runs into --output cached (poses, NeRF metrics, over-budget records); the rest is reported as not run. Assembles the report of runs made by several processes."""
     time_budget: Optional[float] = None
     """Stop a method still running after this many seconds and report it as over budget with the time it ran (a rerun with the same budget does not retry it). Runs each method in its own process, as --sizes does."""
 
@@ -163,7 +165,7 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
             for method in methods:
                 progress.update(overall, info=f"{scene.name} / {method.name}")
                 entries[method.name] = benchmark_method(
-                    scene, method, scene_preset, output, progress, isolate, config.time_budget
+                    scene, method, scene_preset, output, progress, isolate, config.time_budget, config.report_only
                 )
                 progress.advance(overall, steps_per_pair)
                 write_report(results, output)
@@ -193,6 +195,7 @@ def benchmark_method(
     progress,
     isolate: bool = False,
     time_budget: float | None = None,
+    cached_only: bool = False,
 ) -> dict:
     """One method on one scene: poses (cached), pose accuracy, trajectory plot, view synthesis (cached).
 
@@ -202,7 +205,10 @@ def benchmark_method(
     folder = output / scene.name / method.name
     label = f"{scene.name} / {method.name}"
     try:
-        result, cached = run_method(method, scene, folder, isolate, time_budget)
+        result, cached = run_method(method, scene, folder, isolate, time_budget, cached_only)
+    except NotRun:
+        CONSOLE.log(f"{label}: not run (--report-only, nothing cached)")
+        return {"status": "not_run"}
     except OverBudget as over:
         CONSOLE.log(f"[yellow]{label}[/yellow]: {over}{' (cached)' if over.cached else ''}")
         return {
@@ -249,7 +255,13 @@ def benchmark_method(
         nerf_folder = folder / f"nerf-{preset.name}"
         try:
             entry["nerf"], cached = run_view_synthesis(
-                scene, folder, preset, nerf_folder, output / scene.name / f"images-{preset.max_side}", report
+                scene,
+                folder,
+                preset,
+                nerf_folder,
+                output / scene.name / f"images-{preset.max_side}",
+                report,
+                cached_only,
             )
         except Exception as err:  # noqa: BLE001
             entry["nerf"] = {"preset": preset.name, "error": _failure(err, nerf_folder, f"{label} nerfacto")}
@@ -286,8 +298,11 @@ def print_summary(results: dict, output: Path) -> None:
     for scene_name, scene in results["scenes"].items():
         for method, entry in scene["methods"].items():
             if entry["status"] != "ok":
-                status = "[yellow]over budget[/yellow]" if entry["status"] == "over_budget" else "[red]failed[/red]"
-                table.add_row(scene_name, method, status, "", "", f"{entry.get('seconds') or 0:.0f} s")
+                status = {"over_budget": "[yellow]over budget[/yellow]", "not_run": "not run"}.get(
+                    entry["status"], "[red]failed[/red]"
+                )
+                seconds = f"{entry['seconds']:.0f} s" if entry.get("seconds") is not None else ""
+                table.add_row(scene_name, method, status, "", "", seconds)
                 continue
             poses, nerf = entry["poses"], entry["nerf"] or {}
             table.add_row(

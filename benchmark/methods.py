@@ -49,6 +49,10 @@ class OverBudget(Exception):
         self.seconds, self.budget, self.peak_rss_bytes, self.cached = seconds, budget, peak_rss_bytes, cached
 
 
+class NotRun(Exception):
+    """A report-only run found no cached result."""
+
+
 class MethodFailed(Exception):
     """An isolated method raised: its one-line error, with the child's traceback kept."""
 
@@ -130,13 +134,19 @@ class Method(Protocol):
 
 
 def run_method(
-    method: Method, scene: Scene, folder: Path, isolate: bool = False, time_budget: float | None = None
+    method: Method,
+    scene: Scene,
+    folder: Path,
+    isolate: bool = False,
+    time_budget: float | None = None,
+    cached_only: bool = False,
 ) -> tuple[MethodResult, bool]:
     """`method`'s result for `scene`, from `folder/result.json` if it is there for the same
     images and settings, else by running it (timed) and writing that file. -> (result, cached).
 
     isolate: run it in a child process and measure its peak memory (details["peak_rss_bytes"]);
     time_budget (seconds, isolated runs only): stop it then and raise `OverBudget`.
+    cached_only: never run; without a cached result raise `NotRun` (or the remembered `OverBudget`).
     """
     fingerprint = {"method": method.name, "settings": method.settings(), "names": scene.names}
     marker = folder / RESULT_FILE
@@ -144,10 +154,14 @@ def run_method(
         data = json.loads(marker.read_text(encoding="utf-8"))
         if data.get("fingerprint") == fingerprint:
             return MethodResult.from_json(data), True
+    over = folder / OVER_BUDGET_FILE
+    if cached_only:
+        if over.is_file() and (data := json.loads(over.read_text(encoding="utf-8")))["fingerprint"] == fingerprint:
+            raise OverBudget(data["seconds"], data["budget_s"], data.get("peak_rss_bytes"), cached=True)
+        raise NotRun(f"no cached result in {folder}")
     folder.mkdir(parents=True, exist_ok=True)
     if not isolate:
         return _run_and_write(method, scene, folder, fingerprint), False
-    over = folder / OVER_BUDGET_FILE
     if time_budget is not None and over.is_file():
         data = json.loads(over.read_text(encoding="utf-8"))
         if data.get("fingerprint") == fingerprint and data["budget_s"] >= time_budget:

@@ -243,10 +243,12 @@ def run_view_synthesis(
     folder: Path,
     images_folder: Path,
     progress: ProgressCallback | None = None,
+    cached_only: bool = False,
 ) -> tuple[dict, bool]:
     """Train Nerfacto on the poses in `result_folder/result.json` and score the test views.
 
-    Reuses `folder/metrics.json` when it was made from the same result, preset and split.
+    Reuses `folder/metrics.json` when it was made from the same result, preset and split;
+    cached_only: without it, report the view synthesis as not run instead of training.
     Returns (metrics, cached); metrics has "skipped" with a reason when there is nothing to train on.
     """
     result_text = (result_folder / RESULT_FILE).read_text(encoding="utf-8")
@@ -257,6 +259,8 @@ def run_view_synthesis(
         data = json.loads(marker.read_text(encoding="utf-8"))
         if data.get("fingerprint") == fingerprint:
             return data["metrics"], True
+    if cached_only:
+        return {"preset": preset.name, "skipped": "not run (--report-only)"}, False
 
     result = MethodResult.from_json(json.loads(result_text))
     if not any(result.reliable.get(name, False) for name in scene.train):

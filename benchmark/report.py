@@ -2,7 +2,8 @@
 
 `results` is the dictionary `benchmark.cli.run_benchmark` builds:
 {"benchmark": {...settings...}, "scenes": {scene: {..., "methods": {method: entry}}}}, where an
-entry has "status" ("ok", "failed" or "over_budget": stopped at --time-budget), "error", "seconds", "num_posed", "num_reliable",
+entry has "status" ("ok", "failed", "over_budget": stopped at --time-budget, or "not_run": nothing cached for
+--report-only), "error", "seconds", "num_posed", "num_reliable",
 "poses" (`PoseMetrics.to_dict()` or None without a reference) and "nerf" (the metrics of
 `benchmark.nerf.run_view_synthesis` or None without view synthesis).
 """
@@ -123,6 +124,8 @@ def _entries(results: dict):
 def _summary_cell(entry: dict, num_images: int) -> str:
     if entry["status"] == "over_budget":
         return f"over budget ({_duration(entry['seconds'])})"
+    if entry["status"] == "not_run":
+        return "not run"
     if entry["status"] != "ok":
         return "failed"
     parts = []

@@ -24,6 +24,8 @@ def scaling_rows(results: dict) -> dict[str, dict[str, list[dict]]]:
         if base is None:
             continue
         for method, entry in scene["methods"].items():
+            if entry["status"] == "not_run":
+                continue
             poses = entry.get("poses") or {}
             peak = entry.get("peak_rss_bytes") or (entry.get("details") or {}).get("peak_rss_bytes")
             table.setdefault(base, {}).setdefault(method, []).append(

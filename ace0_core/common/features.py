@@ -91,6 +91,7 @@ class EncodedImages:
         device: str | torch.device = "cpu",
         cache: FeatureCache | None = None,
         texture: dict[int, np.ndarray] | None = None,
+        descriptors: dict[int, np.ndarray] | None = None,
     ) -> None:
         self.source = source
         self.encoder = encoder
@@ -98,13 +99,14 @@ class EncodedImages:
         self.cache = cache if cache is not None else FeatureCache()
         self._intrinsics: dict[int, Intrinsics] = {}
         self._texture = texture if texture is not None else {}
+        self._descriptors = descriptors if descriptors is not None else {}
 
     def with_source(self, source: ImageSource) -> "EncodedImages":
         """The same images with other intrinsics (e.g. a calibrated focal): shares the encoder and the
         feature cache, which do not depend on the intrinsics. `source` must list the same images."""
         if list(source.names) != self.names:
             raise ValueError("with_source needs the same images in the same order")
-        return EncodedImages(source, self.encoder, self.device, self.cache, self._texture)
+        return EncodedImages(source, self.encoder, self.device, self.cache, self._texture, self._descriptors)
 
     @property
     def names(self) -> list[str]:
@@ -137,6 +139,14 @@ class EncodedImages:
             self.cache.put(index, self.encode(image))
             self._texture.setdefault(index, cell_texture(image, self.encoder.stride))
         return self.cache.get(index)
+
+    def descriptor(self, index: int) -> np.ndarray:
+        """Unit-norm global descriptor (C,) of image `index`: the mean of its features, cached
+        (retrieval asks for every image's several times; the features may have gone to disk)."""
+        if index not in self._descriptors:
+            d = self.features(index).float().mean(dim=(1, 2))
+            self._descriptors[index] = torch.nn.functional.normalize(d, dim=0).numpy()
+        return self._descriptors[index]
 
     def texture(self, index: int) -> np.ndarray:
         """Mean intensity gradient of each feature cell of image `index` (h * w,), row-major, cached."""

@@ -126,11 +126,7 @@ class SiftMatcher(KeypointMatcher):
 
 def global_descriptors(images: EncodedImages, indices: list[int]) -> np.ndarray:
     """(N, C) unit-norm image descriptors: the mean of each image's cached dense features."""
-    out = []
-    for i in indices:
-        d = images.features(i).float().mean(dim=(1, 2))
-        out.append(torch.nn.functional.normalize(d, dim=0).numpy())
-    return np.stack(out)
+    return np.stack([images.descriptor(i) for i in indices])
 
 
 def descriptor_similarity(images: EncodedImages) -> np.ndarray:

@@ -121,6 +121,22 @@ def test_scaling_run_reports_time_memory_and_slopes(walk_folder, tmp_path):
     assert "## Scaling" in markdown and "| colmap-sequential | 60 |" in markdown
     assert (out / "plots" / "scaling_walk60.png").stat().st_size > 1000
 
+    # --report-only assembles the report from the cache and runs nothing.
+    again = cli.run_benchmark(
+        cli.BenchmarkConfig(
+            scenes=(walk_folder,),
+            output=out,
+            methods=("colmap-sequential", "colmap-global"),
+            sizes=(30, 60),
+            report_only=True,
+        )
+    )
+    for scene in ("walk60@30", "walk60@60"):
+        entries = again["scenes"][scene]["methods"]
+        assert entries["colmap-sequential"]["cached"] and entries["colmap-global"] == {"status": "not_run"}
+    assert not (out / "walk60@30" / "colmap-global").exists()
+    assert "not run" in (out / "results.md").read_text()
+
     with pytest.raises(Ace0Error, match="--time-budget"):
         cli.run_benchmark(cli.BenchmarkConfig(scenes=(walk_folder,), output=out, methods=("reference",), time_budget=0))
     with pytest.raises(Ace0Error, match="distinct image counts"):
