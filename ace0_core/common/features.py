@@ -27,14 +27,18 @@ class ImageSource(Protocol):
 
 
 class FeatureCache:
-    """Features of un-augmented images, kept in fp16 up to `max_bytes` in memory, then on disk.
+    """Per-image tensors (the encoder's features, keypoint descriptors), kept in `dtype` (fp16 for
+    features) up to `max_bytes` in memory, then on disk.
 
-    Least recently used maps move to a temporary folder (deleted with the cache), so a
+    Least recently used tensors move to a temporary folder (deleted with the cache), so a
     collection of any size can be registered round after round without re-encoding.
     """
 
-    def __init__(self, max_bytes: int = 2 << 30, spill_dir: Path | None = None) -> None:
+    def __init__(
+        self, max_bytes: int = 2 << 30, spill_dir: Path | None = None, dtype: torch.dtype = torch.float16
+    ) -> None:
         self.max_bytes = max_bytes
+        self.dtype = dtype
         self._memory: OrderedDict[int, torch.Tensor] = OrderedDict()
         self._bytes = 0
         self._spill_root = Path(tempfile.mkdtemp(prefix="ace0_features_", dir=spill_dir))
@@ -47,7 +51,7 @@ class FeatureCache:
         return len(self._memory) + len(self._on_disk)
 
     def get(self, index: int) -> torch.Tensor:
-        """The (C, h, w) fp16 feature map of image `index`."""
+        """The tensor of image `index` (features: (C, h, w) fp16)."""
         if index in self._memory:
             self._memory.move_to_end(index)
             return self._memory[index]
@@ -57,8 +61,8 @@ class FeatureCache:
         return feats
 
     def put(self, index: int, feats: torch.Tensor) -> None:
-        """Store image `index`'s (C, h, w) features (kept on the CPU in fp16)."""
-        feats = feats.detach().to("cpu", torch.float16).contiguous()
+        """Store image `index`'s tensor (kept on the CPU in the cache's dtype)."""
+        feats = feats.detach().to("cpu", self.dtype).contiguous()
         if index in self._memory:
             self._bytes -= self._memory.pop(index).nbytes
         self._memory[index] = feats

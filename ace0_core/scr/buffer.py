@@ -125,6 +125,7 @@ class TrainingBufferCache:
         self.config = config
         self.seed = seed
         self._entries: dict[int, tuple[torch.Tensor, np.ndarray]] = {}
+        self._cut: set[int] = set()  # images whose stored entries were cut to a later, larger set's share
 
     def build(self, mapping_indices: Sequence[int], depth_maps: dict[int, np.ndarray] | None = None) -> TrainingBuffer:
         """The buffer of a mapping set (indices into the images; entries' image_index is the slot).
@@ -134,7 +135,13 @@ class TrainingBufferCache:
         """
         cfg = self.config
         n = len(mapping_indices)
-        missing = [i for i in mapping_indices if i not in self._entries]
+        # Adaptive sampling: keep at most max_entries, the same share of every image.
+        keep = max(1, cfg.max_entries // max(1, n))
+        # An image cut shorter than this set's share is sampled again: its own random stream gives
+        # the same entries, so the buffer does not depend on the sets built before.
+        missing = [
+            i for i in mapping_indices if i not in self._entries or (i in self._cut and len(self._entries[i][1]) < keep)
+        ]
         with progress_bar() as bar:
             task = bar.add_task("filling training buffer", total=len(missing), info=f"{cfg.max_passes} passes")
             for index in missing:
@@ -142,13 +149,15 @@ class TrainingBufferCache:
                 self._entries[index] = _sample_image(
                     self.images, index, cfg.max_passes, cfg.samples_per_image, rng, cfg
                 )
+                self._cut.discard(index)
                 bar.advance(task)
-        # Adaptive sampling: keep at most max_entries, the same share of every image.
-        keep = max(1, cfg.max_entries // max(1, n))
         feats, pixels, owners, depths = [], [], [], []
         for slot, index in enumerate(mapping_indices):
             f, p = self._entries[index]
-            f, p = f[:keep], p[:keep]
+            if len(p) > keep:  # store only this share: the sets grow, and memory stays near max_entries
+                f, p = f[:keep].clone(), p[:keep].copy()
+                self._entries[index] = f, p
+                self._cut.add(index)
             feats.append(f)
             pixels.append(p)
             owners.append(np.full(len(p), slot, dtype=np.int64))

@@ -15,18 +15,30 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from ace0_core.common.console import progress_bar
-from ace0_core.common.features import EncodedImages
+from ace0_core.common.features import EncodedImages, FeatureCache
 from ace0_core.common.geometry import make_pose
 
 
 class KeypointMatcher:
     """XFeat sparse keypoints (the frozen encoder's weights) and mutual-nearest-neighbour matching."""
 
-    def __init__(self, num_keypoints: int = 2048, detection_threshold: float = 0.05) -> None:
+    def __init__(
+        self, num_keypoints: int = 2048, detection_threshold: float = 0.05, max_cache_bytes: int = 1 << 30
+    ) -> None:
         self.num_keypoints = num_keypoints
         self.detection_threshold = detection_threshold
-        self._keypoints: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        # Keypoints stay in memory (small); descriptors up to `max_cache_bytes`, then on disk.
+        self._points: dict[int, torch.Tensor] = {}
+        self._descriptors = FeatureCache(max_cache_bytes, dtype=torch.float32)
         self._xfeat = None
+
+    def keypoints(self, images: EncodedImages, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(keypoints (K, 2) in pixels of the network-resolution image, descriptors (K, D)), cached."""
+        if index not in self._points:
+            points, descriptors = self._detect(images, index)
+            self._descriptors.put(index, descriptors)
+            self._points[index] = points
+        return self._points[index], self._descriptors.get(index)
 
     def _detector(self, images: EncodedImages):
         if self._xfeat is None:
@@ -41,14 +53,12 @@ class KeypointMatcher:
             self._xfeat = xfeat
         return self._xfeat
 
-    def keypoints(self, images: EncodedImages, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(keypoints (K, 2) in pixels of the network-resolution image, descriptors (K, 64)), cached."""
-        if index not in self._keypoints:
-            image, _ = images.image(index)
-            tensor = torch.from_numpy(image).permute(2, 0, 1)[None].float().to(images.device)
-            out = self._detector(images).detectAndCompute(tensor, top_k=self.num_keypoints)[0]
-            self._keypoints[index] = (out["keypoints"].cpu(), out["descriptors"].cpu())
-        return self._keypoints[index]
+    def _detect(self, images: EncodedImages, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """XFeat keypoints (K, 2) and descriptors (K, 64) of image `index`."""
+        image, _ = images.image(index)
+        tensor = torch.from_numpy(image).permute(2, 0, 1)[None].float().to(images.device)
+        out = self._detector(images).detectAndCompute(tensor, top_k=self.num_keypoints)[0]
+        return out["keypoints"].cpu(), out["descriptors"].cpu()
 
     def match_indices(self, images: EncodedImages, first: int, second: int) -> tuple[np.ndarray, np.ndarray]:
         """Mutual nearest-neighbour matches: keypoint indices (M,) in `first` and in `second`."""
@@ -86,25 +96,21 @@ class SiftMatcher(KeypointMatcher):
         self.ratio = ratio
         self._sift = None
 
-    def keypoints(self, images: EncodedImages, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(keypoints (K, 2) in pixels of the network-resolution image, unit RootSIFT descriptors (K, 128)), cached."""
-        if index not in self._keypoints:
-            import cv2
+    def _detect(self, images: EncodedImages, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """SIFT keypoints (K, 2) and unit RootSIFT descriptors (K, 128) of image `index`."""
+        import cv2
 
-            if self._sift is None:
-                self._sift = cv2.SIFT_create(nfeatures=self.num_keypoints)
-            image, _ = images.image(index)
-            found, desc = self._sift.detectAndCompute(
-                cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY), None
-            )
-            # OpenCV's sub-pixel positions put pixel centres at integers, as XFeat's: `pixels` adds 0.5.
-            if desc is None:
-                points, desc = np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
-            else:
-                points = np.array([k.pt for k in found], np.float32).reshape(-1, 2)
-                desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))  # RootSIFT: unit L2 norm
-            self._keypoints[index] = (torch.from_numpy(points), torch.from_numpy(desc.astype(np.float32)))
-        return self._keypoints[index]
+        if self._sift is None:
+            self._sift = cv2.SIFT_create(nfeatures=self.num_keypoints)
+        image, _ = images.image(index)
+        found, desc = self._sift.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY), None)
+        # OpenCV's sub-pixel positions put pixel centres at integers, as XFeat's: `pixels` adds 0.5.
+        if desc is None:
+            points, desc = np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+        else:
+            points = np.array([k.pt for k in found], np.float32).reshape(-1, 2)
+            desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))  # RootSIFT: unit L2 norm
+        return torch.from_numpy(points), torch.from_numpy(desc.astype(np.float32))
 
     def match_indices(self, images: EncodedImages, first: int, second: int) -> tuple[np.ndarray, np.ndarray]:
         """Mutual nearest neighbours that pass the ratio test both ways: keypoint indices in `first` and `second`."""
