@@ -14,6 +14,10 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 
+FUNCTION_TOLERANCE = 1e-6
+"""Stop when an iteration lowers the cost by less than this share (Ceres' own default; COLMAP's
+adjuster sets 0, which runs every iteration up to the cap)."""
+
 
 def colmap_bundle_adjust(
     w2c: np.ndarray,
@@ -70,6 +74,7 @@ def colmap_bundle_adjust(
     options.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
     options.ceres.loss_function_scale = robust_px
     options.ceres.solver_options.max_num_iterations = max_iterations
+    options.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE
     config = pycolmap.BundleAdjustmentConfig()
     free_set = set(int(i) for i in free)
     for i in observing:
