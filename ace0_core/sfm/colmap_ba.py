@@ -17,6 +17,10 @@ import pycolmap
 FUNCTION_TOLERANCE = 1e-6
 """Stop when an iteration lowers the cost by less than this share (Ceres' own default; COLMAP's
 adjuster sets 0, which runs every iteration up to the cap)."""
+MAX_IMAGES_DIRECT = 200
+"""Above this many images Ceres solves the reduced camera system iteratively (Schur-Jacobi
+preconditioned conjugate gradients) instead of by sparse Cholesky (COLMAP's switch is at 1000):
+the polish's tracks of a video see many cameras each, which fills the reduced system in."""
 
 
 def colmap_bundle_adjust(
@@ -75,6 +79,7 @@ def colmap_bundle_adjust(
     options.ceres.loss_function_scale = robust_px
     options.ceres.solver_options.max_num_iterations = max_iterations
     options.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE
+    options.ceres.max_num_images_direct_sparse_cpu_solver = MAX_IMAGES_DIRECT
     config = pycolmap.BundleAdjustmentConfig()
     free_set = set(int(i) for i in free)
     for i in observing:
