@@ -82,13 +82,17 @@ class _Run:
     def timed(self, stage: str, start: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
 
-    def view_graph(self) -> ViewGraph:
-        """The keypoint-match view graph of the collection, built once when first needed."""
-        if self.graph is None:
-            start = time.perf_counter()
-            self.graph = build_view_graph(self.encoded, self.matcher)
-            self.timed("view graph", start)
-        return self.graph
+    def view_graph(self, involving: np.ndarray | None = None) -> ViewGraph:
+        """The keypoint-match view graph of the collection, built once when first needed;
+        `involving` (N,) bool: only the edges of those images (see `build_view_graph`), not kept."""
+        if self.graph is not None:
+            return self.graph
+        start = time.perf_counter()
+        graph = build_view_graph(self.encoded, self.matcher, involving=involving)
+        self.timed("view graph", start)
+        if involving is None:
+            self.graph = graph
+        return graph
 
 
 def run_reconstruction(
@@ -418,7 +422,7 @@ def _export(
 
 def _report_parts(run: _Run, state: LoopState) -> list[np.ndarray]:
     """Say which unregistered images form parts of their own (no shared views with the reconstruction)."""
-    parts = run.view_graph().separate_parts(state.registered)
+    parts = run.view_graph(involving=~state.registered).separate_parts(state.registered)
     if parts:
         names = run.collection.names
         listed = "; ".join(

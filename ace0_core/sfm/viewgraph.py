@@ -88,11 +88,18 @@ class ViewGraph:
 
 
 def build_view_graph(
-    images: EncodedImages, matcher: KeypointMatcher, config: ViewGraphConfig = ViewGraphConfig()
+    images: EncodedImages,
+    matcher: KeypointMatcher,
+    config: ViewGraphConfig = ViewGraphConfig(),
+    involving: np.ndarray | None = None,
 ) -> ViewGraph:
-    """The view graph of `images` (see the module docstring)."""
+    """The view graph of `images` (see the module docstring). involving: (N,) bool; only the
+    candidate pairs with at least one such image are verified (enough for `separate_parts` of the
+    images outside a reconstruction, at a cost that grows with their number, not with N)."""
     edges = {}
     for i, j in likely_neighbours(images, config.neighbours):
+        if involving is not None and not (involving[i] or involving[j]):
+            continue
         i1, i2 = matcher.match_indices(images, i, j)
         if len(i1) < config.min_inliers:
             continue

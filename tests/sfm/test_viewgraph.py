@@ -31,6 +31,14 @@ def test_two_worlds_are_two_parts_and_each_is_connected(two_scenes):
     assert parts[0] == ["a"] * 8  # one world's orbit is one connected part
     assert all(set(part) == {"b"} for part in parts[1:]) and sum(map(len, parts[1:])) == 5
     assert len(graph.edges) >= 7 + 2  # a chain through each world at least
+    # With world b and one image of world a outside a reconstruction, only their edges are verified,
+    # and they give the same separate parts as the whole graph.
+    outside = np.array([n[0] == "b" for n in names])
+    outside[0] = True
+    partial = build_view_graph(two_scenes, KeypointMatcher(), involving=outside)
+    assert partial.edges == {e: w for e, w in graph.edges.items() if outside[e[0]] or outside[e[1]]}
+    parts = [p.tolist() for p in graph.separate_parts(~outside)]
+    assert [p.tolist() for p in partial.separate_parts(~outside)] == parts and parts
 
 
 def test_components_among_a_subset_and_links():
