@@ -43,7 +43,7 @@ class BenchmarkConfig:
     output: Path
     """Output folder: the report, plots/, and per scene and method the cached poses and NeRF runs."""
     methods: tuple[str, ...] = ("ace0", "colmap")
-    """Methods to compare: ace0 (default config: two-view seed depth), ace0-constant-depth (ACE0 with a constant seed depth), ace0-no-polish (ACE0's own poses, without the bundle-adjustment polish), ace0-match-register (ACE0 --match-register), colmap (pycolmap defaults), colmap-fast (COLMAP's low-quality settings), sparse-colmap-ace0 (COLMAP on every 3rd image, then ACE0 --init-from that model with all images), reference (the scene's reference poses, an upper bound)."""
+    """Methods to compare: ace0 (default config: two-view seed depth), ace0-constant-depth (ACE0 with a constant seed depth), ace0-no-polish (ACE0's own poses, without the bundle-adjustment polish), ace0-match-register (ACE0 --match-register), colmap (pycolmap defaults), colmap-fast (COLMAP's low-quality settings), colmap-sequential (sequential matching of the next 10 images by name, for video), colmap-global (exhaustive matching, COLMAP's global mapper), colmap-sequential-global (sequential matching, global mapper), sparse-colmap-ace0 (COLMAP on every 3rd image, then ACE0 --init-from that model with all images), reference (the scene's reference poses, an upper bound)."""
     nerf_preset: Literal["none", "cpu-quick", "paper"] = "none"
     """View synthesis: none (pose accuracy only); cpu-quick (reduced Nerfacto, 3000 iterations, 320 px, CPU, sized for about 30 min per scene and method on 2 free cores); paper (Nerfacto, 30k iterations, 640 px, GPU)."""
     device: str = default_device()
