@@ -40,7 +40,8 @@ def colmap_bundle_adjust(
     w2c: (N, 4, 4) world-to-camera of every image; points: (P, 3); observations: track (M,),
     image (M,), pixel uv (M, 2); camera: (fx, fy, cx, cy, width, height) shared by every image;
     free: image indices whose pose is refined (every other observing image stays fixed).
-    -> (w2c (N, 4, 4), points (P, 3), focal factor).
+    -> (w2c (N, 4, 4), points (P, 3), focal factor). With fx == fy the camera is SIMPLE_PINHOLE (one
+    focal); otherwise PINHOLE, whose fx and fy COLMAP refines apart, and the factor is fx's.
     """
     fx, fy, cx, cy, width, height = camera
     simple = abs(fx - fy) <= 1e-9 * fx
