@@ -156,16 +156,14 @@ def run_method(
             return MethodResult.from_json(data), True
     over = folder / OVER_BUDGET_FILE
     if cached_only:
-        if over.is_file() and (data := json.loads(over.read_text(encoding="utf-8")))["fingerprint"] == fingerprint:
-            raise OverBudget(data["seconds"], data["budget_s"], data.get("peak_rss_bytes"), cached=True)
+        if remembered := _remembered_over_budget(over, fingerprint, None):
+            raise remembered
         raise NotRun(f"no cached result in {folder}")
     folder.mkdir(parents=True, exist_ok=True)
     if not isolate:
         return _run_and_write(method, scene, folder, fingerprint), False
-    if time_budget is not None and over.is_file():
-        data = json.loads(over.read_text(encoding="utf-8"))
-        if data.get("fingerprint") == fingerprint and data["budget_s"] >= time_budget:
-            raise OverBudget(data["seconds"], data["budget_s"], data.get("peak_rss_bytes"), cached=True)
+    if time_budget is not None and (remembered := _remembered_over_budget(over, fingerprint, time_budget)):
+        raise remembered
     seconds, peak, finished = _run_isolated(method, scene, folder, fingerprint, time_budget)
     if not finished:
         record = {"fingerprint": fingerprint, "budget_s": time_budget, "seconds": seconds, "peak_rss_bytes": peak}
@@ -187,6 +185,17 @@ def run_method(
     data["details"]["peak_rss_bytes"] = peak
     atomic_write_text(marker, json.dumps(data, indent=1) + "\n")
     return MethodResult.from_json(data), False
+
+
+def _remembered_over_budget(path: Path, fingerprint: dict, budget: float | None) -> OverBudget | None:
+    """The over-budget record at `path` for this fingerprint, if its budget was at least `budget`
+    (None: any budget), as a cached `OverBudget`; else None."""
+    if not path.is_file():
+        return None
+    data = json.loads(path.read_text(encoding="utf-8"))
+    if data.get("fingerprint") != fingerprint or (budget is not None and data["budget_s"] < budget):
+        return None
+    return OverBudget(data["seconds"], data["budget_s"], data.get("peak_rss_bytes"), cached=True)
 
 
 def _run_and_write(method: Method, scene: Scene, folder: Path, fingerprint: dict) -> MethodResult:
