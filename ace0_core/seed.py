@@ -24,7 +24,7 @@ import numpy as np
 from ace0_core.common.console import CONSOLE
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import invert_pose
-from ace0_core.sfm.matching import KeypointMatcher, global_descriptors, relative_pose
+from ace0_core.sfm.matching import KeypointMatcher, relative_pose
 from ace0_core.sfm.triangulation import triangulate_pair
 
 # The seed's depths are scaled to this median (scene units), so the mapping's absolute
@@ -145,10 +145,7 @@ class TwoViewPrior(DepthPrior):
         )
 
     def __call__(self, images: EncodedImages, seed: int) -> SeedPrior | None:
-        n = len(images)
-        desc = global_descriptors(images, list(range(n)))
-        sims = desc @ desc[seed]
-        sims[seed] = -np.inf
+        sims = images.similarity()[seed]
         candidates = [int(i) for i in np.argsort(-sims)[: self.max_candidates]]
         pairs = [p for p in (self._pair(images, seed, c) for c in candidates) if p is not None]
         if not pairs:

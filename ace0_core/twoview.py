@@ -28,7 +28,7 @@ import torch
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics, invert_pose, make_pose, project, rotation_angle_deg
 from ace0_core.scr.head import SceneCoordinateHead
-from ace0_core.sfm.matching import KeypointMatcher, descriptor_similarity, relative_pose
+from ace0_core.sfm.matching import KeypointMatcher, relative_pose
 
 
 @dataclass(frozen=True)
@@ -150,12 +150,6 @@ class TwoViewChecker:
 
     def __init__(self, matcher: KeypointMatcher, config: TwoViewCheckConfig = TwoViewCheckConfig()):
         self.matcher, self.config = matcher, config
-        self._similarity: np.ndarray | None = None  # of the global descriptors: the same for every focal
-
-    def similarity(self, images: EncodedImages) -> np.ndarray:
-        if self._similarity is None or len(self._similarity) != len(images):
-            self._similarity = descriptor_similarity(images)
-        return self._similarity
 
     def check(
         self,
@@ -177,7 +171,7 @@ class TwoViewChecker:
         disagreement = np.full(len(new), np.nan)
         if len(mapped) == 0:
             return TwoViewCheck(out, corrected, disagreement)
-        sims = self.similarity(images)
+        sims = images.similarity()
         grids: dict[int, np.ndarray] = {}  # a partner often serves several new images
         for q, index in enumerate(new):
             partner = int(mapped[np.argmax(sims[index, mapped])])
@@ -215,7 +209,7 @@ class TwoViewChecker:
         support = np.zeros(len(candidates), int)
         if len(mapped) == 0 or len(candidates) == 0:
             return MatchRegistration(out, support)
-        sims = self.similarity(images)
+        sims = images.similarity()
         grids: dict[int, np.ndarray] = {}
         for q, index in enumerate(candidates):
             order = mapped[np.argsort(-sims[index, mapped])[:partners]]

@@ -96,6 +96,7 @@ class EncodedImages:
         cache: FeatureCache | None = None,
         texture: dict[int, np.ndarray] | None = None,
         descriptors: dict[int, np.ndarray] | None = None,
+        shared: dict | None = None,
     ) -> None:
         self.source = source
         self.encoder = encoder
@@ -104,13 +105,16 @@ class EncodedImages:
         self._intrinsics: dict[int, Intrinsics] = {}
         self._texture = texture if texture is not None else {}
         self._descriptors = descriptors if descriptors is not None else {}
+        self._shared = shared if shared is not None else {}  # the similarity matrix, shared by with_source copies
 
     def with_source(self, source: ImageSource) -> "EncodedImages":
         """The same images with other intrinsics (e.g. a calibrated focal): shares the encoder and the
         feature cache, which do not depend on the intrinsics. `source` must list the same images."""
         if list(source.names) != self.names:
             raise ValueError("with_source needs the same images in the same order")
-        return EncodedImages(source, self.encoder, self.device, self.cache, self._texture, self._descriptors)
+        return EncodedImages(
+            source, self.encoder, self.device, self.cache, self._texture, self._descriptors, self._shared
+        )
 
     @property
     def names(self) -> list[str]:
@@ -151,6 +155,17 @@ class EncodedImages:
             d = self.features(index).float().mean(dim=(1, 2))
             self._descriptors[index] = torch.nn.functional.normalize(d, dim=0).numpy()
         return self._descriptors[index]
+
+    def similarity(self) -> np.ndarray:
+        """(N, N) cosine similarity of the global descriptors, -inf on the diagonal: computed once per
+        image set (calibration, seed, two-view check and polish all retrieve by it), read-only."""
+        if "similarity" not in self._shared:
+            desc = np.stack([self.descriptor(i) for i in range(len(self))])
+            sims = desc @ desc.T
+            np.fill_diagonal(sims, -np.inf)
+            sims.setflags(write=False)
+            self._shared["similarity"] = sims
+        return self._shared["similarity"]
 
     def texture(self, index: int) -> np.ndarray:
         """Mean intensity gradient of each feature cell of image `index` (h * w,), row-major, cached."""

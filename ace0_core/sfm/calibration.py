@@ -37,7 +37,6 @@ from ace0_core.common.geometry import camera_centers, invert_pose, make_pose
 from ace0_core.sfm.matching import (
     KeypointMatcher,
     SiftMatcher,
-    descriptor_similarity,
     keypoint_tracks,
     likely_neighbours,
 )
@@ -201,7 +200,7 @@ def _clusters(images: EncodedImages, config: MultiViewConfig) -> list[list[int]]
     n = len(images)
     if n < 3:
         return []
-    sims = descriptor_similarity(images)
+    sims = images.similarity()
     sizes = [(images.intrinsics(i).width, images.intrinsics(i).height) for i in range(n)]
     centres = np.unique(np.linspace(0, n - 1, config.clusters + 2)[1:-1].round().astype(int))
     out = []

@@ -130,23 +130,10 @@ class SiftMatcher(KeypointMatcher):
         return mutual, m12[mutual]
 
 
-def global_descriptors(images: EncodedImages, indices: list[int]) -> np.ndarray:
-    """(N, C) unit-norm image descriptors: the mean of each image's cached dense features."""
-    return np.stack([images.descriptor(i) for i in indices])
-
-
-def descriptor_similarity(images: EncodedImages) -> np.ndarray:
-    """(N, N) cosine similarity of the images' global descriptors, -inf on the diagonal."""
-    desc = global_descriptors(images, list(range(len(images))))
-    sims = desc @ desc.T
-    np.fill_diagonal(sims, -np.inf)
-    return sims
-
-
 def likely_neighbours(images: EncodedImages, count: int) -> list[tuple[int, int]]:
     """For every image, its `count` most similar others by global descriptor: unordered pairs (i < j)."""
     n = len(images)
-    sims = descriptor_similarity(images)
+    sims = images.similarity()
     pairs = set()
     for i in range(n):
         for j in np.argsort(-sims[i], kind="stable")[: min(count, n - 1)]:

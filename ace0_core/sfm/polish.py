@@ -38,7 +38,7 @@ from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import camera_centers, fit_similarity, invert_pose, make_pose
 from ace0_core.sfm.bundle_adjustment import levenberg_marquardt, skew
 from ace0_core.sfm.colmap_ba import colmap_bundle_adjust
-from ace0_core.sfm.matching import KeypointMatcher, descriptor_similarity, keypoint_tracks
+from ace0_core.sfm.matching import KeypointMatcher, keypoint_tracks
 from ace0_core.sfm.triangulation import pixel_rays, project_points, ray_spread, triangulate_rays
 
 
@@ -201,7 +201,7 @@ def polish_poses(
 def _unposed_pairs(images: EncodedImages, unposed: np.ndarray, posed: np.ndarray, count: int) -> list[tuple[int, int]]:
     """Each image without a pose with its `count` most similar others (global descriptor), posed or not:
     an image far from every posed one can still join through a neighbour that joins first."""
-    sims = descriptor_similarity(images)
+    sims = images.similarity()
     candidates = np.union1d(unposed, posed)
     pairs = set()
     for u in unposed:

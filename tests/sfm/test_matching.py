@@ -35,3 +35,18 @@ def test_matchers_keep_descriptors_within_their_budget(synthetic_scene, encode):
         assert all(
             np.array_equal(a, b) for a, b in zip(free.match_indices(images, 0, 5), bounded.match_indices(images, 0, 5))
         )
+
+
+def test_descriptor_similarity_is_computed_once_and_shared(synthetic_scene, encode):
+    scene, folder = synthetic_scene(6, 320, 240, trajectory="orbit", seed=4, arc_deg=60)
+    images = encode(folder, short_side=240)
+    sims = images.similarity()
+    desc = np.stack([images.descriptor(i) for i in range(6)])
+    expected = desc @ desc.T
+    off = ~np.eye(6, dtype=bool)
+    assert np.allclose(sims[off], expected[off]) and np.all(np.isneginf(np.diag(sims)))
+    # Neighbouring orbit views are the most alike; the matrix is read-only and shared by a copy with
+    # other intrinsics (the calibrated focal), so it is computed once per image set.
+    assert int(np.argmax(sims[0])) == 1
+    assert not sims.flags.writeable
+    assert images.with_source(images.source).similarity() is sims
