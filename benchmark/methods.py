@@ -36,7 +36,7 @@ from benchmark.scenes import Scene
 RESULT_FILE = "result.json"
 OVER_BUDGET_FILE = "over_budget.json"
 CHILD_ERROR_FILE = "child_error.json"
-CHILD_RSS_FILE = "child_maxrss"
+CHILD_RESULT_FILE = "child_result.json"
 RSS_INTERVAL_S = 0.5
 """How often the memory of an isolated method is sampled."""
 
@@ -174,16 +174,16 @@ def run_method(
         data = json.loads(error.read_text(encoding="utf-8"))
         error.unlink()
         raise MethodFailed(data["message"], data["traceback"])
-    if not marker.is_file():
+    pending = folder / CHILD_RESULT_FILE
+    if not pending.is_file():
         raise MethodFailed(f"the method's process ended after {seconds:.0f} s without a result (killed?)", "")
-    over.unlink(missing_ok=True)
-    own = folder / CHILD_RSS_FILE
-    if own.is_file():
-        peak = max(peak, int(own.read_text()))
-        own.unlink()
-    data = json.loads(marker.read_text(encoding="utf-8"))
-    data["details"]["peak_rss_bytes"] = peak
+    # The cached result is written once, with its peak memory: a parent killed before this line
+    # leaves no result.json without it (the rerun runs the method again).
+    data = json.loads(pending.read_text(encoding="utf-8"))
+    data["details"]["peak_rss_bytes"] = max(peak, data["details"].get("peak_rss_bytes", 0))
     atomic_write_text(marker, json.dumps(data, indent=1) + "\n")
+    pending.unlink()
+    over.unlink(missing_ok=True)
     return MethodResult.from_json(data), False
 
 
@@ -198,22 +198,23 @@ def _remembered_over_budget(path: Path, fingerprint: dict, budget: float | None)
     return OverBudget(data["seconds"], data["budget_s"], data.get("peak_rss_bytes"), cached=True)
 
 
-def _run_and_write(method: Method, scene: Scene, folder: Path, fingerprint: dict) -> MethodResult:
+def _run_and_write(
+    method: Method, scene: Scene, folder: Path, fingerprint: dict, target: str = RESULT_FILE
+) -> MethodResult:
     start = time.perf_counter()
     result = method.run(scene, folder)
     result.seconds = time.perf_counter() - start
-    atomic_write_text(
-        folder / RESULT_FILE, json.dumps({"fingerprint": fingerprint, **result.to_json()}, indent=1) + "\n"
-    )
+    if target == CHILD_RESULT_FILE:  # the process's own peak, which the parent's sampling can miss for a short run
+        result.details["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    atomic_write_text(folder / target, json.dumps({"fingerprint": fingerprint, **result.to_json()}, indent=1) + "\n")
     return result
 
 
 def _child(method: Method, scene: Scene, folder: Path, fingerprint: dict) -> None:
-    """The child process of an isolated run: the result goes to result.json, an error to child_error.json."""
+    """The child process of an isolated run: the result goes to child_result.json (the parent adds the
+    tree's peak memory and writes result.json), an error to child_error.json."""
     try:
-        _run_and_write(method, scene, folder, fingerprint)
-        # The process's own peak, which the parent's sampling can miss for a short run.
-        atomic_write_text(folder / CHILD_RSS_FILE, str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024))
+        _run_and_write(method, scene, folder, fingerprint, target=CHILD_RESULT_FILE)
     except BaseException as err:  # noqa: BLE001 (reported to the parent, which decides)
         message = f"{type(err).__name__}: {' '.join(str(err).split())}"
         record = {"message": message, "traceback": "".join(traceback.format_exception(err))}

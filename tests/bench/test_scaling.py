@@ -78,6 +78,10 @@ def test_isolated_run_measures_memory_and_stops_at_its_budget(walk_folder, tmp_p
     assert large.details["peak_rss_bytes"] > 3000 << 20
     assert large.details["peak_rss_bytes"] - small.details["peak_rss_bytes"] > 1000 << 20
     assert len(large.poses) == 10 and (tmp_path / "large" / "ran").is_file()
+    # The child's pending result became result.json, written once with the peak; nothing else is left.
+    assert sorted(p.name for p in (tmp_path / "large").iterdir()) == ["ran", "result.json"]
+    written = json.loads((tmp_path / "large" / "result.json").read_text())
+    assert written["details"]["peak_rss_bytes"] == large.details["peak_rss_bytes"]
     cached, was_cached = run_method(SleepMethod(1.0, 3000), scene, tmp_path / "large", isolate=True)
     assert was_cached and cached.details["peak_rss_bytes"] == large.details["peak_rss_bytes"]
 
