@@ -198,23 +198,31 @@ def _remembered_over_budget(path: Path, fingerprint: dict, budget: float | None)
     return OverBudget(data["seconds"], data["budget_s"], data.get("peak_rss_bytes"), cached=True)
 
 
-def _run_and_write(
-    method: Method, scene: Scene, folder: Path, fingerprint: dict, target: str = RESULT_FILE
-) -> MethodResult:
+def _run_and_write(method: Method, scene: Scene, folder: Path, fingerprint: dict) -> MethodResult:
+    result = _run_timed(method, scene, folder)
+    _write_result(folder / RESULT_FILE, fingerprint, result)
+    return result
+
+
+def _run_timed(method: Method, scene: Scene, folder: Path) -> MethodResult:
     start = time.perf_counter()
     result = method.run(scene, folder)
     result.seconds = time.perf_counter() - start
-    if target == CHILD_RESULT_FILE:  # the process's own peak, which the parent's sampling can miss for a short run
-        result.details["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-    atomic_write_text(folder / target, json.dumps({"fingerprint": fingerprint, **result.to_json()}, indent=1) + "\n")
     return result
+
+
+def _write_result(path: Path, fingerprint: dict, result: MethodResult) -> None:
+    atomic_write_text(path, json.dumps({"fingerprint": fingerprint, **result.to_json()}, indent=1) + "\n")
 
 
 def _child(method: Method, scene: Scene, folder: Path, fingerprint: dict) -> None:
     """The child process of an isolated run: the result goes to child_result.json (the parent adds the
     tree's peak memory and writes result.json), an error to child_error.json."""
     try:
-        _run_and_write(method, scene, folder, fingerprint, target=CHILD_RESULT_FILE)
+        result = _run_timed(method, scene, folder)
+        # The process's own peak, which the parent's sampling can miss for a short run.
+        result.details["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        _write_result(folder / CHILD_RESULT_FILE, fingerprint, result)
     except BaseException as err:  # noqa: BLE001 (reported to the parent, which decides)
         message = f"{type(err).__name__}: {' '.join(str(err).split())}"
         record = {"message": message, "traceback": "".join(traceback.format_exception(err))}
