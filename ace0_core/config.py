@@ -76,6 +76,8 @@ class ReconstructionConfig(ComputeOptions):
     """The polish also poses the images ACE0 left unregistered, by PnP on its tracks (not in the paper)."""
     polish_solver: Literal["colmap", "own"] = "colmap"
     """The polish's least-squares solver: colmap (COLMAP's sparse Ceres bundle adjuster, via pycolmap) or own (a dense Levenberg-Marquardt in numpy, whose steps cost the cube of the images)."""
+    extend: bool = True
+    """Images still without a pose after the polish join by COLMAP's features, matching and incremental registration, continuing ACE0's model (not in the paper); a seed that registers no other image then stands as a two-view seed."""
 
     @property
     def preset_name(self) -> str:

@@ -50,10 +50,20 @@ from ace0_core.scr.registration import RegistrationResult, register_images
 from ace0_core.scr.relocalizer import SceneModel, mapping_prior_depth
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
 from ace0_core.sfm.calibration import self_calibrate
+from ace0_core.sfm.colmap_extend import ExtendConfig, extend_reconstruction
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from ace0_core.sfm.polish import PolishConfig, polish_poses
 from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph
-from ace0_core.stats import PolishStats, RefitStats, RoundStats, RunInfo, SeedTrialStats, finite_or_none, stats_to_dict
+from ace0_core.stats import (
+    ExtendStats,
+    PolishStats,
+    RefitStats,
+    RoundStats,
+    RunInfo,
+    SeedTrialStats,
+    finite_or_none,
+    stats_to_dict,
+)
 from ace0_core.twoview import TwoViewChecker
 
 
@@ -120,6 +130,8 @@ def run_reconstruction(
     focal_scale = head_focal_scale
     if run.config.polish:
         focal_scale, reliable = _polish(run, state, head_focal_scale, refine_focal, reliable)
+    if run.config.extend and not run.refine_only and not state.registered.all():
+        focal_scale, reliable = _extend(run, state, focal_scale, refine_focal, reliable)
     return _export(run, state, head, head_poses, head_focal_scale, focal_scale, reliable, cloud_images, start)
 
 
@@ -369,6 +381,61 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     return polished.focal_scale, reliable | joined
 
 
+def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool, reliable: np.ndarray):
+    """Continue the model with COLMAP's incremental registration for the images still without a pose
+    -> (focal scale, reliable)."""
+    start = time.perf_counter()
+    collection, n = run.collection, len(run.collection)
+    cameras = {(tuple(collection.intrinsics(i).vector), collection.sizes[i]) for i in range(n)}
+    if len(cameras) > 1:
+        CONSOLE.print("extension skipped: the images have different cameras (COLMAP's loop here shares one)")
+        return focal_scale, reliable
+    camera = collection.intrinsics(0).with_focal_scale(focal_scale)
+    config = ExtendConfig()
+    pairs = None if n <= config.exhaustive_up_to else _extension_pairs(run.encoded, state.registered)
+    anchored = state.anchored is not None and bool(np.asarray(state.anchored).any())
+    CONSOLE.print(f"extension: {int((~state.registered).sum())} images without a pose; COLMAP's SIFT and matching")
+    extended = extend_reconstruction(
+        collection.paths, state.poses, state.registered, camera, pairs, refine_focal, keep_posed=anchored, config=config
+    )
+    CONSOLE.print(extended.message)
+    joined = extended.joined
+    state.poses = extended.poses
+    state.registered |= joined
+    state.joined_round[joined] = state.round + 3
+    kept = int((extended.registered & ~joined).sum())
+    state.stats.append(
+        ExtendStats(
+            int(joined.sum()),
+            kept,
+            extended.points,
+            time.perf_counter() - start,
+            focal_scale * extended.focal_scale,
+        )
+    )
+    run.timed("extend", start)
+    return focal_scale * extended.focal_scale, reliable | joined
+
+
+def _extension_pairs(images: EncodedImages, registered: np.ndarray, count: int = 20, posed_count: int = 5):
+    """Image pairs for the extension of a large collection: each image without a pose with its `count`
+    most similar images, and each posed one of those with its `posed_count` most similar posed ones
+    among them (which triangulate the points the unposed images are posed on)."""
+    sims = images.similarity()
+    pairs, touched = set(), set()
+    for u in np.flatnonzero(~registered):
+        for v in np.argsort(-sims[u], kind="stable")[1 : count + 1]:
+            pairs.add((int(min(u, v)), int(max(u, v))))
+            if registered[v]:
+                touched.add(int(v))
+    touched = np.array(sorted(touched), dtype=np.int64)
+    for v in touched:
+        others = touched[touched != v]
+        for w in others[np.argsort(-sims[v, others], kind="stable")[:posed_count]]:
+            pairs.add((int(min(v, w)), int(max(v, w))))
+    return sorted(pairs)
+
+
 def _export(
     run: _Run,
     state: LoopState,
@@ -593,7 +660,8 @@ def seed_reconstruction(
         state.registered[seeded.indices] = True  # the seed round's mapping set
         _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int), check)
         rate = state.registered[others].mean() if len(others) else 1.0
-        state.registered &= rate > 0  # a seed model that registers no other image is no seed
+        # A seed model that registers no other image is no seed, unless the extension can grow its two views.
+        state.registered &= rate > 0 or config.extend
         CONSOLE.print(
             f"seed {trial + 1}: {images.names[seed]} {seeded.info} -> registers {rate:.0%} of the others "
             f"({result.seconds:.0f} s)"

@@ -77,7 +77,21 @@ class PolishStats:
     round: Literal["polish"] = "polish"
 
 
-StageStats = Union[SeedTrialStats, RoundStats, RefitStats, PolishStats]
+@dataclass
+class ExtendStats:
+    """The extension by COLMAP's incremental registration (not in the paper)."""
+
+    joined: int
+    """Images without a pose that joined."""
+    kept: int
+    """Images posed before that COLMAP's model kept."""
+    points: int
+    seconds: float
+    focal_scale: float
+    round: Literal["extend"] = "extend"
+
+
+StageStats = Union[SeedTrialStats, RoundStats, RefitStats, PolishStats, ExtendStats]
 
 
 @dataclass
@@ -90,7 +104,7 @@ class RunInfo:
     threads: int
     precision: str
     seconds: dict[str, float] = field(default_factory=dict)
-    """Seconds per stage: calibrate, seed, grow, refit, polish, export, total."""
+    """Seconds per stage: calibrate, seed, grow, refit, polish, extend, export, total."""
 
 
 def stats_to_dict(stats: StageStats) -> dict:
@@ -101,7 +115,7 @@ def stats_from_dict(entry: dict) -> StageStats:
     """The typed statistics of a stats.json / checkpoint entry (its "round" says the stage)."""
     kind = entry.get("round")
     cls = (
-        {"refit": RefitStats, "polish": PolishStats}.get(kind)
+        {"refit": RefitStats, "polish": PolishStats, "extend": ExtendStats}.get(kind)
         if isinstance(kind, str)
         else (SeedTrialStats if kind == 0 else RoundStats)
     )

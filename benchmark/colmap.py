@@ -24,15 +24,14 @@ from __future__ import annotations
 import dataclasses
 import shutil
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import pycolmap
 
 from ace0_core.common.errors import Ace0Error
 from ace0_core.io.poses import read_colmap_model
+from ace0_core.sfm.colmap_extend import quiet_colmap
 from benchmark.methods import MethodResult, reconstruction_result
 from benchmark.scenes import Scene
 
@@ -83,7 +82,7 @@ class ColmapMethod:
             mapping.ba_global_points_ratio *= 1.2
             mapping.ba_global_max_refinements = 2
 
-        with _quiet_colmap():
+        with quiet_colmap():
             pycolmap.extract_features(
                 database,
                 image_dir,
@@ -123,17 +122,6 @@ class ColmapMethod:
             confidence={f.name: float(observed[f.file_path]) for f in frames},
             details={**details, "model": str(sparse / str(index)), "points3D": model.num_points3D()},
         )
-
-
-@contextmanager
-def _quiet_colmap() -> Iterator[None]:
-    """Only COLMAP's errors reach the terminal, which the progress display shares."""
-    before = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = int(pycolmap.logging.ERROR)
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = before
 
 
 @dataclass

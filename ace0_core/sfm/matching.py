@@ -17,6 +17,7 @@ from scipy.sparse.csgraph import connected_components
 from ace0_core.common.console import progress_bar
 from ace0_core.common.features import EncodedImages, FeatureCache
 from ace0_core.common.geometry import make_pose
+from ace0_core.io.images import read_image
 
 
 class KeypointMatcher:
@@ -91,9 +92,13 @@ class SiftMatcher(KeypointMatcher):
     their tracks; SIFT's are sub-pixel.
     """
 
-    def __init__(self, num_keypoints: int = 4096, ratio: float = 0.8) -> None:
+    def __init__(self, num_keypoints: int = 4096, ratio: float = 0.8, max_side: int | None = None) -> None:
+        """max_side: detect on the original image shrunk to this longer side (never enlarged
+        beyond the original) instead of the network-resolution image; positions are returned in
+        network pixels either way. Wide baselines need the finer scales."""
         super().__init__(num_keypoints)
         self.ratio = ratio
+        self.max_side = max_side
         self._sift = None
 
     def _detect(self, images: EncodedImages, index: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -102,13 +107,23 @@ class SiftMatcher(KeypointMatcher):
 
         if self._sift is None:
             self._sift = cv2.SIFT_create(nfeatures=self.num_keypoints)
-        image, _ = images.image(index)
+        image, intrinsics = images.image(index)
+        scale = 1.0  # network pixels per pixel of the detection image
+        paths = getattr(images.source, "paths", None)  # an in-memory source has only its network images
+        if self.max_side is not None and paths is not None:
+            image = read_image(paths[index])
+            shrink = min(1.0, self.max_side / max(image.shape[:2]))
+            if shrink < 1.0:
+                size = (max(1, round(image.shape[1] * shrink)), max(1, round(image.shape[0] * shrink)))
+                image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+            scale = intrinsics.width / image.shape[1]
         found, desc = self._sift.detectAndCompute(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY), None)
         # OpenCV's sub-pixel positions put pixel centres at integers, as XFeat's: `pixels` adds 0.5.
         if desc is None:
             points, desc = np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
         else:
             points = np.array([k.pt for k in found], np.float32).reshape(-1, 2)
+            points = (points + 0.5) * scale - 0.5  # pixel centres at integers in both images
             desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))  # RootSIFT: unit L2 norm
         return torch.from_numpy(points), torch.from_numpy(desc.astype(np.float32))
 
@@ -174,7 +189,7 @@ def relative_pose(
     return make_pose(np.asarray(pose.R), np.asarray(pose.t)), np.asarray(info["inliers"], dtype=bool), i1, i2
 
 
-def keypoint_tracks(
+def verified_matches(
     images: EncodedImages,
     matcher: KeypointMatcher,
     pairs,
@@ -183,17 +198,15 @@ def keypoint_tracks(
     focal_scale: float | None = None,
     label: str | None = None,
     max_iterations: int = 100000,
-):
-    """Verified matches of image pairs joined into tracks: (track id (M,), image index (M,), pixel (M, 2)), or None.
+) -> dict[tuple[int, int], np.ndarray]:
+    """The geometrically verified matches of image pairs: {(first, second): keypoint indices (M, 2)}.
 
     A pair's mutual-nearest-neighbour matches are verified by RANSAC: a calibrated relative pose
     with the images' focal lengths times `focal_scale`, or (focal_scale None: the focal is what
     is being estimated) a fundamental matrix. A pair with fewer than `min_inliers` verified
-    matches adds none. Tracks are connected components of the matches; a track that sees one
-    image twice joined two different points and is dropped.
+    matches is left out.
     """
-    offsets, counts = {}, 0
-    edges = []
+    verified = {}
     ransac = {"max_epipolar_error": max_error_px, "max_iterations": max_iterations}
     with progress_bar(disable=label is None) as bar:
         task = bar.add_task(label or "", total=len(pairs), info="")
@@ -214,13 +227,26 @@ def keypoint_tracks(
                 if got is None:
                     continue
                 _, inl, i1, i2 = got
-            if inl.sum() < min_inliers:
-                continue
-            for index in (first, second):
-                if index not in offsets:
-                    offsets[index] = counts
-                    counts += len(matcher.keypoints(images, index)[0])
-            edges.append(np.stack([offsets[first] + i1[inl], offsets[second] + i2[inl]], axis=1))
+            if inl.sum() >= min_inliers:
+                verified[(int(first), int(second))] = np.stack([i1[inl], i2[inl]], axis=1)
+    return verified
+
+
+def tracks_from_matches(images: EncodedImages, matcher: KeypointMatcher, matches: dict):
+    """Pairwise keypoint matches ({(first, second): indices (M, 2)}) joined into tracks:
+    (track id (M,), image index (M,), pixel (M, 2)), or None without matches.
+
+    Tracks are connected components of the matches; a track that sees one image twice joined two
+    different points and is dropped.
+    """
+    offsets, counts = {}, 0
+    edges = []
+    for (first, second), pair in matches.items():
+        for index in (first, second):
+            if index not in offsets:
+                offsets[index] = counts
+                counts += len(matcher.keypoints(images, index)[0])
+        edges.append(np.stack([offsets[first] + pair[:, 0], offsets[second] + pair[:, 1]], axis=1))
     if not edges:
         return None
     edges = np.concatenate(edges)
@@ -243,3 +269,18 @@ def keypoint_tracks(
         uv[sel] = matcher.pixels(images, index, nodes[sel] - start)
     _, track = np.unique(track, return_inverse=True)
     return track, image, uv
+
+
+def keypoint_tracks(
+    images: EncodedImages,
+    matcher: KeypointMatcher,
+    pairs,
+    min_inliers: int,
+    max_error_px: float,
+    focal_scale: float | None = None,
+    label: str | None = None,
+    max_iterations: int = 100000,
+):
+    """`tracks_from_matches` of the `verified_matches` of `pairs`: (track id, image index, pixel), or None."""
+    matches = verified_matches(images, matcher, pairs, min_inliers, max_error_px, focal_scale, label, max_iterations)
+    return tracks_from_matches(images, matcher, matches)
