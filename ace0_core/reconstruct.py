@@ -88,6 +88,8 @@ class _Run:
     seconds: dict[str, float] = field(default_factory=dict)
 
     graph: ViewGraph | None = None
+    extra_points: tuple[np.ndarray, np.ndarray] | None = None
+    """Points (P, 3) and colours (P, 3) uint8 the extension triangulated, for the point cloud."""
 
     def timed(self, stage: str, start: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
@@ -408,12 +410,14 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         ExtendStats(
             int(joined.sum()),
             kept,
-            extended.points,
+            len(extended.points),
             time.perf_counter() - start,
             focal_scale * extended.focal_scale,
         )
     )
     run.timed("extend", start)
+    if joined.any():
+        run.extra_points = (extended.points, extended.colors)
     return focal_scale * extended.focal_scale, reliable | joined
 
 
@@ -454,6 +458,8 @@ def _export(
     points, colors = scene_point_cloud(
         head, run.encoded, cloud_images, head_poses, head_focal_scale, min_texture=engine.registration.min_cell_texture
     )
+    if run.extra_points is not None:  # the part of the scene only the extension's images see
+        points, colors = np.concatenate([points, run.extra_points[0]]), np.concatenate([colors, run.extra_points[1]])
     rec = Reconstruction(
         names=collection.names,
         paths=list(collection.paths),

@@ -1,5 +1,6 @@
 """ACE0 from unposed images on a synthetic scene: accuracy, outputs, resume, bad input."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -324,3 +325,26 @@ def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_large
     reported = [name for part in parts for name in part]
     # The other world is reported (as one part, or a few where its own views link weakly), never the model's.
     assert parts and all(name.startswith("b_") for name in reported) and len(reported) >= 4
+
+
+def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene, tmp_path):
+    """12 views around the whole room, neighbours about 30 deg apart, names shuffled: no seed model
+    registers another view, so the loop keeps a two-view seed and COLMAP's incremental registration
+    (the extension) poses the rest."""
+    scene, folder = synthetic_scene(
+        12, 320, 240, name="wide_orbit", trajectory="orbit", seed=1, arc_deg=360, shuffle=True
+    )
+    axes = scene.c2w[np.argsort(scene.trajectory_index), :3, 2]
+    apart = np.degrees(np.arccos(np.clip(np.sum(axes * np.roll(axes, -1, axis=0), axis=1), -1, 1)))
+    assert apart.min() > 20  # wide baselines indeed: every view is over 20 deg from its neighbours
+    rec = run_reconstruction(folder / "images", tmp_path / "out", QUICK)
+    assert rec.registered.all()
+    metrics = evaluate_poses(dict(zip(rec.names, rec.poses)), dict(zip(scene.names, scene.c2w)))
+    assert metrics.share_5deg_5pct >= 0.9 and metrics.median_rotation_deg < 1.0, metrics.summary()
+    extension = [
+        r for r in json.loads((tmp_path / "out" / "stats.json").read_text())["rounds"] if r["round"] == "extend"
+    ]
+    assert extension and extension[0]["joined"] >= 6
+
+    with pytest.raises(Ace0Error, match="no seed image could be initialised"):
+        run_reconstruction(folder / "images", tmp_path / "without", dataclasses.replace(QUICK, extend=False))

@@ -68,8 +68,10 @@ class ExtendResult:
     """(N,) bool, images that were not posed before and joined."""
     focal_scale: float
     """Factor on the given focal length, as COLMAP's adjustment refined it."""
-    points: int
-    """3D points of COLMAP's model."""
+    points: np.ndarray
+    """(P, 3) COLMAP's triangulated points, in ACE0's frame."""
+    colors: np.ndarray
+    """(P, 3) uint8, their colours."""
     message: str
 
 
@@ -93,7 +95,9 @@ def extend_reconstruction(
     c2w = np.asarray(c2w, dtype=np.float64)
     posed = np.asarray(posed, bool)
     n = len(c2w)
-    unchanged = lambda why: ExtendResult(c2w.copy(), posed.copy(), np.zeros(n, bool), 1.0, 0, why)
+    unchanged = lambda why: ExtendResult(
+        c2w.copy(), posed.copy(), np.zeros(n, bool), 1.0, np.zeros((0, 3)), np.zeros((0, 3), np.uint8), why
+    )
     if posed.sum() < 2:
         return unchanged(f"extension skipped: {int(posed.sum())} posed images, it needs 2")
     if posed.all():
@@ -106,6 +110,8 @@ def extend_reconstruction(
         database = tmp / "database.db"
         _features_and_matches(database, folder, names, camera, None if n <= config.exhaustive_up_to else pairs, config)
         grown = _continue(database, names, c2w, posed, config, refine_focal, keep_posed)
+        if grown is not None:
+            grown.extract_colors_for_all_images(str(folder))
     if grown is None:
         return unchanged("extension skipped: the posed images triangulate no point from COLMAP's matches")
     index = {name: i for i, name in enumerate(names)}
@@ -132,7 +138,10 @@ def extend_reconstruction(
         f"{int((~posed).sum())} images without a pose joined; {len(kept)} of {int(posed.sum())} posed images "
         f"kept, {grown.num_points3D()} points, focal x{factor:.4f}"
     )
-    return ExtendResult(poses, registered, joined, factor, grown.num_points3D(), message)
+    points = grown.points3D.values()
+    xyz = sim.apply_to_points(np.array([p.xyz for p in points]).reshape(-1, 3))
+    rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
+    return ExtendResult(poses, registered, joined, factor, xyz, rgb, message)
 
 
 def _linked_images(folder: Path, paths) -> tuple[Path, list[str]]:

@@ -1,0 +1,58 @@
+"""The extension of a reconstruction by COLMAP's incremental registration, on a synthetic orbit."""
+
+import numpy as np
+import pytest
+
+from ace0_core.common.evaluation import evaluate_poses
+from ace0_core.common.geometry import camera_centers
+from ace0_core.sfm.colmap_extend import extend_reconstruction
+
+
+@pytest.fixture(scope="module")
+def orbit(synthetic_scene):
+    """12 views around the whole room (neighbours about 30 deg apart), names shuffled."""
+    return synthetic_scene(12, 320, 240, name="wide_orbit", trajectory="orbit", seed=1, arc_deg=360, shuffle=True)
+
+
+def _neighbours_on_the_path(scene, count):
+    """`count` images next to each other along the orbit: the only part that is posed."""
+    return np.isin(scene.trajectory_index, np.arange(count))
+
+
+def test_the_images_around_a_posed_pair_join_at_their_true_poses(orbit):
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 2)
+    start = np.where(posed[:, None, None], scene.c2w, np.eye(4))
+    paths = [folder / "images" / name for name in scene.names]
+    result = extend_reconstruction(paths, start, posed, scene.intrinsics)
+    assert result.joined.sum() == (~posed).sum() and result.registered.all(), result.message
+    assert not (result.joined & posed).any()
+    # The posed pair fixes the frame: the joined poses are in it, up to the pair's similarity.
+    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
+    assert metrics.median_rotation_deg < 0.5 and metrics.share_5deg_5pct == 1.0, metrics.summary()
+    baseline = np.linalg.norm(np.diff(camera_centers(scene.c2w[posed]), axis=0))
+    error = np.linalg.norm(camera_centers(result.poses) - camera_centers(scene.c2w), axis=1)
+    assert np.median(error) < 0.1 * baseline  # directly in the given frame, no alignment
+    assert 0.97 < result.focal_scale < 1.03
+    # COLMAP's points, in the same frame: inside the room.
+    margin = 0.02 * np.ptp(scene.bounds, axis=0)
+    inside = np.all((result.points > scene.bounds[0] - margin) & (result.points < scene.bounds[1] + margin), axis=1)
+    assert len(result.points) > 300 and inside.mean() > 0.95 and result.colors.shape == result.points.shape
+
+
+def test_kept_poses_stay_exactly_where_they_were(orbit):
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 4)
+    paths = [folder / "images" / name for name in scene.names]
+    result = extend_reconstruction(paths, scene.c2w, posed, scene.intrinsics, keep_posed=True)
+    assert result.joined.sum() >= 6, result.message
+    np.testing.assert_allclose(result.poses[posed], scene.c2w[posed], atol=1e-9)
+
+
+def test_too_few_posed_images_leave_everything_as_it_was(orbit):
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 1)
+    paths = [folder / "images" / name for name in scene.names]
+    result = extend_reconstruction(paths, scene.c2w, posed, scene.intrinsics)
+    assert not result.joined.any() and "needs 2" in result.message
+    np.testing.assert_array_equal(result.poses, scene.c2w)
