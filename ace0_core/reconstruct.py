@@ -428,7 +428,8 @@ def _extension_pairs(images: EncodedImages, registered: np.ndarray, count: int =
     sims = images.similarity()
     pairs, touched = set(), set()
     for u in np.flatnonzero(~registered):
-        for v in np.argsort(-sims[u], kind="stable")[1 : count + 1]:
+        order = np.argsort(-sims[u], kind="stable")
+        for v in order[order != u][:count]:
             pairs.add((int(min(u, v)), int(max(u, v))))
             if registered[v]:
                 touched.add(int(v))

@@ -56,3 +56,23 @@ def test_too_few_posed_images_leave_everything_as_it_was(orbit):
     result = extend_reconstruction(paths, scene.c2w, posed, scene.intrinsics)
     assert not result.joined.any() and "needs 2" in result.message
     np.testing.assert_array_equal(result.poses, scene.c2w)
+
+
+def test_a_large_collection_matches_only_around_the_images_without_a_pose():
+    from ace0_core.reconstruct import _extension_pairs
+
+    class Similar:  # images on a line: the nearer, the more similar
+        def similarity(self):
+            x = np.arange(200.0)
+            return -np.abs(x[:, None] - x[None])
+
+    registered = np.ones(200, bool)
+    registered[[50, 150]] = False
+    pairs = _extension_pairs(Similar(), registered, count=4, posed_count=2)
+    with_unposed = {p for p in pairs if 50 in p or 150 in p}
+    assert with_unposed == {(48, 50), (49, 50), (50, 51), (50, 52), (148, 150), (149, 150), (150, 151), (150, 152)}
+    touched = {i for p in with_unposed for i in p} - {50, 150}
+    posed_pairs = set(pairs) - with_unposed
+    assert {i for p in posed_pairs for i in p} <= touched  # nothing far from the unposed images is matched
+    assert all(sum(i in p for p in posed_pairs) >= 1 for i in touched)
+    assert len(pairs) < 30
