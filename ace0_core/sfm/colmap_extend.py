@@ -39,6 +39,9 @@ import pycolmap
 from ace0_core.common.console import CONSOLE
 from ace0_core.common.geometry import Intrinsics, fit_similarity, invert_pose
 
+SEED = 0
+"""COLMAP's random seed (its RANSACs), so that a rerun gives the same model."""
+
 
 @dataclass(frozen=True)
 class ExtendConfig:
@@ -56,6 +59,15 @@ class ExtendConfig:
     """PnP RANSAC threshold in pixels of the original images (COLMAP's `abs_pose_max_error`)."""
     exhaustive_up_to: int = 60
     """Collections of at most this many images match every pair; larger ones the pairs given."""
+    check_min_inliers: int = 50
+    """A pair of posed images with this many verified matches checks their relative rotation."""
+    check_max_deg: float = 3.0
+    """Posed images whose relative rotation is further than this from their pair's two-view geometry
+    disagree; only the largest group of posed images that agree with each other anchors COLMAP's loop."""
+    check_max_translation_deg: float = 30.0
+    """... or whose direction from one camera to the other is further than this from it (where the pair
+    has a baseline: COLMAP's geometry is an essential or fundamental matrix, not a homography)."""
+    """Collections of at most this many images match every pair; larger ones the pairs given."""
 
 
 @dataclass
@@ -66,6 +78,8 @@ class ExtendResult:
     """(N,) bool, images posed after the growth (the given ones it kept, and those that joined)."""
     joined: np.ndarray
     """(N,) bool, images that were not posed before and joined."""
+    reposed: np.ndarray
+    """(N,) bool, posed images outside the agreeing group that COLMAP's loop posed anew."""
     focal_scale: float
     """Factor on the given focal length, as COLMAP's adjustment refined it."""
     points: np.ndarray
@@ -96,7 +110,14 @@ def extend_reconstruction(
     posed = np.asarray(posed, bool)
     n = len(c2w)
     unchanged = lambda why: ExtendResult(
-        c2w.copy(), posed.copy(), np.zeros(n, bool), 1.0, np.zeros((0, 3)), np.zeros((0, 3), np.uint8), why
+        c2w.copy(),
+        posed.copy(),
+        np.zeros(n, bool),
+        np.zeros(n, bool),
+        1.0,
+        np.zeros((0, 3)),
+        np.zeros((0, 3), np.uint8),
+        why,
     )
     if posed.sum() < 2:
         return unchanged(f"extension skipped: {int(posed.sum())} posed images, it needs 2")
@@ -106,10 +127,16 @@ def extend_reconstruction(
         raise ValueError("a collection this large needs the pairs to match")
     with tempfile.TemporaryDirectory(prefix="ace0-extend-") as tmp, quiet_colmap():
         tmp = Path(tmp)
-        folder, names = _linked_images(tmp / "images", paths)
+        pairs = None if n <= config.exhaustive_up_to else pairs
+        used = ~posed  # the images COLMAP sees: every one, or those of the pairs and the unposed
+        used[np.ravel(pairs).astype(np.int64) if pairs is not None else slice(None)] = True
+        folder, names = _linked_images(tmp / "images", paths, used)
         database = tmp / "database.db"
-        _features_and_matches(database, folder, names, camera, None if n <= config.exhaustive_up_to else pairs, config)
-        grown = _continue(database, names, c2w, posed, config, refine_focal, keep_posed)
+        _features_and_matches(database, folder, [names[i] for i in np.flatnonzero(used)], camera, pairs, config)
+        anchors = posed & used
+        if not keep_posed:
+            anchors = _agreeing_group(database, names, c2w, anchors, config)
+        grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
         if grown is not None:
             grown.extract_colors_for_all_images(str(folder))
     if grown is None:
@@ -119,7 +146,7 @@ def extend_reconstruction(
     for image in grown.images.values():
         if image.has_pose:
             out_w2c[index[image.name]] = np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]])
-    kept = np.array([i for i in np.flatnonzero(posed) if i in out_w2c])
+    kept = np.array([i for i in np.flatnonzero(anchors) if i in out_w2c])
     if len(kept) < 2:
         return unchanged(f"extension: COLMAP's model kept {len(kept)} of the posed images, too few to map it back")
     new = np.tile(np.eye(4), (n, 1, 1))
@@ -132,27 +159,35 @@ def extend_reconstruction(
     poses = c2w.copy()
     poses[registered] = sim.apply_to_poses(new[registered])
     joined = registered & ~posed
+    reposed = registered & posed & ~anchors
     factor = float(next(iter(grown.cameras.values())).params[0] / camera.fx)
     message = (
         f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
         f"{int((~posed).sum())} images without a pose joined; {len(kept)} of {int(posed.sum())} posed images "
         f"kept, {grown.num_points3D()} points, focal x{factor:.4f}"
+        + (
+            f"; {int((posed & ~anchors).sum())} posed images disagreed with the two-view geometry of their pairs, "
+            f"{int(reposed.sum())} of them posed anew"
+            if (posed & ~anchors).any()
+            else ""
+        )
     )
     points = grown.points3D.values()
     xyz = sim.apply_to_points(np.array([p.xyz for p in points]).reshape(-1, 3))
     rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
-    return ExtendResult(poses, registered, joined, factor, xyz, rgb, message)
+    return ExtendResult(poses, registered, joined, reposed, factor, xyz, rgb, message)
 
 
-def _linked_images(folder: Path, paths) -> tuple[Path, list[str]]:
-    """One folder of links to the images (they may live in several), named by index: (folder, names)."""
+def _linked_images(folder: Path, paths, used: np.ndarray) -> tuple[Path, list[str]]:
+    """One folder of links to the `used` images (they may live in several folders), named by index:
+    (folder, the name of every image)."""
     folder.mkdir()
     names = []
     for i, path in enumerate(paths):
         path = Path(path).resolve()
-        name = f"{i:06d}{path.suffix.lower()}"
-        os.symlink(path, folder / name)
-        names.append(name)
+        names.append(f"{i:06d}{path.suffix.lower()}")
+        if used[i]:
+            os.symlink(path, folder / names[-1])
     return folder, names
 
 
@@ -174,14 +209,77 @@ def _features_and_matches(database: Path, folder: Path, names, camera: Intrinsic
         reader_options=reader,
         extraction_options=extraction,
     )
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.compute_relative_pose = True  # the rotations `_agreeing_group` checks ACE0's poses against
+    verification.ransac.random_seed = SEED
     if pairs is None:
-        pycolmap.match_exhaustive(database)
+        pycolmap.match_exhaustive(database, verification_options=verification)
         return
     listing = database.parent / "pairs.txt"
     listing.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in pairs))
     pairing = pycolmap.ImportedPairingOptions()
     pairing.match_list_path = listing
-    pycolmap.match_image_pairs(database, pairing_options=pairing)
+    pycolmap.match_image_pairs(database, pairing_options=pairing, verification_options=verification)
+
+
+def _agreeing_group(database: Path, names, c2w: np.ndarray, posed: np.ndarray, config: ExtendConfig) -> np.ndarray:
+    """(N,) bool: the largest group of posed images linked by pairs whose relative pose agrees with
+    COLMAP's two-view geometry of their matches (rotation and direction of motion): the anchors of
+    COLMAP's loop. A posed image outside it (it disagrees, or no pair of it can be checked) is posed
+    again by the loop where its matches allow, else keeps its pose. No pair to check: all anchor."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    index = {name: i for i, name in enumerate(names)}
+    db = pycolmap.Database.open(database)
+    try:
+        ids = {image.image_id: index[image.name] for image in db.read_all_images()}
+        pair_ids, geometries = db.read_two_view_geometries()
+    finally:
+        db.close()
+    w2c = invert_pose(c2w)
+    agree = []
+    for pair_id, geometry in zip(pair_ids, geometries):
+        first, second = (ids[int(i)] for i in pycolmap.pair_id_to_image_pair(pair_id))
+        if not (posed[first] and posed[second]) or len(geometry.inlier_matches) < config.check_min_inliers:
+            continue
+        if int(geometry.config) not in _WITH_ROTATION or geometry.cam2_from_cam1 is None:
+            continue
+        ours = w2c[second, :3, :3] @ w2c[first, :3, :3].T
+        theirs = geometry.cam2_from_cam1.rotation.matrix()
+        angle = np.degrees(np.arccos(np.clip((np.trace(ours.T @ theirs) - 1) / 2, -1.0, 1.0)))
+        rel = (
+            w2c[second, :3, 3] - ours @ w2c[first, :3, 3]
+        )  # our second camera's centre direction, in the first's frame
+        direction = np.asarray(geometry.cam2_from_cam1.translation)
+        cosine = rel @ direction / (np.linalg.norm(rel) * np.linalg.norm(direction) + 1e-12)
+        moved = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+        if int(geometry.config) in _WITH_TRANSLATION and moved > config.check_max_translation_deg:
+            continue
+        if angle <= config.check_max_deg:
+            agree.append((first, second))
+    n = len(c2w)
+    if not agree:
+        return posed.copy()  # nothing to check against: the poses stand as given
+    edges = np.array(agree)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, component = connected_components(graph, directed=False)
+    linked = np.zeros(n, bool)
+    linked[edges.ravel()] = True
+    largest = np.bincount(component[linked]).argmax()
+    return posed & linked & (component == largest)
+
+
+_WITH_ROTATION = {
+    int(getattr(pycolmap.TwoViewGeometryConfiguration, kind))
+    for kind in ("CALIBRATED", "UNCALIBRATED", "PLANAR_OR_PANORAMIC", "PLANAR", "PANORAMIC")
+}
+"""Two-view geometries whose relative pose COLMAP estimates (the database stores their kind as an int)."""
+_WITH_TRANSLATION = {
+    int(pycolmap.TwoViewGeometryConfiguration.CALIBRATED),
+    int(pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED),
+}
+"""... and those whose translation direction is fixed by a baseline."""
 
 
 def _continue(
@@ -256,6 +354,7 @@ def _continue(
 
 def _options(config: ExtendConfig, refine_focal: bool, keep_posed: bool) -> pycolmap.IncrementalPipelineOptions:
     options = pycolmap.IncrementalPipelineOptions()
+    options.random_seed = SEED
     options.fix_existing_frames = keep_posed
     options.min_num_matches = config.min_num_matches
     options.ba_refine_focal_length = refine_focal
