@@ -405,11 +405,12 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     state.poses = extended.poses
     state.registered |= joined
     state.joined_round[joined] = state.round + 3
-    kept = int((extended.registered & ~joined).sum())
+    kept = int((extended.registered & ~joined & ~extended.reposed).sum())
     state.stats.append(
         ExtendStats(
             int(joined.sum()),
             kept,
+            int(extended.reposed.sum()),
             len(extended.points),
             time.perf_counter() - start,
             focal_scale * extended.focal_scale,

@@ -84,7 +84,9 @@ class ExtendStats:
     joined: int
     """Images without a pose that joined."""
     kept: int
-    """Images posed before that COLMAP's model kept."""
+    """Images posed before that anchored COLMAP's loop and stayed in its model."""
+    reposed: int
+    """Posed images that disagreed with the two-view geometries and COLMAP's loop posed anew."""
     points: int
     seconds: float
     focal_scale: float

@@ -76,3 +76,30 @@ def test_a_large_collection_matches_only_around_the_images_without_a_pose():
     assert {i for p in posed_pairs for i in p} <= touched  # nothing far from the unposed images is matched
     assert all(sum(i in p for p in posed_pairs) >= 1 for i in touched)
     assert len(pairs) < 30
+
+
+def test_a_misplaced_group_of_posed_images_is_posed_anew(orbit):
+    """Three neighbouring views posed 10 deg and half a baseline off, as a group (consistent with each
+    other): their relative poses to the rest disagree with the two-view geometries, so they do not
+    anchor COLMAP's loop, which poses them again at their true poses."""
+    from scipy.spatial.transform import Rotation
+
+    from ace0_core.common.geometry import Similarity
+
+    scene, folder = orbit
+    wrong = np.isin(scene.trajectory_index, [5, 6, 7])
+    unposed = np.isin(scene.trajectory_index, [10])
+    centres = camera_centers(scene.c2w[wrong])
+    offset = Similarity(
+        1.0, Rotation.from_euler("y", 10, degrees=True).as_matrix(), np.zeros(3)
+    )  # about the group's own centre, then shifted
+    moved = offset.apply_to_poses(scene.c2w[wrong])
+    moved[:, :3, 3] += centres.mean(0) - offset.apply_to_points(centres.mean(0)) + np.array([0.3, 0.0, 0.0])
+    start = scene.c2w.copy()
+    start[wrong] = moved
+    paths = [folder / "images" / name for name in scene.names]
+    result = extend_reconstruction(paths, start, ~unposed, scene.intrinsics)
+    assert result.reposed[wrong].all() and not result.reposed[~wrong].any(), result.message
+    assert result.joined[unposed].all()
+    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
+    assert max(metrics.per_frame[name][0] for name in np.array(scene.names)[wrong]) < 1.0, metrics.summary()
