@@ -394,7 +394,7 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         return focal_scale, reliable
     camera = collection.intrinsics(0).with_focal_scale(focal_scale)
     config = ExtendConfig()
-    pairs = None if n <= config.exhaustive_up_to else _extension_pairs(run.encoded, state.registered)
+    pairs = _extension_pairs(run.encoded, state.registered)
     anchored = state.anchored is not None and bool(np.asarray(state.anchored).any())
     CONSOLE.print(f"extension: {int((~state.registered).sum())} images without a pose; COLMAP's SIFT and matching")
     extended = extend_reconstruction(
@@ -423,9 +423,10 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
 
 
 def _extension_pairs(images: EncodedImages, registered: np.ndarray, count: int = 20, posed_count: int = 5):
-    """Image pairs for the extension of a large collection: each image without a pose with its `count`
-    most similar images, and each posed one of those with its `posed_count` most similar posed ones
-    among them (which triangulate the points the unposed images are posed on)."""
+    """Image pairs for the extension: each image without a pose with its `count` most similar images,
+    and each posed one of those with its `posed_count` most similar posed ones among them (which
+    triangulate the points the unposed images are posed on). A few images left out of a large
+    collection cost a few hundred pairs, not every pair."""
     sims = images.similarity()
     pairs, touched = set(), set()
     for u in np.flatnonzero(~registered):

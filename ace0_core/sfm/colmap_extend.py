@@ -8,9 +8,9 @@ PnP, the points it newly sees are triangulated, and the next image can join thro
 
 This module hands that job to COLMAP through pycolmap, in a temporary folder:
 
-1. COLMAP's SIFT features of the images, and its matching with geometric verification, over
-   every pair of a small collection or over the pairs given (retrieval neighbours of the images
-   without a pose), into a COLMAP database with ACE0's camera,
+1. COLMAP's SIFT features of the images, and its matching with geometric verification, over the
+   pairs given (retrieval neighbours of the images without a pose), into a COLMAP database with
+   ACE0's camera,
 2. a reconstruction of ACE0's posed images at their poses, whose points COLMAP's triangulator
    builds from the matches,
 3. COLMAP's incremental loop continuing it (as its mapper does): register the next best image
@@ -57,11 +57,9 @@ class ExtendConfig:
     """An image joins by PnP with at least this many inliers (COLMAP's `abs_pose_min_num_inliers`)."""
     resection_px: float = 12.0
     """PnP RANSAC threshold in pixels of the original images (COLMAP's `abs_pose_max_error`)."""
-    exhaustive_up_to: int = 60
-    """Collections of at most this many images match every pair; larger ones the pairs given."""
     check_min_inliers: int = 50
     """A pair of posed images with this many verified matches checks their relative rotation."""
-    check_max_deg: float = 3.0
+    check_max_deg: float = 5.0
     """Posed images whose relative rotation is further than this from their pair's two-view geometry
     disagree; only the largest group of posed images that agree with each other anchors COLMAP's loop."""
     check_max_translation_deg: float = 30.0
@@ -102,8 +100,8 @@ def extend_reconstruction(
     """Register the images that are not `posed` by continuing the reconstruction with COLMAP.
 
     paths: (N,) image files; c2w: (N, 4, 4) camera-to-world; posed: (N,) bool; camera: the shared
-    pinhole camera at the images' original resolution; pairs: image index pairs to match when the
-    collection is larger than `config.exhaustive_up_to` (None: every pair); keep_posed: the posed
+    pinhole camera at the images' original resolution; pairs: the image index pairs to match (None:
+    every pair); keep_posed: the posed
     images stay where they are (anchors of `--init-from`), else COLMAP's adjustment refines them too.
     """
     c2w = np.asarray(c2w, dtype=np.float64)
@@ -123,11 +121,8 @@ def extend_reconstruction(
         return unchanged(f"extension skipped: {int(posed.sum())} posed images, it needs 2")
     if posed.all():
         return unchanged("extension: every image is posed")
-    if n > config.exhaustive_up_to and pairs is None:
-        raise ValueError("a collection this large needs the pairs to match")
     with tempfile.TemporaryDirectory(prefix="ace0-extend-") as tmp, quiet_colmap():
         tmp = Path(tmp)
-        pairs = None if n <= config.exhaustive_up_to else pairs
         used = ~posed  # the images COLMAP sees: every one, or those of the pairs and the unposed
         used[np.ravel(pairs).astype(np.int64) if pairs is not None else slice(None)] = True
         folder, names = _linked_images(tmp / "images", paths, used)
