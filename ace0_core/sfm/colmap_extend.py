@@ -127,7 +127,7 @@ def extend_reconstruction(
         used[np.ravel(pairs).astype(np.int64) if pairs is not None else slice(None)] = True
         folder, names = _linked_images(tmp / "images", paths, used)
         database = tmp / "database.db"
-        _features_and_matches(database, folder, [names[i] for i in np.flatnonzero(used)], camera, pairs, config)
+        _features_and_matches(database, folder, names, used, camera, pairs, config)
         anchors = posed & used
         if not keep_posed:
             anchors = _agreeing_group(database, names, c2w, anchors, config)
@@ -186,8 +186,11 @@ def _linked_images(folder: Path, paths, used: np.ndarray) -> tuple[Path, list[st
     return folder, names
 
 
-def _features_and_matches(database: Path, folder: Path, names, camera: Intrinsics, pairs, config: ExtendConfig) -> None:
-    """COLMAP's SIFT into `database` with ACE0's camera, then its matching and verification of every pair or of `pairs`."""
+def _features_and_matches(
+    database: Path, folder: Path, names, used: np.ndarray, camera: Intrinsics, pairs, config: ExtendConfig
+) -> None:
+    """COLMAP's SIFT of the `used` images into `database` with ACE0's camera, then its matching and
+    verification of every pair or of `pairs` (indices into `names`)."""
     reader = pycolmap.ImageReaderOptions()
     simple = abs(camera.fx - camera.fy) <= 1e-9 * camera.fx
     reader.camera_model = "SIMPLE_PINHOLE" if simple else "PINHOLE"
@@ -199,7 +202,7 @@ def _features_and_matches(database: Path, folder: Path, names, camera: Intrinsic
     pycolmap.extract_features(
         database,
         folder,
-        image_names=names,
+        image_names=[names[i] for i in np.flatnonzero(used)],
         camera_mode=pycolmap.CameraMode.SINGLE,
         reader_options=reader,
         extraction_options=extraction,

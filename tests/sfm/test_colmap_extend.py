@@ -103,3 +103,20 @@ def test_a_misplaced_group_of_posed_images_is_posed_anew(orbit):
     assert result.joined[unposed].all()
     metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
     assert max(metrics.per_frame[name][0] for name in np.array(scene.names)[wrong]) < 1.0, metrics.summary()
+
+
+def test_only_the_images_of_the_pairs_are_matched(orbit):
+    """Pairs given (as for a large collection): images in none of them are not looked at and keep their pose."""
+    scene, folder = orbit
+    step = scene.trajectory_index
+    index = {int(s): i for i, s in enumerate(step)}
+    posed = ~np.isin(step, [3])
+    pairs = sorted({tuple(sorted((index[a], index[b]))) for a, b in [(3, 2), (3, 4), (2, 4), (1, 2), (4, 5), (1, 5)]})
+    start = np.where(posed[:, None, None], scene.c2w, np.eye(4))
+    paths = [folder / "images" / name for name in scene.names]
+    result = extend_reconstruction(paths, start, posed, scene.intrinsics, pairs=pairs)
+    assert result.joined[index[3]] and result.joined.sum() == 1, result.message
+    far = ~np.isin(step, [1, 2, 3, 4, 5])
+    np.testing.assert_array_equal(result.poses[far], scene.c2w[far])
+    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
+    assert metrics.per_frame[scene.names[index[3]]][0] < 1.0
