@@ -171,4 +171,3 @@ def test_an_image_of_another_scene_does_not_join(orbit, tmp_path):
     print(result.message)
     assert not result.resected.any() and result.polished[: len(scene)].all()
     assert np.array_equal(result.poses[-1], np.eye(4))
-
