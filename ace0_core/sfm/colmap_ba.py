@@ -40,16 +40,19 @@ def colmap_bundle_adjust(
     w2c: (N, 4, 4) world-to-camera of every image; points: (P, 3); observations: track (M,),
     image (M,), pixel uv (M, 2); camera: (fx, fy, cx, cy, width, height) shared by every image;
     free: image indices whose pose is refined (every other observing image stays fixed).
-    -> (w2c (N, 4, 4), points (P, 3), focal factor). With fx == fy the camera is SIMPLE_PINHOLE (one
-    focal); otherwise PINHOLE, whose fx and fy COLMAP refines apart, and the factor is fx's.
+    -> (w2c (N, 4, 4), points (P, 3), factor on both focal lengths).
+
+    The camera is SIMPLE_PINHOLE with focal fx, and each observation's v is rescaled about cy by
+    fx / fy, which is exact: COLMAP then refines one factor on fx and fy together, as the polish
+    models it. (A PINHOLE camera would have COLMAP refine fx and fy apart: on llff_fern, whose
+    network-resolution fx and fy differ by 0.06% from rounding, fy moved 1.1% further than fx.)
     """
     fx, fy, cx, cy, width, height = camera
-    simple = abs(fx - fy) <= 1e-9 * fx
-    model = "SIMPLE_PINHOLE" if simple else "PINHOLE"
-    params = [fx, cx, cy] if simple else [fx, fy, cx, cy]
+    uv = np.asarray(uv, dtype=np.float64).copy()
+    uv[:, 1] = cy + (uv[:, 1] - cy) * (fx / fy)
     rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera.create_from_model_name(1, model, fx, int(width), int(height))
-    cam.params = np.asarray(params, dtype=np.float64)
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", fx, int(width), int(height))
+    cam.params = np.asarray([fx, cx, cy], dtype=np.float64)
     rec.add_camera_with_trivial_rig(cam)
 
     observing = np.unique(image)
@@ -60,7 +63,7 @@ def colmap_bundle_adjust(
     for k, (i, start, end) in enumerate(zip(observing, starts, ends)):
         rows = order[start:end]
         point2d_index[rows] = np.arange(len(rows))
-        img = pycolmap.Image(name=str(i), keypoints=uv[rows].astype(np.float64), camera_id=1, image_id=int(i) + 1)
+        img = pycolmap.Image(name=str(i), keypoints=uv[rows], camera_id=1, image_id=int(i) + 1)
         rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(np.asarray(w2c[i, :3, :4], dtype=np.float64)))
 
     by_track = np.argsort(track, kind="stable")

@@ -247,40 +247,7 @@ def _unchanged(c2w: np.ndarray, focal_scale: float, why: str) -> PolishResult:
     )
 
 
-OWN_SOLVER_FALLBACK_UP_TO = 200
-"""Where COLMAP's adjuster does not lower the reprojection error, our own dense solver tries the same
-problem, for up to this many images (its steps cost the cube of the images)."""
-
-
 def bundle_adjust(
-    c2w: np.ndarray,
-    intrinsics: np.ndarray,
-    track: np.ndarray,
-    image: np.ndarray,
-    uv: np.ndarray,
-    focal_scale: float = 1.0,
-    refine_focal: bool = True,
-    fixed=None,
-    config: PolishConfig = PolishConfig(),
-    quiet: bool = False,
-) -> PolishResult:
-    """`_bundle_adjust`; where COLMAP's adjuster does not lower the reprojection error (llff_fern, where
-    the focal must move by 10%), the own solver tries the same problem if it has few enough images."""
-    args = (c2w, intrinsics, track, image, uv, focal_scale, refine_focal, fixed)
-    result = _bundle_adjust(*args, config=config, quiet=quiet)
-    if (
-        config.solver == "colmap"
-        and not result.polished.any()
-        and "did not lower" in result.message
-        and len(np.unique(image)) <= OWN_SOLVER_FALLBACK_UP_TO
-    ):
-        retry = _bundle_adjust(*args, config=dataclasses.replace(config, solver="own"), quiet=quiet)
-        if retry.polished.any():
-            return dataclasses.replace(retry, message=retry.message + " (own solver: COLMAP's did not lower the error)")
-    return result
-
-
-def _bundle_adjust(
     c2w: np.ndarray,
     intrinsics: np.ndarray,
     track: np.ndarray,

@@ -1,5 +1,7 @@
 """Bundle-adjustment polish of the final poses on keypoint tracks (ace0_core.sfm.polish)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -61,27 +63,37 @@ def test_polish_undoes_a_smooth_distortion_of_the_poses_and_the_focal(orbit, sol
 
 
 @SOLVERS
-def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit, solver):
+@pytest.mark.parametrize(
+    "aspect, focal_start",
+    [(1.0, 1.04), (1.003, 0.91)],
+    ids=["square pixels", "fx != fy, focal 10% off"],
+)
+def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit, solver, aspect, focal_start):
+    """With fy = aspect * fx (images resized by slightly different factors per axis, as rounding
+    does) both solvers refine one factor on fx and fy together and recover the poses and focal."""
     scene, _ = orbit
+    camera = dataclasses.replace(scene.intrinsics, fy=scene.intrinsics.fx * aspect)
     rng = np.random.default_rng(0)
     track, image, uv = [], [], []
     points = np.concatenate(
         [scene.point_at(i, rng.integers(0, 320, 100), rng.integers(0, 240, 100)) for i in range(len(scene))]
     )
     for j in range(len(scene)):
-        pixels, depth = project(points, scene.c2w[j], scene.intrinsics)
+        pixels, depth = project(points, scene.c2w[j], camera)
         seen = np.flatnonzero((depth > 0) & (pixels >= 0).all(1) & (pixels < [320, 240]).all(1))
         track += list(seen)
         image += [j] * len(seen)
         uv.append(pixels[seen] + rng.normal(0, 0.3, (len(seen), 2)))
     _, track = np.unique(np.array(track), return_inverse=True)
-    intrinsics = np.tile(scene.intrinsics.vector, (len(scene), 1))
+    intrinsics = np.tile(camera.vector, (len(scene), 1))
     start = _distorted(scene, degrees=3.0, shift=0.04)
     result = bundle_adjust(
-        start, intrinsics, track, np.array(image), np.concatenate(uv), 1.04, config=PolishConfig(solver=solver)
+        start, intrinsics, track, np.array(image), np.concatenate(uv), focal_start, config=PolishConfig(solver=solver)
     )
     after = _metrics(result.poses, scene)
     print(result.message, "|", after.summary())
+    assert result.polished.all()
+    assert result.error_after_px < 0.5
     assert after.median_rotation_deg < 0.4 and after.median_centre_error < 0.015
     assert result.focal_scale == pytest.approx(1.0, abs=0.01)
 
