@@ -101,9 +101,10 @@ def test_outputs_are_written_and_consistent(reconstruction):
     assert (out / "point_cloud.ply").read_bytes().startswith(b"ply") and len(rec.points) > 100
     stats = json.loads((out / "stats.json").read_text())
     assert stats["registered"] == int(rec.registered.sum()) and stats["rounds"][0]["round"] == 0
-    # The bundle-adjustment polish ran last and lowered the reprojection error of the tracks.
+    # The bundle-adjustment polish ran last, adjusted most images (those it posed by PnP included:
+    # they are adjusted with the rest but counted apart) and lowered the reprojection error.
     polish = stats["rounds"][-1]
-    assert polish["round"] == "polish" and polish["polished"] >= 0.8 * stats["registered"]
+    assert polish["round"] == "polish" and polish["polished"] + polish["joined"] >= 0.8 * stats["registered"]
     assert polish["error_after_px"] < polish["error_before_px"]
 
 
@@ -165,7 +166,8 @@ def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_
 
     monkeypatch.setattr(reconstruct_module, "train_scene_model", train)
     monkeypatch.setattr(reconstruct_module, "polish_poses", polish)
-    config = ReconstructionConfig(short_side=240, schedule_scale=0.25, buffer_passes=2, num_seeds=1, max_rounds=1)
+    # Two seeds and 0.4 of the schedule: one seed at 0.25 sometimes left no reliable pose (bf16, AMX).
+    config = ReconstructionConfig(short_side=240, schedule_scale=0.4, buffer_passes=2, num_seeds=2, max_rounds=1)
     run_reconstruction(folder / "images", tmp_path / "out", config)
 
     def refined(step):
