@@ -166,7 +166,7 @@ def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_
 
     monkeypatch.setattr(reconstruct_module, "train_scene_model", train)
     monkeypatch.setattr(reconstruct_module, "polish_poses", polish)
-    # Two seeds and 0.4 of the schedule: one seed at 0.25 sometimes left no reliable pose (bf16, AMX).
+    # Two seeds and 0.4 of the schedule: one seed at 0.25 left no reliable pose in a full-suite run (bf16).
     config = ReconstructionConfig(short_side=240, schedule_scale=0.4, buffer_passes=2, num_seeds=2, max_rounds=1)
     run_reconstruction(folder / "images", tmp_path / "out", config)
 

@@ -44,8 +44,8 @@ def colmap_bundle_adjust(
 
     The camera is SIMPLE_PINHOLE with focal fx, and each observation's v is rescaled about cy by
     fx / fy, which is exact: COLMAP then refines one factor on fx and fy together, as the polish
-    models it. (A PINHOLE camera would have COLMAP refine fx and fy apart: on llff_fern, whose
-    network-resolution fx and fy differ by 0.06% from rounding, fy moved 1.1% further than fx.)
+    models it (a PINHOLE camera would have COLMAP refine fx and fy apart, though resizing leaves
+    them apart only by rounding).
     """
     fx, fy, cx, cy, width, height = camera
     uv = np.asarray(uv, dtype=np.float64).copy()
