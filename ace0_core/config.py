@@ -54,6 +54,8 @@ class ReconstructionConfig(ComputeOptions):
     """Images are resized so their shorter side has this many pixels for the network."""
     max_rounds: int = 50
     """Safety cap on mapping/registration rounds."""
+    min_new_share: Optional[float] = None
+    """End the loop after a round that registers fewer new images than this share of all images (default: the preset's, 0.05 for cpu, 0 for paper: only the paper's 1% growth rule)."""
     skip_corrupt: bool = False
     """Leave out unreadable images with a warning instead of stopping."""
     schedule_scale: float = 1.0

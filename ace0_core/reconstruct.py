@@ -265,7 +265,8 @@ def _grow(
             )
         )
         # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
-        state.loop_done = after == n or run.refine_only or after < before * 1.01
+        min_new = run.engine.min_new_share if config.min_new_share is None else config.min_new_share
+        state.loop_done = run.refine_only or loop_ends(before, after, n, min_new)
         state.save(run.output)
         CONSOLE.print(
             f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}, "
@@ -273,6 +274,12 @@ def _grow(
             + (f" ({matched} from keypoint matches)" if run.match else "")
         )
     run.timed("grow", start)
+
+
+def loop_ends(before: int, after: int, n: int, min_new_share: float = 0.0) -> bool:
+    """Whether the loop stops after a round that took the registered images of `n` from `before` to
+    `after`: all registered, under 1% growth (the paper), or fewer new than `min_new_share` of `n`."""
+    return after == n or after < before * 1.01 or after - before < min_new_share * n
 
 
 def _match_register(run: _Run, state: LoopState, head, mapped: np.ndarray, focal_scale: float) -> int:
@@ -303,15 +310,21 @@ def _refit(run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: M
         seed=config.seed + 1000,
     )
     scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
-    head = (
-        seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0))
-        if scratch
-        else copy.deepcopy(state.head)
-    )
-    result = _map(
-        state, run.encoded, buffers, config, refit_cfg, head, focal, "final refit" + ("" if scratch else " (warm)")
-    )
-    head = result.head.round_to_fp16()
+    last = state.stats[-1] if state.stats else None
+    if not scratch and isinstance(last, RoundStats) and last.registered == last.mapped and not run.init_frames:
+        # A warm refit would train the last round's head on the very images that round trained it on.
+        CONSOLE.print("final refit skipped: the last round added no image, its head was trained on all of them")
+        head, iterations, seconds = state.head.round_to_fp16(), 0, 0.0
+    else:
+        head = (
+            seeded_head(engine.head, config.seed + 1000, state.poses[state.registered, :3, 3].mean(0))
+            if scratch
+            else copy.deepcopy(state.head)
+        )
+        result = _map(
+            state, run.encoded, buffers, config, refit_cfg, head, focal, "final refit" + ("" if scratch else " (warm)")
+        )
+        head, iterations, seconds = result.head.round_to_fp16(), result.iterations, result.seconds
     reg_start = time.perf_counter()
     final, _ = _register(
         head,
@@ -335,8 +348,8 @@ def _refit(run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: M
         RefitStats(
             int(state.registered.sum()),
             int(reliable.sum()),
-            result.iterations,
-            result.seconds,
+            iterations,
+            seconds,
             focal().item(),
             time.perf_counter() - reg_start,
         )

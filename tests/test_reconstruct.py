@@ -16,7 +16,7 @@ from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.common.geometry import parse_pose_line
 from ace0_core.config import ReconstructionConfig
 from ace0_core.io.poses import read_transforms
-from ace0_core.reconstruct import run_reconstruction
+from ace0_core.reconstruct import loop_ends, run_reconstruction
 
 # Small and short: CI runs this on two CPU cores.
 QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6)
@@ -108,6 +108,26 @@ def test_outputs_are_written_and_consistent(reconstruction):
     assert polish["error_after_px"] < polish["error_before_px"]
 
 
+def test_the_loop_ends_by_the_papers_rule_or_the_presets_share():
+    assert loop_ends(10, 24, 24) and loop_ends(100, 100, 200) and loop_ends(200, 201, 300)
+    assert not loop_ends(100, 102, 300)
+    assert loop_ends(100, 102, 300, min_new_share=0.05) and not loop_ends(100, 115, 300, min_new_share=0.05)
+
+
+def test_the_rounds_end_as_the_preset_says_and_an_idle_warm_refit_is_skipped(reconstruction):
+    rec, _ = reconstruction
+    rounds = [r for r in rec.rounds if isinstance(r["round"], int) and r["round"] > 0]
+    n, share = len(rec.names), QUICK.engine.min_new_share
+    assert share > 0 and not QUICK.engine.refit_from_scratch
+    for r in rounds[:-1]:  # every round but the last grew enough to go on
+        assert not loop_ends(r["mapped"], r["registered"], n, share)
+    last = rounds[-1]
+    assert loop_ends(last["mapped"], last["registered"], n, share) or len(rounds) == QUICK.max_rounds
+    refit = next(r for r in rec.rounds if r["round"] == "refit")
+    # The warm refit maps only when the last round added images the head has not been trained on.
+    assert (refit["iterations"] > 0) == (last["registered"] > last["mapped"])
+
+
 def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, monkeypatch):
     _, folder = scene
     config = ReconstructionConfig(short_side=240, schedule_scale=0.4, buffer_passes=2, num_seeds=1, max_rounds=2)
@@ -181,14 +201,11 @@ def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_
 def test_a_run_killed_in_the_final_refit_resumes_with_the_refit(scene, tmp_path, monkeypatch):
     _, folder = scene
     config = ReconstructionConfig(short_side=240, schedule_scale=0.25, buffer_passes=2, num_seeds=1, max_rounds=8)
-    real_map = reconstruct_module._map
 
     def crash_in_refit(*args, **kwargs):
-        if args[-1].startswith("final refit"):
-            raise KeyboardInterrupt("simulated crash")
-        return real_map(*args, **kwargs)
+        raise KeyboardInterrupt("simulated crash")
 
-    monkeypatch.setattr(reconstruct_module, "_map", crash_in_refit)
+    monkeypatch.setattr(reconstruct_module, "_refit", crash_in_refit)
     with pytest.raises(KeyboardInterrupt):
         run_reconstruction(folder / "images", tmp_path / "out", config)
     monkeypatch.undo()
