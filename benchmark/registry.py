@@ -13,6 +13,7 @@ METHODS: dict[str, Callable[[str], Method]] = {
     "ace0-constant-depth": lambda device: Ace0Method(device, "ace0-constant-depth", "constant"),
     "ace0-no-polish": lambda device: Ace0Method(device, "ace0-no-polish", polish=False),
     "ace0-match-register": lambda device: Ace0Method(device, "ace0-match-register", match_register=True),
+    "ace0-short-side-240": lambda device: Ace0Method(device, "ace0-short-side-240", short_side=240),
     "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
     "colmap": lambda device: ColmapMethod("colmap", fast=False),
     "colmap-fast": lambda device: ColmapMethod("colmap-fast", fast=True),

@@ -261,6 +261,11 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     matched, _ = run_method(registry.METHODS["ace0-match-register"]("cpu"), scene, tmp_path / "matched")
     assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", match_register=True)
     assert matched.method == "ace0-match-register"
+    small = registry.METHODS["ace0-short-side-240"]("cpu")
+    run_method(small, scene, tmp_path / "small")
+    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", short_side=240)
+    # Its cache is its own; the default's settings (and so its earlier caches) are unchanged.
+    assert small.settings()["short_side"] == 240 and "short_side" not in registry.METHODS["ace0"]("cpu").settings()
 
 
 def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, tmp_path, monkeypatch):
