@@ -54,8 +54,8 @@ class ReconstructionConfig(ComputeOptions):
     """Images are resized so their shorter side has this many pixels for the network."""
     max_rounds: int = 50
     """Safety cap on mapping/registration rounds."""
-    min_new_share: Optional[float] = None
-    """End the loop after a round that registers fewer new images than this share of all images (default: the preset's, 0.05 for cpu, 0 for paper: only the paper's 1% growth rule)."""
+    min_new_share: float = 0.0
+    """Also end the loop after a round that registers fewer new images than this share of all images, e.g. 0.05: fewer rounds, the polish poses the rest, less accurate poses (not in the paper; 0: only the paper's rule, under 1% growth)."""
     skip_corrupt: bool = False
     """Leave out unreadable images with a warning instead of stopping."""
     schedule_scale: float = 1.0

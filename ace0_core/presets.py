@@ -25,9 +25,6 @@ class EnginePreset(ScrConfig):
     """Mapping batch of the seed trials (None: the rounds' batch). A seed maps one or two images."""
     map_scale: float = 1.0
     """`ace0 map`'s iteration counts relative to a round's: a map is trained once and no polish follows."""
-    min_new_share: float = 0.0
-    """A round that registers fewer new images than this share of the collection ends the loop (not in
-    the paper, whose loop ends below 1% growth over the round before: 0 keeps only that rule)."""
 
     def for_map(self) -> "EnginePreset":
         """The settings `ace0 map` trains a supervised scene model with."""
@@ -41,9 +38,7 @@ PRESETS = {
     # (scr.mapping), the refit warm and half a round long
     # (at this schedule a new head ends less converged than the last round's, and the polish
     # carries the final accuracy), 3 seeds whose trials map at half the batch (a seed maps one
-    # or two images); `ace0 map`, with no polish after it, trains 2.5 rounds' schedule; the loop
-    # ends once a round adds fewer than 5% of the images (the polish's PnP and the extension pose
-    # the rest from keypoint tracks, for a fraction of a round's time).
+    # or two images); `ace0 map`, with no polish after it, trains 2.5 rounds' schedule.
     # Measurements behind these choices: docs/experiments.md.
     "cpu": EnginePreset(
         head=HEAD_PRESETS["cpu"],
@@ -53,7 +48,6 @@ PRESETS = {
         refit_scale=0.5,
         seed_batch_size=1280,
         map_scale=2.5,
-        min_new_share=0.05,
     ),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),
 }

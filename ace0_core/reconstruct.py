@@ -265,8 +265,7 @@ def _grow(
             )
         )
         # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
-        min_new = run.engine.min_new_share if config.min_new_share is None else config.min_new_share
-        state.loop_done = run.refine_only or loop_ends(before, after, n, min_new)
+        state.loop_done = run.refine_only or loop_ends(before, after, n, config.min_new_share)
         state.save(run.output)
         CONSOLE.print(
             f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}, "

@@ -108,17 +108,17 @@ def test_outputs_are_written_and_consistent(reconstruction):
     assert polish["error_after_px"] < polish["error_before_px"]
 
 
-def test_the_loop_ends_by_the_papers_rule_or_the_presets_share():
+def test_the_loop_ends_by_the_papers_rule_or_the_given_share():
     assert loop_ends(10, 24, 24) and loop_ends(100, 100, 200) and loop_ends(200, 201, 300)
     assert not loop_ends(100, 102, 300)
     assert loop_ends(100, 102, 300, min_new_share=0.05) and not loop_ends(100, 115, 300, min_new_share=0.05)
 
 
-def test_the_rounds_end_as_the_preset_says_and_an_idle_warm_refit_is_skipped(reconstruction):
+def test_the_rounds_end_by_the_loop_rule_and_an_idle_warm_refit_is_skipped(reconstruction):
     rec, _ = reconstruction
     rounds = [r for r in rec.rounds if isinstance(r["round"], int) and r["round"] > 0]
-    n, share = len(rec.names), QUICK.engine.min_new_share
-    assert share > 0 and not QUICK.engine.refit_from_scratch
+    n, share = len(rec.names), QUICK.min_new_share
+    assert not QUICK.engine.refit_from_scratch
     for r in rounds[:-1]:  # every round but the last grew enough to go on
         assert not loop_ends(r["mapped"], r["registered"], n, share)
     last = rounds[-1]
