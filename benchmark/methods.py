@@ -334,12 +334,12 @@ class Ace0Method:
     """Bundle-adjust the final poses on keypoint tracks (`ace0 reconstruct --no-polish` when False)."""
     match_register: bool = False
     """Register images from keypoint matches to mapped images during the loop (`--match-register`)."""
-    short_side: int = 480
-    """The network's working resolution (`ace0 reconstruct --short-side`)."""
+    short_side: int | None = None
+    """The network's working resolution (`ace0 reconstruct --short-side`; None: the engine's default)."""
 
     def settings(self) -> dict:
         extra = {"match_register": True} if self.match_register else {}  # earlier caches stay valid
-        extra.update({"short_side": self.short_side} if self.short_side != 480 else {})
+        extra.update({"short_side": self.short_side} if self.short_side is not None else {})
         return {"device": self.device, "depth_prior": self.depth_prior, "polish": self.polish, **extra}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
@@ -354,7 +354,7 @@ class Ace0Method:
             depth_prior=self.depth_prior,
             polish=self.polish,
             match_register=self.match_register,
-            short_side=self.short_side,
+            **({"short_side": self.short_side} if self.short_side is not None else {}),
         )
         rec = run_reconstruction(scene.images, output, config, resume=True)
         return reconstruction_result(self.name, rec, {"resumed": resumed})
