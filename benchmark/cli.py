@@ -25,7 +25,7 @@ from ace0_core.common.device import default_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.io.files import atomic_write_text
 from benchmark.accuracy import pose_accuracy
-from benchmark.methods import Method, MethodFailed, NotRun, OverBudget, run_method
+from benchmark.methods import Method, MethodFailed, NotRun, OverBudget, exit_on_sigterm, run_method
 from benchmark.nerf import PRESETS, NerfPreset, run_view_synthesis
 from benchmark.registry import make_methods
 from benchmark.report import PLOTS, RESULTS_MD, machine_description, plot_trajectory, write_report
@@ -321,6 +321,7 @@ def print_summary(results: dict, output: Path) -> None:
 @exit_on_user_error
 def entrypoint() -> None:
     """Console entry point of `ace0-benchmark`."""
+    exit_on_sigterm()
     results = run_benchmark(tyro.cli(BenchmarkConfig))
     failed = [
         f"{s}/{m}"

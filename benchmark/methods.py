@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import resource
+import signal
 import threading
 import time
 import traceback
@@ -251,7 +252,12 @@ def _run_isolated(method, scene, folder, fingerprint, time_budget) -> tuple[floa
 
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()
-    process.join(time_budget)
+    try:
+        process.join(time_budget)
+    except BaseException:  # Ctrl-C, or SIGTERM turned into SystemExit (exit_on_sigterm): the child goes too
+        done.set()
+        kill_tree(process.pid)
+        raise
     finished = not process.is_alive()
     if not finished:
         kill_tree(process.pid)
@@ -277,6 +283,16 @@ def tree_rss(root) -> int:
         except psutil.NoSuchProcess:
             pass
     return total
+
+
+def exit_on_sigterm() -> None:
+    """Turn SIGTERM into SystemExit(143) in this (main) process, so that an isolated method's
+    process tree is killed with it instead of running on orphaned."""
+
+    def handler(signum, frame) -> None:
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, handler)
 
 
 def kill_tree(pid: int) -> None:

@@ -146,3 +146,58 @@ def test_scaling_run_reports_time_memory_and_slopes(walk_folder, tmp_path):
         cli.run_benchmark(cli.BenchmarkConfig(scenes=(walk_folder,), output=out, methods=("reference",), time_budget=0))
     with pytest.raises(Ace0Error, match="distinct image counts"):
         cli.run_benchmark(cli.BenchmarkConfig(scenes=(walk_folder,), output=out, methods=("reference",), sizes=(5, 5)))
+
+
+_SIGTERM_SCRIPT = '''
+import os, sys, time
+from pathlib import Path
+
+from benchmark.methods import exit_on_sigterm, run_method
+from benchmark.scenes import load_scene, subset_scene
+
+
+class PidMethod:
+    """Writes its process id, then sleeps far past the test."""
+
+    name = "pid"
+
+    def settings(self):
+        return {}
+
+    def run(self, scene, workdir):
+        (workdir.parent / "child.pid").write_text(str(os.getpid()))
+        time.sleep(300)
+
+
+if __name__ == "__main__":
+    exit_on_sigterm()
+    scene = subset_scene(load_scene(Path(sys.argv[1])), 5)
+    run_method(PidMethod(), scene, Path(sys.argv[2]) / "pid", isolate=True)
+'''
+
+
+def test_a_terminated_benchmark_takes_its_isolated_method_with_it(walk_folder, tmp_path):
+    """SIGTERM to the benchmark (a `kill`, a CI timeout) also ends the method's own process, which
+    would otherwise run on orphaned, holding cores and memory."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import psutil
+
+    script = tmp_path / "terminated.py"
+    script.write_text(_SIGTERM_SCRIPT)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    parent = subprocess.Popen([sys.executable, str(script), str(walk_folder), str(tmp_path)], env=env)
+    pid_file = tmp_path / "child.pid"
+    deadline = time.monotonic() + 120
+    while not pid_file.is_file() and time.monotonic() < deadline and parent.poll() is None:
+        time.sleep(0.2)
+    assert pid_file.is_file(), "the isolated method never started"
+    child = psutil.Process(int(pid_file.read_text()))
+    assert child.is_running()
+    parent.send_signal(signal.SIGTERM)
+    assert parent.wait(timeout=60) == 128 + signal.SIGTERM
+    gone, _ = psutil.wait_procs([child], timeout=30)
+    assert gone, "the method's process outlived the terminated benchmark"
