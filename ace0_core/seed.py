@@ -102,7 +102,7 @@ class TwoViewPrior(DepthPrior):
 
     def __init__(
         self,
-        max_candidates: int = 12,
+        max_candidates: int = 11,
         min_inliers: int = 60,
         min_angle_deg: float = 1.0,
         good_angle_deg: float = 5.0,
@@ -145,7 +145,7 @@ class TwoViewPrior(DepthPrior):
         )
 
     def __call__(self, images: EncodedImages, seed: int) -> SeedPrior | None:
-        order = [int(i) for i in np.argsort(-images.similarity()[seed])]
+        order = [int(i) for i in np.argsort(-images.similarity()[seed]) if i != seed]
         candidates = order[: self.max_candidates]
         pairs = [p for p in (self._pair(images, seed, c) for c in candidates) if p is not None]
         if not pairs:

@@ -52,4 +52,4 @@ def test_a_small_collection_tries_only_its_most_similar_images(monkeypatch):
     tried = []
     monkeypatch.setattr(prior, "_pair", lambda images, s, o: tried.append(o))
     assert prior(_Video(12), 3) is None
-    assert sorted(tried) == list(range(12))  # the most similar 12 (itself included), none twice
+    assert sorted(tried) == [i for i in range(12) if i != 3]  # every other image once, never the seed itself
