@@ -214,12 +214,13 @@ def train_scene_model(
             pose_active = refine_poses and it >= config.pose_frozen_iterations
             poses = refined_poses() if pose_active else poses0
             scale = focal_refiner() if config.refine_focal else torch.ones((), device=device)
-            owner = owner_all[idx]
+            owner = owner_all.index_select(0, idx)
             with head_precision:
-                points = head(feats_all[idx].float())
-            focal = k[owner, :2] * scale
-            principal = k[owner, 2:]
-            pixels = pixels_all[idx]
+                points = head(feats_all.index_select(0, idx).float())
+            k_batch = k.index_select(0, owner)
+            focal = k_batch[:, :2] * scale
+            principal = k_batch[:, 2:]
+            pixels = pixels_all.index_select(0, idx)
             cam, proj = reprojection(points.float(), poses[owner], focal, principal)
             err = (proj - pixels).norm(dim=1)
             valid = (cam[:, 2] > config.min_depth) & (err < config.max_reprojection_px)
@@ -228,7 +229,7 @@ def train_scene_model(
             depth_target = torch.full_like(err, prior_depth)
             use_depth = ~valid
             if depth_all is not None:
-                depth = depth_all[idx]
+                depth = depth_all.index_select(0, idx)
                 has_depth = torch.isfinite(depth)
                 depth_target = torch.where(has_depth, depth, depth_target)
                 use_depth = use_depth | (has_depth & (err > config.depth_switch_px))
