@@ -28,7 +28,7 @@ import torch
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics, invert_pose, make_pose, project, rotation_angle_deg
 from ace0_core.scr.head import SceneCoordinateHead
-from ace0_core.sfm.matching import KeypointMatcher, relative_pose
+from ace0_core.sfm.matching import RANSAC_ITERATIONS, KeypointMatcher, relative_pose
 
 
 @dataclass(frozen=True)
@@ -233,7 +233,7 @@ class TwoViewChecker:
         partner: int,
         index: int,
         focal_scale: float,
-        ransac_iterations: int = 100000,
+        ransac_iterations: int = RANSAC_ITERATIONS,
     ):
         """World-to-camera rotation of `index` from its verified matches to `partner`, with the
         matched pixels in both -> (rotation, uv_partner, uv_index), or None below `min_inliers`."""

@@ -65,7 +65,6 @@ class ExtendConfig:
     check_max_translation_deg: float = 30.0
     """... or whose direction from one camera to the other is further than this from it (where the pair
     has a baseline: COLMAP's geometry is an essential or fundamental matrix, not a homography)."""
-    """Collections of at most this many images match every pair; larger ones the pairs given."""
 
 
 @dataclass

@@ -19,6 +19,11 @@ from ace0_core.common.features import EncodedImages, FeatureCache
 from ace0_core.common.geometry import make_pose
 from ace0_core.io.images import read_image
 
+RANSAC_ITERATIONS = 10000
+"""Cap on the RANSAC iterations of a pair's relative pose, COLMAP's two-view default. A pair with a
+quarter of its matches inliers converges before it (5-point samples, 0.9999 confidence); a pair
+under it is hardly usable, and at poselib's 100000 each such pair cost about 0.3-1 s."""
+
 
 class KeypointMatcher:
     """XFeat sparse keypoints (the frozen encoder's weights) and mutual-nearest-neighbour matching."""
@@ -164,7 +169,7 @@ def relative_pose(
     focal_scale: float = 1.0,
     max_error_px: float = 2.0,
     min_matches: int = 8,
-    max_iterations: int = 100000,
+    max_iterations: int = RANSAC_ITERATIONS,
 ):
     """Calibrated relative pose of two images from their mutual-nearest-neighbour matches (poselib
     RANSAC, each image's focal times `focal_scale`).
@@ -197,7 +202,7 @@ def verified_matches(
     max_error_px: float,
     focal_scale: float | None = None,
     label: str | None = None,
-    max_iterations: int = 100000,
+    max_iterations: int = RANSAC_ITERATIONS,
 ) -> dict[tuple[int, int], np.ndarray]:
     """The geometrically verified matches of image pairs: {(first, second): keypoint indices (M, 2)}.
 
@@ -279,7 +284,7 @@ def keypoint_tracks(
     max_error_px: float,
     focal_scale: float | None = None,
     label: str | None = None,
-    max_iterations: int = 100000,
+    max_iterations: int = RANSAC_ITERATIONS,
 ):
     """`tracks_from_matches` of the `verified_matches` of `pairs`: (track id, image index, pixel), or None."""
     matches = verified_matches(images, matcher, pairs, min_inliers, max_error_px, focal_scale, label, max_iterations)
