@@ -146,14 +146,13 @@ class TwoViewPrior(DepthPrior):
 
     def __call__(self, images: EncodedImages, seed: int) -> SeedPrior | None:
         order = [int(i) for i in np.argsort(-images.similarity()[seed]) if i != seed]
-        candidates = order[: self.max_candidates]
-        pairs = [p for p in (self._pair(images, seed, c) for c in candidates) if p is not None]
+        usable = lambda candidates: [p for p in (self._pair(images, seed, c) for c in candidates) if p is not None]
+        pairs = usable(order[: self.max_candidates])
         if not pairs:
             # In a dense video the most similar images are the nearest frames, all with too short a
             # baseline: try farther ones, at doubling ranks of similarity.
             ranks = 2 ** np.arange(int(np.log2(self.max_candidates)) + 1, 12)
-            farther = [order[r] for r in ranks if r < len(order)]
-            pairs = [p for p in (self._pair(images, seed, c) for c in farther) if p is not None]
+            pairs = usable([order[r] for r in ranks if r < len(order)])
         if not pairs:
             CONSOLE.print(f"  seed {images.names[seed]}: no partner with a usable relative pose")
             return None

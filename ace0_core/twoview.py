@@ -28,7 +28,7 @@ import torch
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics, invert_pose, make_pose, project, rotation_angle_deg
 from ace0_core.scr.head import SceneCoordinateHead
-from ace0_core.sfm.matching import RANSAC_ITERATIONS, KeypointMatcher, relative_pose
+from ace0_core.sfm.matching import KeypointMatcher, relative_pose
 
 
 @dataclass(frozen=True)
@@ -46,8 +46,6 @@ class TwoViewCheckConfig:
     """Matches farther than this from the corrected pose do not count towards its centre."""
     register_min_support: int = 50
     """`--match-register`: a pose from keypoint matches needs this many of them within `reprojection_px`."""
-    register_ransac_iterations: int = 10000
-    """`--match-register`: RANSAC iterations per pair (a pair with `min_inliers` matches has a high inlier ratio)."""
 
 
 @dataclass
@@ -214,9 +212,7 @@ class TwoViewChecker:
         for q, index in enumerate(candidates):
             order = mapped[np.argsort(-sims[index, mapped])[:partners]]
             for partner in order:
-                pair = self._two_view(
-                    images, poses, int(partner), int(index), focal_scale, self.config.register_ransac_iterations
-                )
+                pair = self._two_view(images, poses, int(partner), int(index), focal_scale)
                 if pair is None:
                     continue
                 solved = self._centre(
@@ -233,14 +229,11 @@ class TwoViewChecker:
         partner: int,
         index: int,
         focal_scale: float,
-        ransac_iterations: int = RANSAC_ITERATIONS,
     ):
         """World-to-camera rotation of `index` from its verified matches to `partner`, with the
         matched pixels in both -> (rotation, uv_partner, uv_index), or None below `min_inliers`."""
         config = self.config
-        got = relative_pose(
-            images, self.matcher, partner, index, focal_scale, config.epipolar_px, config.min_inliers, ransac_iterations
-        )
+        got = relative_pose(images, self.matcher, partner, index, focal_scale, config.epipolar_px, config.min_inliers)
         if got is None or got[1].sum() < config.min_inliers:
             return None
         relative, inliers, i_partner, i_new = got
