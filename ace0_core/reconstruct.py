@@ -262,6 +262,7 @@ def _grow(
                 corrected,
                 time.perf_counter() - reg_start,
                 matched,
+                result.inlier_share,
             )
         )
         # Marked before saving, so a run killed in the refit resumes with the refit, not another round.

@@ -46,6 +46,8 @@ class RoundStats:
     registration_seconds: float = 0.0
     match_registered: int = 0
     """Images posed from keypoint matches to mapped images (--match-register), included in `registered`."""
+    inlier_share: float = 0.0
+    """Share of the mapping's reprojection errors under 10 px over its last 100 batches."""
 
 
 @dataclass

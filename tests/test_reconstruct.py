@@ -118,6 +118,7 @@ def test_the_rounds_end_by_the_loop_rule_and_an_idle_warm_refit_is_skipped(recon
     rec, _ = reconstruction
     rounds = [r for r in rec.rounds if isinstance(r["round"], int) and r["round"] > 0]
     n, share = len(rec.names), QUICK.min_new_share
+    assert all(0 < r["inlier_share"] <= 1 for r in rounds)  # how far the mapping got, for stats.json
     assert not QUICK.engine.refit_from_scratch
     for r in rounds[:-1]:  # every round but the last grew enough to go on
         assert not loop_ends(r["mapped"], r["registered"], n, share)
