@@ -14,7 +14,7 @@ import numpy as np
 import poselib
 
 from ace0_core.common.features import EncodedImages
-from ace0_core.sfm.matching import KeypointMatcher, likely_neighbours
+from ace0_core.sfm.matching import RANSAC_ITERATIONS, KeypointMatcher, likely_neighbours
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,7 @@ class ViewGraphConfig:
     (a fundamental matrix, with 7 degrees of freedom, finds up to about 90 such matches between unrelated views)."""
     epipolar_px: float = 2.0
     """Epipolar threshold of the fundamental-matrix RANSAC (network pixels)."""
-    ransac_iterations: int = 10000
+    ransac_iterations: int = RANSAC_ITERATIONS
     """RANSAC iterations per pair (an edge's inlier ratio is high; unrelated pairs need not run long)."""
 
 
