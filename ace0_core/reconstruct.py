@@ -384,6 +384,7 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         PolishStats(
             int(polished.polished.sum()),
             int(joined.sum()),
+            int(polished.reposed.sum()),
             polished.points,
             polished.observations,
             finite_or_none(polished.error_before_px),

@@ -70,6 +70,8 @@ class PolishStats:
     polished: int
     joined: int
     """Images ACE0 left unregistered that the polish posed."""
+    reposed: int
+    """Posed images the tracks contradicted that the polish posed anew on them."""
     points: int
     observations: int
     error_before_px: float | None

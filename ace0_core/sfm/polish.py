@@ -13,11 +13,16 @@ share that error. This step:
    dropped) and triangulates each track with ACE0's poses,
 4. refines all poses, the points and the shared focal length by robust least squares
    (Levenberg-Marquardt on the reduced camera system, the points eliminated by their Schur
-   complement), twice, dropping the observations that do not fit after the first pass,
+   complement), twice, dropping the observations that do not fit after the first pass; where
+   that moves the focal far, also at the given focal, which stays unless refining it lowered
+   the error enough for the move (`PolishConfig.focal_min_stiffness`),
 5. maps the result back into ACE0's world frame by the similarity of the camera centres, so
    the scene model (relocalizer, point cloud) stays consistent with the poses.
 
 Images with too few track observations keep their ACE0 pose (moved by the same similarity).
+A posed image that sees many tracks but is left with too few observations after the filters
+(its pose contradicts the tracks) is posed anew like an image without a pose (below); if it
+cannot join, it keeps its pose.
 Images ACE0 left without a pose (`unposed`) can join: matched with their most similar images,
 posed by PnP on the points the posed images triangulate, then adjusted with the rest, in passes
 while images join.
@@ -74,6 +79,12 @@ class PolishConfig:
     """RANSAC threshold of that PnP (network pixels)."""
     max_resection_passes: int = 6
     """Passes of resection and adjustment: an image can join once its neighbours have."""
+    focal_check_change: float = 0.1
+    """Where the adjustment moves the focal by more than this share, it is also run at the given focal ..."""
+    focal_min_stiffness: float = 0.25
+    """... and the given focal stays unless refining it lowered the median reprojection error by at least
+    this much relative to the focal's change (both as logarithms): a focal that moves far for little
+    gain is not fixed by the tracks (a near-planar scene, little rotation between the views)."""
     solver: str = "colmap"
     """The least-squares solver: "own" (Levenberg-Marquardt on the dense reduced camera system, numpy) or
     "colmap" (COLMAP's Ceres bundle adjuster through pycolmap, sparse)."""
@@ -89,6 +100,9 @@ class PolishResult:
     """(N,) bool, images whose pose the bundle adjustment refined."""
     resected: np.ndarray
     """(N,) bool, images without a pose that joined by PnP on the tracks and were adjusted with the rest."""
+    reposed: np.ndarray
+    """(N,) bool, posed images whose pose the tracks contradicted, posed anew by PnP on the tracks and
+    adjusted with the rest (also in `polished`)."""
     points: int
     observations: int
     error_before_px: float
@@ -156,6 +170,10 @@ def polish_poses(
     posed = np.zeros(n, bool)
     posed[indices] = True
     resected = np.zeros(n, bool)
+    held = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool).copy()
+    stray, stray_poses = np.zeros(0, np.int64), None
+    focal_note = ""
+    candidates = unposed
     result, poses, scale = None, c2w, focal_scale
     for pass_ in range(config.max_resection_passes + 1):
         seen = posed[image]
@@ -175,26 +193,71 @@ def polish_poses(
             if result is None:
                 return attempt
             break  # the last joiners spoilt the adjustment: the previous one stands (without them)
+        if (
+            pass_ == 0
+            and refine_focal
+            and abs(np.log(attempt.focal_scale / scale)) > np.log1p(config.focal_check_change)
+        ):
+            given = bundle_adjust(
+                poses,
+                intrinsics,
+                track[seen],
+                image[seen],
+                uv[seen],
+                focal_scale=scale,
+                refine_focal=False,
+                fixed=fixed,
+                config=config,
+                quiet=True,
+            )
+            moved = abs(np.log(attempt.focal_scale / scale))
+            gain = np.log(given.error_after_px / attempt.error_after_px)
+            if given.polished.any() and not gain >= config.focal_min_stiffness * moved:
+                focal_note = (
+                    f"; the focal kept: refined, it moved x{attempt.focal_scale / scale:.3f} for a median error of "
+                    f"{attempt.error_after_px:.3f} px against {given.error_after_px:.3f} px at the given focal"
+                )
+                attempt, refine_focal = given, False
         result, scale = attempt, attempt.focal_scale
         poses = result.poses.copy()
-        if pass_ == config.max_resection_passes or not (unposed_left := unposed[~posed[unposed]]).size:
+        if pass_ == 0:
+            # Posed images that see many tracks but that the adjustment did not hold: the filters
+            # dropped their observations, which their pose contradicts. They are posed anew like
+            # the images without a pose; one that does not join keeps the pose it had.
+            seen_by = np.bincount(image, minlength=n)[indices]
+            stray = indices[~result.polished[indices] & ~held[indices] & (seen_by >= config.min_resection_inliers)]
+            stray_poses = poses[stray].copy()
+            posed[stray] = False
+            candidates = np.union1d(unposed, stray)
+        if pass_ == config.max_resection_passes or not (left := candidates[~posed[candidates]]).size:
             break
-        joined = _resect(poses, intrinsics, scale, track, image, uv, posed, unposed_left, images, config)
+        joined = _resect(poses, intrinsics, scale, track, image, uv, posed, left, images, config)
         if not joined:
             break
         for u, pose in joined.items():
             poses[u], posed[u], resected[u] = pose, True, True
     # A joiner the last adjustment did not hold (too few observations left) is dropped again.
     resected &= result.polished
+    reposed = np.zeros(n, bool)
+    reposed[stray] = resected[stray]
+    resected[stray] = False
     out = result.poses.copy()
     out[unposed[~resected[unposed]]] = c2w[unposed[~resected[unposed]]]
-    message = result.message + (
-        f"; {int(resected.sum())} of {len(unposed)} images without a pose joined by PnP on the tracks"
-        if len(unposed)
-        else ""
+    lost = ~reposed[stray]
+    out[stray[lost]] = stray_poses[lost]
+    message = (
+        result.message
+        + focal_note
+        + (
+            f"; {int(resected.sum())} of {len(unposed)} images without a pose joined by PnP on the tracks"
+            if len(unposed)
+            else ""
+        )
     )
+    if len(stray):
+        message += f"; {int(reposed.sum())} of {len(stray)} posed images the tracks contradicted posed anew on them"
     return dataclasses.replace(
-        result, poses=out, polished=result.polished & ~resected, resected=resected, message=message
+        result, poses=out, polished=result.polished & ~resected, resected=resected, reposed=reposed, message=message
     )
 
 
@@ -242,9 +305,8 @@ def _resect(c2w, intrinsics, focal_scale, track, image, uv, posed, candidates, i
 
 def _unchanged(c2w: np.ndarray, focal_scale: float, why: str) -> PolishResult:
     n = len(c2w)
-    return PolishResult(
-        c2w.copy(), focal_scale, np.zeros(n, bool), np.zeros(n, bool), 0, 0, float("nan"), float("nan"), why
-    )
+    none = np.zeros((3, n), bool)  # polished, resected, reposed: three arrays
+    return PolishResult(c2w.copy(), focal_scale, *none, 0, 0, float("nan"), float("nan"), why)
 
 
 def bundle_adjust(
@@ -426,5 +488,14 @@ def bundle_adjust(
         f"error {before:.2f} -> {after:.2f} px, focal x{np.exp(log_f):.4f}"
     )
     return PolishResult(
-        out, focal_scale * float(np.exp(log_f)), polished, np.zeros(n, bool), points, len(track), before, after, message
+        out,
+        focal_scale * float(np.exp(log_f)),
+        polished,
+        np.zeros(n, bool),
+        np.zeros(n, bool),
+        points,
+        len(track),
+        before,
+        after,
+        message,
     )

@@ -164,6 +164,63 @@ def test_images_without_a_pose_join_by_pnp_on_the_tracks(orbit, solver):
     assert not kept.resected.any() and np.array_equal(kept.poses[missing], start[missing])
 
 
+def test_a_focal_15_percent_off_is_refined_where_the_tracks_fix_it(orbit):
+    """The orbit's views turn and move around 3D structure: the focal is well determined, so the check
+    that runs when the focal moves more than 10% lets the refined one stand."""
+    scene, images = orbit
+    start = _distorted(scene, degrees=1.0, shift=0.01)
+    result = polish_poses(images, SiftMatcher(), start, np.arange(len(scene)), focal_scale=1.15)
+    print(result.message)
+    assert result.focal_scale == pytest.approx(1.0, abs=0.01) and "focal kept" not in result.message
+    assert _metrics(result.poses, scene).median_rotation_deg < 0.3
+
+
+def test_a_focal_the_tracks_do_not_fix_stays_as_given(orbit, monkeypatch):
+    """Where refining moves the focal x1.37 for a median error no lower than at the given focal (0.20 px
+    against 0.19: lund's facade), the adjustment at the given focal stands; a move that buys a clearly
+    lower error (0.20 against 0.30 px) stands."""
+    from ace0_core.sfm import polish
+
+    scene, images = orbit
+    real = polish.bundle_adjust
+    calls = []
+
+    def adjust(*args, given_error, **kwargs):
+        out = real(*args, **kwargs)
+        calls.append(kwargs["refine_focal"])
+        if kwargs["refine_focal"]:  # pretend the focal slid far
+            return dataclasses.replace(out, focal_scale=kwargs["focal_scale"] * 1.37, error_after_px=0.20)
+        return dataclasses.replace(out, error_after_px=given_error)
+
+    for given_error, kept in [(0.19, True), (0.30, False)]:
+        calls.clear()
+        monkeypatch.setattr(polish, "bundle_adjust", lambda *a, **k: adjust(*a, given_error=given_error, **k))
+        result = polish_poses(images, SiftMatcher(), scene.c2w, np.arange(len(scene)), focal_scale=1.0)
+        assert calls == [True, False], calls  # refined, then checked at the given focal
+        assert ("focal kept" in result.message) == kept, result.message
+        assert result.focal_scale == pytest.approx(1.0 if kept else 1.37)
+
+
+@SOLVERS
+def test_a_posed_image_the_tracks_contradict_is_posed_anew_on_them(orbit, solver):
+    """One view placed 20 deg and a third of the scene off: the filters drop its observations, so the
+    adjustment cannot hold it; PnP on the tracks the others triangulate poses it anew."""
+    scene, images = orbit
+    start = _distorted(scene, degrees=1.0, shift=0.01)
+    wrong = int(np.argsort(scene.trajectory_index)[6])
+    size = np.ptp(scene.c2w[:, :3, 3], axis=0).max()
+    turn = Rotation.from_euler("xy", [20, -15], degrees=True).as_matrix()
+    start[wrong] = make_pose(turn @ start[wrong, :3, :3], start[wrong, :3, 3] + 0.3 * size * np.array([1.0, 0.5, 0.0]))
+    assert _metrics(start, scene).per_frame[scene.names[wrong]][0] > 15
+    config = PolishConfig(solver=solver)
+    result = polish_poses(images, SiftMatcher(), start, np.arange(len(scene)), focal_scale=1.0, config=config)
+    print(result.message)
+    assert result.reposed[wrong] and result.reposed.sum() == 1 and result.polished.all()
+    assert not result.resected.any() and "contradicted posed anew" in result.message
+    after = _metrics(result.poses, scene)
+    assert after.per_frame[scene.names[wrong]][0] < 1.0 and after.median_rotation_deg < 0.5
+
+
 def test_an_image_of_another_scene_does_not_join(orbit, tmp_path):
     """An unrelated image (another synthetic scene) finds no track points and keeps no pose."""
     scene, images = orbit
