@@ -425,7 +425,6 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
             int(joined.sum()),
             kept,
             int(extended.reposed.sum()),
-            int(extended.contradicted.sum()),
             len(extended.points),
             time.perf_counter() - start,
             focal_scale * extended.focal_scale,
@@ -434,8 +433,7 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     run.timed("extend", start)
     if joined.any():
         run.extra_points = (extended.points, extended.colors)
-    # A pose its verified pairs contradict stays in the reconstruction, but is not trained on.
-    return focal_scale * extended.focal_scale, (reliable | joined) & ~extended.contradicted
+    return focal_scale * extended.focal_scale, reliable | joined
 
 
 def _extension_pairs(images: EncodedImages, registered: np.ndarray, count: int = 20, posed_count: int = 5):

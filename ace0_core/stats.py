@@ -91,9 +91,6 @@ class ExtendStats:
     """Images posed before that anchored COLMAP's loop and stayed in its model."""
     reposed: int
     """Posed images that disagreed with the two-view geometries and COLMAP's loop posed anew."""
-    contradicted: int
-    """Posed images a pair's two-view geometry contradicts that COLMAP's loop could not pose anew: they
-    keep their pose, not reliable."""
     points: int
     seconds: float
     focal_scale: float

@@ -18,6 +18,11 @@ import numpy as np
 
 from ace0_core.common.geometry import Similarity, camera_centers, fit_similarity, rotation_angle_deg
 
+ALIGN_CENTRE_SHARE = 0.05
+"""A frame supports the alignment within this share of the scene size (and 5 degrees)."""
+METRIC_CENTRE_M = 0.05
+"""... or, for a metric reference, within this many metres where that is more: the 5 cm of 5 cm / 5 deg."""
+
 
 def scene_size(c2w: np.ndarray) -> float:
     """Median distance of the camera centres of poses (N, 4, 4) to their centroid."""
@@ -43,7 +48,7 @@ def align_similarity(
     rng_seed: int = 0,
     iterations: int = 256,
     rot_threshold_deg: float = 5.0,
-    centre_threshold: float = 0.05,
+    centre_threshold: float = ALIGN_CENTRE_SHARE,
     refits: int = 5,
 ) -> tuple[Similarity, np.ndarray]:
     """Robustly fit the similarity that maps estimated poses onto reference poses.
@@ -235,7 +240,13 @@ def evaluate_poses(
         raise ValueError(f"only {len(common)} of {len(reference)} reference frames are posed; alignment needs 2")
     est_c2w = _stack_poses(estimate, common, "estimate")
     ref_c2w = _stack_poses(reference, common, "reference")
-    similarity, _ = align_similarity(est_c2w, ref_c2w)
+    # The alignment's inliers are frames a reported criterion calls right: within 5% of the scene,
+    # or, in metres, within 5 cm where that is more (a camera turning on the spot spans a few cm,
+    # and 5% of it would leave a handful of inliers to fit the alignment to).
+    threshold = ALIGN_CENTRE_SHARE
+    if metric_reference:
+        threshold = max(threshold, METRIC_CENTRE_M / max(scene_size(ref_c2w), 1e-12))
+    similarity, _ = align_similarity(est_c2w, ref_c2w, centre_threshold=threshold)
     size = scene_size(_stack_poses(reference, list(reference), "reference"))
 
     rot_deg, abs_err = pose_errors(est_c2w, ref_c2w, similarity)

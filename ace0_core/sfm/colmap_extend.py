@@ -77,9 +77,6 @@ class ExtendResult:
     """(N,) bool, images that were not posed before and joined."""
     reposed: np.ndarray
     """(N,) bool, posed images outside the agreeing group that COLMAP's loop posed anew."""
-    contradicted: np.ndarray
-    """(N,) bool, posed images outside the agreeing group with a pair whose two-view geometry disagrees
-    with their pose, which COLMAP's loop could not pose anew: they keep a pose the matches contradict."""
     focal_scale: float
     """Factor on the given focal length, as COLMAP's adjustment refined it."""
     points: np.ndarray
@@ -114,7 +111,6 @@ def extend_reconstruction(
         posed.copy(),
         np.zeros(n, bool),
         np.zeros(n, bool),
-        np.zeros(n, bool),
         1.0,
         np.zeros((0, 3)),
         np.zeros((0, 3), np.uint8),
@@ -131,9 +127,9 @@ def extend_reconstruction(
         folder, names = _linked_images(tmp / "images", paths, used)
         database = tmp / "database.db"
         _features_and_matches(database, folder, names, used, camera, pairs, config)
-        anchors, disagreeing = posed & used, np.zeros(n, bool)
+        anchors = posed & used
         if not keep_posed:
-            anchors, disagreeing = _agreeing_group(database, names, c2w, anchors, config)
+            anchors = _agreeing_group(database, names, c2w, anchors, config)
         grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
         if grown is not None:
             grown.extract_colors_for_all_images(str(folder))
@@ -158,7 +154,6 @@ def extend_reconstruction(
     poses[registered] = sim.apply_to_poses(new[registered])
     joined = registered & ~posed
     reposed = registered & posed & ~anchors
-    contradicted = disagreeing & ~anchors & ~reposed
     factor = float(next(iter(grown.cameras.values())).params[0] / camera.fx)
     message = (
         f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
@@ -170,17 +165,11 @@ def extend_reconstruction(
             if (posed & ~anchors).any()
             else ""
         )
-        + (
-            f"; {int(contradicted.sum())} posed images that their pairs' geometry contradicts keep their pose, "
-            "marked unreliable"
-            if contradicted.any()
-            else ""
-        )
     )
     points = grown.points3D.values()
     xyz = sim.apply_to_points(np.array([p.xyz for p in points]).reshape(-1, 3))
     rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
-    return ExtendResult(poses, registered, joined, reposed, contradicted, factor, xyz, rgb, message)
+    return ExtendResult(poses, registered, joined, reposed, factor, xyz, rgb, message)
 
 
 def _linked_images(folder: Path, paths, used: np.ndarray) -> tuple[Path, list[str]]:
@@ -230,14 +219,11 @@ def _features_and_matches(
     pycolmap.match_image_pairs(database, pairing_options=pairing, verification_options=verification)
 
 
-def _agreeing_group(
-    database: Path, names, c2w: np.ndarray, posed: np.ndarray, config: ExtendConfig
-) -> tuple[np.ndarray, np.ndarray]:
+def _agreeing_group(database: Path, names, c2w: np.ndarray, posed: np.ndarray, config: ExtendConfig) -> np.ndarray:
     """(N,) bool: the largest group of posed images linked by pairs whose relative pose agrees with
     COLMAP's two-view geometry of their matches (rotation and direction of motion): the anchors of
     COLMAP's loop. A posed image outside it (it disagrees, or no pair of it can be checked) is posed
-    again by the loop where its matches allow, else keeps its pose. No pair to check: all anchor.
-    Also (N,) bool: the posed images with a checked pair that disagrees."""
+    again by the loop where its matches allow, else keeps its pose. No pair to check: all anchor."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -249,7 +235,7 @@ def _agreeing_group(
     finally:
         db.close()
     w2c = invert_pose(c2w)
-    agree, disagree = [], []
+    agree = []
     for pair_id, geometry in zip(pair_ids, geometries):
         first, second = (ids[int(i)] for i in pycolmap.pair_id_to_image_pair(pair_id))
         if not (posed[first] and posed[second]) or len(geometry.inlier_matches) < config.check_min_inliers:
@@ -265,24 +251,20 @@ def _agreeing_group(
         direction = np.asarray(geometry.cam2_from_cam1.translation)
         cosine = rel @ direction / (np.linalg.norm(rel) * np.linalg.norm(direction) + 1e-12)
         moved = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
-        if angle > config.check_max_deg or (
-            int(geometry.config) in _WITH_TRANSLATION and moved > config.check_max_translation_deg
-        ):
-            disagree.append((first, second))
-        else:
+        if int(geometry.config) in _WITH_TRANSLATION and moved > config.check_max_translation_deg:
+            continue
+        if angle <= config.check_max_deg:
             agree.append((first, second))
     n = len(c2w)
-    disagreeing = np.zeros(n, bool)
-    disagreeing[np.ravel(np.array(disagree, dtype=np.int64))] = True
     if not agree:
-        return posed.copy(), np.zeros(n, bool)  # nothing agrees to check against: the poses stand as given
+        return posed.copy()  # nothing to check against: the poses stand as given
     edges = np.array(agree)
     graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
     _, component = connected_components(graph, directed=False)
     linked = np.zeros(n, bool)
     linked[edges.ravel()] = True
     largest = np.bincount(component[linked]).argmax()
-    return posed & linked & (component == largest), disagreeing
+    return posed & linked & (component == largest)
 
 
 _WITH_ROTATION = {

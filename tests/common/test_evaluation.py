@@ -243,13 +243,41 @@ def test_metric_share_uses_absolute_centre_error():
     metrics = evaluate_poses(dict(zip(names, est)), dict(zip(names, ref)), metric_reference=True)
 
     assert scene_size(ref) == pytest.approx(0.5)
-    assert metrics.per_frame["0"][2] == pytest.approx(0.04, abs=1e-9)
-    assert metrics.per_frame["0"][1] == pytest.approx(0.08, abs=1e-9)
-    assert metrics.per_frame["1"][2] == pytest.approx(0.07, abs=1e-9)
+    # Frame 0 is within 5 cm, so it also supports the alignment, which it pulls by a few millimetres.
+    assert metrics.per_frame["0"][2] == pytest.approx(0.04, abs=0.005)
+    assert metrics.per_frame["0"][1] == pytest.approx(0.08, abs=0.01)
+    assert metrics.per_frame["1"][2] == pytest.approx(0.07, abs=0.005)
     assert metrics.share_5cm_5deg == pytest.approx(19 / 20)
     assert metrics.share_5deg_5pct == pytest.approx(18 / 20)
-    # Frame 0 scores max(0, 8) = 8 on the AUC scale, frame 1 scores 14: AUC@10 = (18 + 0.2) / 20.
-    assert metrics.auc_10 == pytest.approx(18.2 / 20, abs=1e-6)
+    # On the AUC scale (the larger of the rotation in degrees and 100 x the relative centre error)
+    # frame 0 scores about 8 and frame 1 about 14, the rest near 0 (the alignment frame 0 pulls
+    # leaves them a few tenths): AUC@10 just under (18 + 0.2) / 20.
+    combined = [max(r, 100 * rel) for r, rel, _ in metrics.per_frame.values()]
+    assert metrics.auc_10 == pytest.approx(np.mean(np.clip(1 - np.array(combined) / 10, 0, 1)))
+    assert 0.8 < metrics.auc_10 < 18.2 / 20
+
+
+def test_a_metric_scene_of_a_few_centimetres_is_aligned_on_its_5cm_inliers():
+    """A camera turning on the spot (centres within a few cm, like tum_fr1_rpy), estimated with a
+    smooth bend of up to 2.5 cm and 3 deg: 5% of the scene is 1.5 mm, which few frames meet, and an
+    alignment fit to those few tilts the rest; fit to the frames within 5 cm, every frame counts."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 1.0, 300)
+    turn = Rotation.from_rotvec(np.c_[0.6 * np.sin(6 * t), 0.8 * np.sin(4 * t), 0.3 * np.cos(5 * t)]).as_matrix()
+    ref = make_pose(turn, 0.03 * np.c_[np.sin(7 * t), np.cos(5 * t), np.sin(3 * t)])
+    bend = Rotation.from_rotvec(np.radians(3) * np.c_[np.sin(2 * t), np.cos(3 * t), t]).as_matrix()
+    est = make_pose(ref[:, :3, :3] @ bend, camera_centers(ref) + 0.025 * np.c_[np.sin(3 * t + 1), t**2, np.cos(2 * t)])
+    est = random_similarity(rng).apply_to_poses(perturb(rng, est, rot_deg=0.5, centre=0.005))
+    names = [f"{i}" for i in range(len(t))]
+    assert scene_size(ref) < 0.05
+    metrics = evaluate_poses(dict(zip(names, est)), dict(zip(names, ref)), metric_reference=True)
+    assert metrics.share_5cm_5deg > 0.97, metrics.summary()
+    # Aligned on 5% of the scene instead (the relative criterion), a third of the frames fail.
+    relative, inliers = align_similarity(est, ref)
+    rot, centre = pose_errors(est, ref, relative)
+    assert inliers.sum() < 0.15 * len(t) and np.mean((rot < 5) & (centre < 0.05)) < 0.8
 
 
 def test_to_dict_is_json_and_summary_is_one_line():

@@ -5,7 +5,7 @@ import pytest
 
 from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.common.geometry import camera_centers
-from ace0_core.sfm.colmap_extend import ExtendConfig, extend_reconstruction
+from ace0_core.sfm.colmap_extend import extend_reconstruction
 
 
 @pytest.fixture(scope="module")
@@ -82,47 +82,27 @@ def test_a_misplaced_group_of_posed_images_is_posed_anew(orbit):
     """Three neighbouring views posed 10 deg and half a baseline off, as a group (consistent with each
     other): their relative poses to the rest disagree with the two-view geometries, so they do not
     anchor COLMAP's loop, which poses them again at their true poses."""
-    scene, folder = orbit
-    wrong, unposed, start = _misplace_a_group(scene)
-    paths = [folder / "images" / name for name in scene.names]
-    result = extend_reconstruction(paths, start, ~unposed, scene.intrinsics)
-    assert result.reposed[wrong].all() and not result.reposed[~wrong].any(), result.message
-    assert result.joined[unposed].all()
-    assert not result.contradicted.any()  # posed anew: nothing contradicts them any more
-    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
-    assert max(metrics.per_frame[name][0] for name in np.array(scene.names)[wrong]) < 1.0, metrics.summary()
-
-
-def _misplace_a_group(scene):
-    """Views 5-7 of the orbit turned 10 deg about their own centre and shifted half a baseline, view 10
-    unposed -> (wrong, unposed, poses)."""
     from scipy.spatial.transform import Rotation
 
     from ace0_core.common.geometry import Similarity
 
+    scene, folder = orbit
     wrong = np.isin(scene.trajectory_index, [5, 6, 7])
     unposed = np.isin(scene.trajectory_index, [10])
     centres = camera_centers(scene.c2w[wrong])
-    offset = Similarity(1.0, Rotation.from_euler("y", 10, degrees=True).as_matrix(), np.zeros(3))
+    offset = Similarity(
+        1.0, Rotation.from_euler("y", 10, degrees=True).as_matrix(), np.zeros(3)
+    )  # about the group's own centre, then shifted
     moved = offset.apply_to_poses(scene.c2w[wrong])
     moved[:, :3, 3] += centres.mean(0) - offset.apply_to_points(centres.mean(0)) + np.array([0.3, 0.0, 0.0])
     start = scene.c2w.copy()
     start[wrong] = moved
-    return wrong, unposed, start
-
-
-def test_a_contradicted_pose_that_cannot_be_posed_anew_is_kept_and_flagged(orbit):
-    """The same misplaced group, but no image can join by PnP (an inlier count out of reach): the group
-    keeps its poses, exactly, and is reported as contradicted by its pairs; the rest is not."""
-    scene, folder = orbit
-    wrong, unposed, start = _misplace_a_group(scene)
     paths = [folder / "images" / name for name in scene.names]
-    config = ExtendConfig(min_resection_inliers=10**6)
-    result = extend_reconstruction(paths, start, ~unposed, scene.intrinsics, config=config)
-    assert not result.reposed.any() and not result.joined.any(), result.message
-    np.testing.assert_array_equal(result.contradicted, wrong)
-    np.testing.assert_allclose(result.poses[wrong], start[wrong], atol=1e-9)
-    assert "marked unreliable" in result.message
+    result = extend_reconstruction(paths, start, ~unposed, scene.intrinsics)
+    assert result.reposed[wrong].all() and not result.reposed[~wrong].any(), result.message
+    assert result.joined[unposed].all()
+    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
+    assert max(metrics.per_frame[name][0] for name in np.array(scene.names)[wrong]) < 1.0, metrics.summary()
 
 
 def test_only_the_images_of_the_pairs_are_matched(orbit):
