@@ -170,47 +170,37 @@ def polish_poses(
     posed = np.zeros(n, bool)
     posed[indices] = True
     resected = np.zeros(n, bool)
-    held = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool).copy()
-    stray, stray_poses = np.zeros(0, np.int64), None
+    held = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
+    stray, stray_poses = np.zeros(0, np.int64), np.zeros((0, 4, 4))
     focal_note = ""
     candidates = unposed
     result, poses, scale = None, c2w, focal_scale
-    for pass_ in range(config.max_resection_passes + 1):
-        seen = posed[image]
-        attempt = bundle_adjust(
+
+    def adjust(poses, seen, scale, refine, quiet):
+        """One adjustment of the posed images' observations (`seen`) from `poses` at focal `scale`."""
+        return bundle_adjust(
             poses,
             intrinsics,
             track[seen],
             image[seen],
             uv[seen],
             focal_scale=scale,
-            refine_focal=refine_focal,
+            refine_focal=refine,
             fixed=fixed,
             config=config,
-            quiet=pass_ > 0,
+            quiet=quiet,
         )
+
+    for pass_ in range(config.max_resection_passes + 1):
+        seen = posed[image]
+        attempt = adjust(poses, seen, scale, refine_focal, quiet=pass_ > 0)
         if not attempt.polished.any():
             if result is None:
                 return attempt
             break  # the last joiners spoilt the adjustment: the previous one stands (without them)
-        if (
-            pass_ == 0
-            and refine_focal
-            and abs(np.log(attempt.focal_scale / scale)) > np.log1p(config.focal_check_change)
-        ):
-            given = bundle_adjust(
-                poses,
-                intrinsics,
-                track[seen],
-                image[seen],
-                uv[seen],
-                focal_scale=scale,
-                refine_focal=False,
-                fixed=fixed,
-                config=config,
-                quiet=True,
-            )
-            moved = abs(np.log(attempt.focal_scale / scale))
+        moved = abs(np.log(attempt.focal_scale / scale))
+        if pass_ == 0 and refine_focal and moved > np.log1p(config.focal_check_change):
+            given = adjust(poses, seen, scale, False, quiet=True)
             gain = np.log(given.error_after_px / attempt.error_after_px)
             if given.polished.any() and not gain >= config.focal_min_stiffness * moved:
                 focal_note = (
