@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -42,7 +42,8 @@ class SeedPrior:
     """(len(indices), 4, 4) camera-to-world; the seed's is the identity."""
     depth_maps: dict[int, np.ndarray]
     """Per image index, (H, W) depth at the network resolution, NaN where unknown."""
-    info: dict = field(default_factory=dict)
+    info: str = ""
+    """How the seed was initialised, for the log (e.g. its partner, inliers and angle)."""
 
 
 class DepthPrior(abc.ABC):
@@ -173,7 +174,7 @@ class TwoViewPrior(DepthPrior):
             [seed, best["other"]],
             poses,
             depth_maps,
-            {"partner": images.names[best["other"]], "inliers": best["inliers"], "angle_deg": best["angle"]},
+            f"with {images.names[best['other']]} ({best['inliers']} inliers, median triangulation angle {best['angle']:.1f} deg)",
         )
 
 

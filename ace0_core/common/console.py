@@ -8,7 +8,8 @@ from dataclasses import dataclass, field
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-CONSOLE = Console(stderr=True, highlight=False)
+CONSOLE = Console(stderr=True, highlight=False, soft_wrap=True)
+"""soft_wrap: a message is one line in a log file (off a terminal rich would wrap it at 80 columns)."""
 
 LOG_INTERVAL_S = 30.0
 """Off a terminal, a running task prints a progress line at most this often."""

@@ -69,6 +69,33 @@ def time_head_steps(
     return spent / steps
 
 
+def _device_key(device: str | torch.device) -> str:
+    """What the measurement holds for: the hardware, and on a CPU the instruction sets torch and oneDNN may use.
+
+    One CPU model name covers processors with and without bf16 units ("AMD EPYC" is Zen 3 with
+    AVX2 only and Zen 4 with AVX512-BF16), a home folder may be shared by several machines, and
+    ATEN_CPU_CAPABILITY / ONEDNN_MAX_CPU_ISA cap the kernels: each of these is measured apart.
+    """
+    key = f"{device_name(device)} | torch {torch.__version__}"
+    if torch.device(device).type == "cpu":
+        key += f" | {torch.backends.cpu.get_cpu_capability()}"
+        flags = _cpu_flags() & {"amx_bf16", "avx512_bf16"}
+        key += "".join(f" {flag}" for flag in sorted(flags))
+        if os.environ.get("ONEDNN_MAX_CPU_ISA"):
+            key += f" | oneDNN {os.environ['ONEDNN_MAX_CPU_ISA']}"
+    return key
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
 def resolve_precision(
     choice: PrecisionChoice,
     device: str | torch.device,
@@ -77,11 +104,11 @@ def resolve_precision(
 ) -> Precision:
     """`choice` if fp32 or bf16; for auto the measured faster one (bf16 needs < BF16_MARGIN x fp32's time).
 
-    The measurement is cached per device name and torch version; `timer` is injectable for tests.
+    The measurement is cached per device (`_device_key`) and torch version; `timer` is injectable for tests.
     """
     if choice != "auto":
         return choice
-    key = f"{device_name(device)} | torch {torch.__version__}"
+    key = _device_key(device)
     cache = _cache_file()
     known: dict = {}
     if use_cache and cache.is_file():

@@ -72,6 +72,17 @@ def test_auto_picks_the_measured_faster_precision_and_caches_it(tmp_path, monkey
     assert resolve_precision("auto", "cpu", timer=timer) == expected and len(calls) == 2
 
 
+def test_auto_measures_again_where_the_cpu_kernels_are_capped_to_another_instruction_set(tmp_path, monkeypatch):
+    # The same CPU model name with its bf16 units off (ONEDNN_MAX_CPU_ISA=AVX2) is another machine
+    # for the choice: a cached bf16 must not carry over to kernels that emulate it.
+    monkeypatch.setenv("ACE0_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    assert resolve_precision("auto", "cpu", timer=lambda d, p: {"fp32": 0.18, "bf16": 0.05}[p]) == "bf16"
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    assert resolve_precision("auto", "cpu", timer=lambda d, p: {"fp32": 0.11, "bf16": 1.5}[p]) == "fp32"
+    assert len(json.loads((tmp_path / "precision.json").read_text())) == 2
+
+
 def test_an_explicit_precision_is_used_as_given_without_measuring(tmp_path, monkeypatch):
     monkeypatch.setenv("ACE0_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(precision_module, "time_head_steps", lambda *a: pytest.fail("measured"))
