@@ -29,7 +29,7 @@ import torch
 
 from ace0_core.checkpoint import STATE_DIR, LoopState
 from ace0_core.common.console import CONSOLE
-from ace0_core.common.device import check_device, device_name
+from ace0_core.common.device import check_device, cpu_kernels, device_name
 from ace0_core.common.encoder import make_encoder
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.features import EncodedImages
@@ -496,7 +496,12 @@ def _export(
     run.seconds["total"] = time.perf_counter() - start
     # After the timings, so that stats.json has the export and the total too.
     info = RunInfo(
-        config.device, device_name(config.device), torch.get_num_threads(), str(config.precision), run.seconds
+        config.device,
+        device_name(config.device),
+        torch.get_num_threads(),
+        str(config.precision),
+        run.seconds,
+        cpu_kernels(),
     )
     rec.run = dataclasses.asdict(info)
     rec.parts = [[collection.names[i] for i in part] for part in parts]

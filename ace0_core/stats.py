@@ -111,6 +111,8 @@ class RunInfo:
     precision: str
     seconds: dict[str, float] = field(default_factory=dict)
     """Seconds per stage: calibrate, seed, grow, refit, polish, extend, export, total."""
+    cpu_kernels: str = ""
+    """The CPU kernels' instruction sets (`common.device.cpu_kernels`), e.g. "AVX512 avx512_bf16"."""
 
 
 def stats_to_dict(stats: StageStats) -> dict:

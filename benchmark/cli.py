@@ -20,7 +20,7 @@ import torch
 import tyro
 from rich.table import Table
 
-from ace0_core.common.console import CONSOLE, progress_bar
+from ace0_core.common.console import CONSOLE, log, progress_bar
 from ace0_core.common.device import default_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.io.files import atomic_write_text
@@ -207,10 +207,10 @@ def benchmark_method(
     try:
         result, cached = run_method(method, scene, folder, isolate, time_budget, cached_only)
     except NotRun:
-        CONSOLE.log(f"{label}: not run (--report-only, nothing cached)")
+        log(f"{label}: not run (--report-only, nothing cached)")
         return {"status": "not_run"}
     except OverBudget as over:
-        CONSOLE.log(f"[yellow]{label}[/yellow]: {over}{' (cached)' if over.cached else ''}")
+        log(f"[yellow]{label}[/yellow]: {over}{' (cached)' if over.cached else ''}")
         return {
             "status": "over_budget",
             "cached": over.cached,
@@ -244,7 +244,7 @@ def benchmark_method(
     plot_trajectory(
         label, result.poses, reference, aligned, output / PLOTS / f"trajectory_{scene.name}_{method.name}.png"
     )
-    CONSOLE.log(f"{label}: {line}")
+    log(f"{label}: {line}")
 
     if preset is not None:
         nerf_task = progress.add_task(f"{label} nerfacto", total=preset.iterations, info="")
@@ -270,12 +270,12 @@ def benchmark_method(
         nerf = entry["nerf"]
         if "psnr" in nerf:
             lpips = "unavailable" if nerf["lpips"] is None else f"{nerf['lpips']:.3f}"
-            CONSOLE.log(
+            log(
                 f"{label}: PSNR {nerf['psnr']:.2f} dB, SSIM {nerf['ssim']:.3f}, LPIPS {lpips}"
                 f"{' (cached)' if cached else ''}"
             )
         elif "skipped" in nerf:
-            CONSOLE.log(f"{label}: view synthesis skipped: {nerf['skipped']}")
+            log(f"{label}: view synthesis skipped: {nerf['skipped']}")
     return entry
 
 
@@ -286,7 +286,7 @@ def _failure(err: Exception, folder: Path, label: str) -> str:
     else:
         message, trace = f"{type(err).__name__}: {' '.join(str(err).split())}", "".join(traceback.format_exception(err))
     atomic_write_text(folder / "error.log", trace)
-    CONSOLE.log(f"[red]{label} failed[/red]: {message} (traceback in {folder / 'error.log'})")
+    log(f"[red]{label} failed[/red]: {message} (traceback in {folder / 'error.log'})")
     return message
 
 

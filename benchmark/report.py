@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from ace0_core.common.device import device_name  # noqa: E402
+from ace0_core.common.device import cpu_kernels, device_name  # noqa: E402
 from ace0_core.common.evaluation import PoseMetrics  # noqa: E402
 from ace0_core.common.geometry import camera_centers  # noqa: E402
 from ace0_core.io.files import atomic_write_bytes, atomic_write_text  # noqa: E402
@@ -71,6 +71,7 @@ def machine_description(device: str) -> dict:
         "device": device,
         "hardware": device_name(device),
         "cpu": device_name("cpu"),
+        "cpu_kernels": cpu_kernels(),
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "commit": commit or "unknown",
@@ -148,7 +149,9 @@ def results_markdown(results: dict) -> str:
     if machine := settings.get("machine"):
         lines += [
             f"Run {settings.get('started', '')} at commit {machine['commit']} on {machine['hardware']} "
-            f"({machine['device']}, {machine['threads']} threads, torch {machine['torch']}).",
+            f"({machine['device']}, {machine['threads']} threads, torch {machine['torch']}"
+            + (f", CPU kernels {machine['cpu_kernels']}" if machine.get("cpu_kernels") else "")
+            + ").",
             "",
         ]
 

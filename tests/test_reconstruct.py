@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 import ace0_core.reconstruct as reconstruct_module
 import ace0_core.scr.buffer as buffer_module
@@ -101,6 +102,10 @@ def test_outputs_are_written_and_consistent(reconstruction):
     assert (out / "point_cloud.ply").read_bytes().startswith(b"ply") and len(rec.points) > 100
     stats = json.loads((out / "stats.json").read_text())
     assert stats["registered"] == int(rec.registered.sum()) and stats["rounds"][0]["round"] == 0
+    # Where it ran: the machine, the precision and the kernels' instruction sets (bf16's speed hangs on them).
+    run = stats["run"]
+    assert run["precision"] in ("fp32", "bf16") and run["threads"] >= 1 and run["seconds"]["total"] > 0
+    assert run["cpu_kernels"].split()[0] == torch.backends.cpu.get_cpu_capability()
     # The bundle-adjustment polish ran last, adjusted most images (those it posed by PnP included:
     # they are adjusted with the rest but counted apart) and lowered the reprojection error.
     polish = stats["rounds"][-1]

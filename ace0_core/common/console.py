@@ -11,6 +11,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 CONSOLE = Console(stderr=True, highlight=False, soft_wrap=True)
 """soft_wrap: a message is one line in a log file (off a terminal rich would wrap it at 80 columns)."""
 
+
+def log(message: str) -> None:
+    """A message with the time of day in front, on one line (rich's `Console.log` wraps it at 80 columns off a terminal)."""
+    CONSOLE.print(f"[dim]{time.strftime('%H:%M:%S')}[/dim] {message}")
+
+
 LOG_INTERVAL_S = 30.0
 """Off a terminal, a running task prints a progress line at most this often."""
 

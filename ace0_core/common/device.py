@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 from pathlib import Path
 
@@ -34,3 +35,23 @@ def device_name(device: str | torch.device) -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
+
+
+def cpu_kernels() -> str:
+    """The instruction sets the CPU's torch kernels use, e.g. "AVX512 avx512_bf16" or "AVX2".
+
+    torch's kernel level (`get_cpu_capability`, capped by ATEN_CPU_CAPABILITY), the CPU's bf16 units
+    (AMX, AVX512-BF16) and oneDNN's cap (ONEDNN_MAX_CPU_ISA) where one is set: what makes bf16 fast
+    or emulated, which the model name alone does not tell.
+    """
+    parts = [torch.backends.cpu.get_cpu_capability()]
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                parts += sorted(set(line.split(":", 1)[1].split()) & {"amx_bf16", "avx512_bf16"})
+                break
+    except OSError:
+        pass
+    if os.environ.get("ONEDNN_MAX_CPU_ISA"):
+        parts.append(f"(oneDNN capped at {os.environ['ONEDNN_MAX_CPU_ISA']})")
+    return " ".join(parts)

@@ -18,7 +18,7 @@ from typing import Callable, Literal
 import torch
 
 from ace0_core.common.console import CONSOLE
-from ace0_core.common.device import device_name
+from ace0_core.common.device import cpu_kernels, device_name
 from ace0_core.io.files import atomic_write_text
 from ace0_core.scr.head import HeadConfig, seeded_head
 
@@ -70,30 +70,16 @@ def time_head_steps(
 
 
 def _device_key(device: str | torch.device) -> str:
-    """What the measurement holds for: the hardware, and on a CPU the instruction sets torch and oneDNN may use.
+    """What the measurement holds for: the hardware, torch, and on a CPU the kernels' instruction sets.
 
     One CPU model name covers processors with and without bf16 units ("AMD EPYC" is Zen 3 with
-    AVX2 only and Zen 4 with AVX512-BF16), a home folder may be shared by several machines, and
-    ATEN_CPU_CAPABILITY / ONEDNN_MAX_CPU_ISA cap the kernels: each of these is measured apart.
+    AVX2 only and Zen 4 with AVX512-BF16), and a home folder may be shared by several machines:
+    each is measured apart.
     """
     key = f"{device_name(device)} | torch {torch.__version__}"
     if torch.device(device).type == "cpu":
-        key += f" | {torch.backends.cpu.get_cpu_capability()}"
-        flags = _cpu_flags() & {"amx_bf16", "avx512_bf16"}
-        key += "".join(f" {flag}" for flag in sorted(flags))
-        if os.environ.get("ONEDNN_MAX_CPU_ISA"):
-            key += f" | oneDNN {os.environ['ONEDNN_MAX_CPU_ISA']}"
+        key += f" | {cpu_kernels()}"
     return key
-
-
-def _cpu_flags() -> set[str]:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
 
 
 def resolve_precision(

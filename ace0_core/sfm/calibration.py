@@ -39,6 +39,7 @@ from ace0_core.sfm.matching import (
     SiftMatcher,
     keypoint_tracks,
     likely_neighbours,
+    ransac_options,
 )
 from ace0_core.sfm.polish import PolishConfig, bundle_adjust
 from ace0_core.sfm.triangulation import pixel_rays, project_points, triangulate_rays
@@ -147,11 +148,9 @@ def pair_focal(x1: np.ndarray, x2: np.ndarray, principal: np.ndarray, config: Ca
     """Shared focal length (pixels) of two views of one camera from matches (M, 2) in each, or None."""
     if len(x1) < config.min_inliers:
         return None
-    ransac = {
-        "max_epipolar_error": config.max_epipolar_error,
-        "max_iterations": config.max_ransac_iterations,
-        "real_focal_check": True,
-    }
+    ransac = ransac_options(
+        config.max_ransac_iterations, max_epipolar_error=config.max_epipolar_error, real_focal_check=True
+    )
     pair, info = poselib.estimate_shared_focal_relative_pose(x1, x2, principal, ransac, {})
     focal = float(pair.camera1.focal())
     if info["num_inliers"] < config.min_inliers or not np.isfinite(focal) or focal <= 0:
@@ -220,7 +219,7 @@ def _reconstruct_at(
     track, image, uv = tracks.track, tracks.image, tracks.uv
     cx, cy, width, height = camera
     cam = {"model": "SIMPLE_PINHOLE", "width": width, "height": height, "params": [focal, cx, cy]}
-    ransac = {"max_iterations": config.max_ransac_iterations}
+    ransac = ransac_options(config.max_ransac_iterations)
     num_tracks = int(track.max()) + 1
     n = int(image.max()) + 1
     c2w = np.tile(np.eye(4), (n, 1, 1))

@@ -24,6 +24,23 @@ RANSAC_ITERATIONS = 10000
 quarter of its matches inliers converges before it (5-point samples, 0.9999 confidence); a pair
 under it is hardly usable, and at poselib's 100000 each such pair cost about 0.3-1 s."""
 
+RANSAC_MIN_ITERATIONS = 100
+"""Floor of the RANSAC iterations (poselib's default is 1000). Above it the adaptive stop decides
+(0.9999 confidence, x3 poselib's trial multiplier): a pair with most of its matches inliers
+needs tens of samples, and at the 1000 floor each of the polish's SIFT pairs cost 33 ms of RANSAC
+instead of 5 with the same verified matches (docs/experiments.md)."""
+
+
+def ransac_options(max_iterations: int = RANSAC_ITERATIONS, **thresholds) -> dict:
+    """poselib RANSAC options of the two-view and resection estimates: the iteration floor and cap, and
+    the thresholds given (max_epipolar_error, max_reproj_error, ...). The registration of the scene
+    coordinate head has its own (scr.registration)."""
+    return {
+        "min_iterations": min(RANSAC_MIN_ITERATIONS, max_iterations),
+        "max_iterations": max_iterations,
+        **thresholds,
+    }
+
 
 class KeypointMatcher:
     """XFeat sparse keypoints (the frozen encoder's weights) and mutual-nearest-neighbour matching."""
@@ -188,7 +205,7 @@ def relative_pose(
         matcher.pixels(images, second, i2),
         k1.poselib_camera,
         k2.poselib_camera,
-        {"max_epipolar_error": max_error_px, "max_iterations": max_iterations},
+        ransac_options(max_iterations, max_epipolar_error=max_error_px),
         {},
     )
     return make_pose(np.asarray(pose.R), np.asarray(pose.t)), np.asarray(info["inliers"], dtype=bool), i1, i2
@@ -212,7 +229,7 @@ def verified_matches(
     matches is left out.
     """
     verified = {}
-    ransac = {"max_epipolar_error": max_error_px, "max_iterations": max_iterations}
+    ransac = ransac_options(max_iterations, max_epipolar_error=max_error_px)
     with progress_bar(disable=label is None) as bar:
         task = bar.add_task(label or "", total=len(pairs), info="")
         for first, second in pairs:

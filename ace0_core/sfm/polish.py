@@ -43,7 +43,7 @@ from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import camera_centers, fit_similarity, invert_pose, make_pose
 from ace0_core.sfm.bundle_adjustment import levenberg_marquardt, skew
 from ace0_core.sfm.colmap_ba import colmap_bundle_adjust
-from ace0_core.sfm.matching import KeypointMatcher, keypoint_tracks
+from ace0_core.sfm.matching import KeypointMatcher, keypoint_tracks, ransac_options
 from ace0_core.sfm.triangulation import pixel_rays, project_points, ray_spread, triangulate_rays
 
 
@@ -286,7 +286,7 @@ def _resect(c2w, intrinsics, focal_scale, track, image, uv, posed, candidates, i
             continue
         camera = images.intrinsics(int(u)).with_focal_scale(focal_scale).poselib_camera
         pose, info = poselib.estimate_absolute_pose(
-            uv[obs], points[track[obs]], camera, {"max_reproj_error": config.resection_px}, {}
+            uv[obs], points[track[obs]], camera, ransac_options(max_reproj_error=config.resection_px), {}
         )
         if info["num_inliers"] >= config.min_resection_inliers:
             joined[int(u)] = invert_pose(make_pose(np.asarray(pose.R), np.asarray(pose.t)))

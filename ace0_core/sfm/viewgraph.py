@@ -14,7 +14,7 @@ import numpy as np
 import poselib
 
 from ace0_core.common.features import EncodedImages
-from ace0_core.sfm.matching import RANSAC_ITERATIONS, KeypointMatcher, likely_neighbours
+from ace0_core.sfm.matching import RANSAC_ITERATIONS, KeypointMatcher, likely_neighbours, ransac_options
 
 
 @dataclass(frozen=True)
@@ -106,7 +106,7 @@ def build_view_graph(
         _, info = poselib.estimate_fundamental(
             matcher.pixels(images, i, i1),
             matcher.pixels(images, j, i2),
-            {"max_epipolar_error": config.epipolar_px, "max_iterations": config.ransac_iterations},
+            ransac_options(config.ransac_iterations, max_epipolar_error=config.epipolar_px),
             {},
         )
         inliers = int(np.sum(info["inliers"]))

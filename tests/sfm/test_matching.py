@@ -1,10 +1,13 @@
-"""Keypoint matchers' caches stay bounded in memory (ace0_core.sfm.matching, ace0_core.common.features)."""
+"""Keypoint matchers' caches stay bounded in memory, and the two-view RANSAC stops when it is sure
+(ace0_core.sfm.matching, ace0_core.common.features)."""
 
 import numpy as np
+import poselib
 import torch
+from scipy.spatial.transform import Rotation
 
 from ace0_core.common.features import FeatureCache
-from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
+from ace0_core.sfm.matching import RANSAC_MIN_ITERATIONS, KeypointMatcher, SiftMatcher, ransac_options
 
 
 def test_feature_cache_spills_to_disk_and_gives_back_the_same_tensors():
@@ -50,3 +53,33 @@ def test_descriptor_similarity_is_computed_once_and_shared(synthetic_scene, enco
     assert int(np.argmax(sims[0])) == 1
     assert not sims.flags.writeable
     assert images.with_source(images.source).similarity() is sims
+
+
+def _two_views(inlier_share: float, count: int = 400, seed: int = 0):
+    """Matches (pixels in two 640x480 views, 500 px focal, 15 deg and a sideways step apart) with the
+    given share of true correspondences, the rest random pixels; and the second view's rotation."""
+    rng = np.random.default_rng(seed)
+    points = np.c_[rng.uniform(-2, 2, (count, 2)), rng.uniform(4, 8, count)]
+    rotation = Rotation.from_euler("y", 15, degrees=True).as_matrix()
+    translation = np.array([-1.0, 0.1, 0.2])
+    project = lambda p: 500 * p[:, :2] / p[:, 2:] + [320, 240]
+    x1, x2 = project(points), project(points @ rotation.T + translation)
+    outliers = rng.random(count) > inlier_share
+    x2[outliers] = rng.uniform([0, 0], [640, 480], (int(outliers.sum()), 2))
+    return x1, x2, rotation, ~outliers
+
+
+def test_ransac_stops_as_soon_as_a_clean_pair_is_certain_and_runs_on_where_it_is_not():
+    camera = {"model": "SIMPLE_PINHOLE", "width": 640, "height": 480, "params": [500.0, 320.0, 240.0]}
+    x1, x2, rotation, inliers = _two_views(0.9)
+    pose, info = poselib.estimate_relative_pose(x1, x2, camera, camera, ransac_options(max_epipolar_error=1.0), {})
+    # Above the floor the adaptive stop decides: far fewer samples than poselib's default floor of 1000,
+    # and every true correspondence kept, the rotation exact.
+    assert RANSAC_MIN_ITERATIONS <= info["iterations"] < 1000
+    assert np.asarray(info["inliers"])[inliers].all()
+    assert np.degrees(np.arccos(np.clip((np.trace(pose.R @ rotation.T) - 1) / 2, -1, 1))) < 0.1
+    # A pair with a fifth of its matches right is not stopped by the floor: it runs to the cap's order.
+    x1, x2, rotation, inliers = _two_views(0.2, seed=1)
+    _, info = poselib.estimate_relative_pose(x1, x2, camera, camera, ransac_options(max_epipolar_error=1.0), {})
+    assert info["iterations"] > 10 * RANSAC_MIN_ITERATIONS
+    assert np.asarray(info["inliers"])[inliers].mean() > 0.95
