@@ -28,13 +28,18 @@ def device_name(device: str | torch.device) -> str:
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
+    return _cpuinfo("model name") or platform.processor() or platform.machine()
+
+
+def _cpuinfo(key: str) -> str | None:
+    """The value of the first `key` line of /proc/cpuinfo, or None (no such line, or not Linux)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
+            if line.startswith(key):
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return platform.processor() or platform.machine()
+    return None
 
 
 def cpu_kernels() -> str:
@@ -45,13 +50,7 @@ def cpu_kernels() -> str:
     or emulated, which the model name alone does not tell.
     """
     parts = [torch.backends.cpu.get_cpu_capability()]
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                parts += sorted(set(line.split(":", 1)[1].split()) & {"amx_bf16", "avx512_bf16"})
-                break
-    except OSError:
-        pass
+    parts += sorted(set((_cpuinfo("flags") or "").split()) & {"amx_bf16", "avx512_bf16"})
     if os.environ.get("ONEDNN_MAX_CPU_ISA"):
         parts.append(f"(oneDNN capped at {os.environ['ONEDNN_MAX_CPU_ISA']})")
     return " ".join(parts)
