@@ -7,6 +7,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from ace0_core.common.features import FeatureCache
+from ace0_core.common.geometry import rotation_angle_deg
 from ace0_core.sfm.matching import RANSAC_MIN_ITERATIONS, KeypointMatcher, SiftMatcher, ransac_options
 
 
@@ -77,7 +78,7 @@ def test_ransac_stops_as_soon_as_a_clean_pair_is_certain_and_runs_on_where_it_is
     # and every true correspondence kept, the rotation exact.
     assert RANSAC_MIN_ITERATIONS <= info["iterations"] < 1000
     assert np.asarray(info["inliers"])[inliers].all()
-    assert np.degrees(np.arccos(np.clip((np.trace(pose.R @ rotation.T) - 1) / 2, -1, 1))) < 0.1
+    assert rotation_angle_deg(np.asarray(pose.R), rotation) < 0.1
     # A pair with a fifth of its matches right is not stopped by the floor: it runs to the cap's order.
     x1, x2, rotation, inliers = _two_views(0.2, seed=1)
     _, info = poselib.estimate_relative_pose(x1, x2, camera, camera, ransac_options(max_epipolar_error=1.0), {})
