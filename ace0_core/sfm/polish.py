@@ -24,8 +24,8 @@ A posed image that sees many tracks but is left with too few observations after 
 (its pose contradicts the tracks) is posed anew like an image without a pose (below); if it
 cannot join, it keeps its pose.
 Images ACE0 left without a pose (`unposed`) can join: matched with their most similar images,
-posed by PnP on the points the posed images triangulate, then adjusted with the rest, in passes
-while images join.
+posed by PnP on the points the posed images triangulate, in passes while images join; each pass's
+joiners are adjusted alone on the tracks they see (the rest held), and everything once at the end.
 If the tracks are too few to trust, ACE0's poses are kept and the reason is reported.
 """
 
@@ -79,6 +79,9 @@ class PolishConfig:
     """RANSAC threshold of that PnP (network pixels)."""
     max_resection_passes: int = 6
     """Passes of resection and adjustment: an image can join once its neighbours have."""
+    local_resection_adjustment: bool = True
+    """After a resection pass, adjust the joiners alone on the tracks they see, the rest held, and adjust
+    everything once after the last pass (False: everything after every pass)."""
     focal_check_change: float = 0.1
     """Where the adjustment moves the focal by more than this share, it is also run at the given focal ..."""
     focal_min_stiffness: float = 0.25
@@ -146,8 +149,8 @@ def polish_poses(
     similarity is applied afterwards).
     unposed: images without a pose that may join: each is matched with its most similar images,
     and once enough of its keypoints lie on tracks the posed images triangulate, PnP (poselib
-    LO-RANSAC) poses it and the next adjustment refines it with the rest; passes repeat while
-    images join (`config.max_resection_passes`).
+    LO-RANSAC) poses it and an adjustment of the joiners alone refines it (the rest held); passes
+    repeat while images join (`config.max_resection_passes`), then everything is adjusted once more.
     """
     c2w = np.asarray(c2w, dtype=np.float64)
     n = len(c2w)
@@ -175,9 +178,12 @@ def polish_poses(
     focal_note = ""
     candidates = unposed
     result, poses, scale = None, c2w, focal_scale
+    joiners = np.zeros(n, bool)  # the last resection pass's
+    adjusted_since = False  # joiners adjusted alone since the last adjustment of everything
 
-    def adjust(poses, seen, scale, refine, quiet):
-        """One adjustment of the posed images' observations (`seen`) from `poses` at focal `scale`."""
+    def adjust(poses, seen, scale, refine, quiet, hold=fixed):
+        """One adjustment of the posed images' observations (`seen`) from `poses` at focal `scale`,
+        the poses of `hold` staying as given."""
         return bundle_adjust(
             poses,
             intrinsics,
@@ -186,30 +192,40 @@ def polish_poses(
             uv[seen],
             focal_scale=scale,
             refine_focal=refine,
-            fixed=fixed,
+            fixed=hold,
             config=config,
             quiet=quiet,
         )
 
     for pass_ in range(config.max_resection_passes + 1):
-        seen = posed[image]
-        attempt = adjust(poses, seen, scale, refine_focal, quiet=pass_ > 0)
-        if not attempt.polished.any():
-            if result is None:
-                return attempt
-            break  # the last joiners spoilt the adjustment: the previous one stands (without them)
-        moved = abs(np.log(attempt.focal_scale / scale))
-        if pass_ == 0 and refine_focal and moved > np.log1p(config.focal_check_change):
-            given = adjust(poses, seen, scale, False, quiet=True)
-            gain = np.log(given.error_after_px / attempt.error_after_px)
-            if given.polished.any() and not gain >= config.focal_min_stiffness * moved:
-                focal_note = (
-                    f"; the focal kept: refined, it moved x{attempt.focal_scale / scale:.3f} for a median error of "
-                    f"{attempt.error_after_px:.3f} px against {given.error_after_px:.3f} px at the given focal"
-                )
-                attempt, refine_focal = given, False
-        result, scale = attempt, attempt.focal_scale
-        poses = result.poses.copy()
+        if pass_ > 0 and config.local_resection_adjustment:
+            # The joiners alone, on the tracks they see, the adjusted images held (as COLMAP's local
+            # refinement): a pass costs what the joiners see, not the whole model; one adjustment of
+            # everything follows the last pass.
+            seen = posed[image] & np.isin(track, track[joiners[image]])
+            local = adjust(poses, seen, scale, False, True, hold=posed & ~joiners)
+            poses[joiners & local.polished] = local.poses[joiners & local.polished]
+            posed[joiners & ~local.polished] = resected[joiners & ~local.polished] = False
+            adjusted_since = True
+        else:
+            attempt = adjust(poses, posed[image], scale, refine_focal, quiet=pass_ > 0)
+            if not attempt.polished.any():
+                if result is None:
+                    return attempt
+                break  # the last joiners spoilt the adjustment: the previous one stands (without them)
+            moved = abs(np.log(attempt.focal_scale / scale))
+            if pass_ == 0 and refine_focal and moved > np.log1p(config.focal_check_change):
+                given = adjust(poses, posed[image], scale, False, quiet=True)
+                gain = np.log(given.error_after_px / attempt.error_after_px)
+                if given.polished.any() and not gain >= config.focal_min_stiffness * moved:
+                    focal_note = (
+                        f"; the focal kept: refined, it moved x{attempt.focal_scale / scale:.3f} for a median error of "
+                        f"{attempt.error_after_px:.3f} px against {given.error_after_px:.3f} px at the given focal"
+                    )
+                    attempt, refine_focal = given, False
+            result, scale = attempt, attempt.focal_scale
+            poses = result.poses.copy()
+            adjusted_since = False
         if pass_ == 0:
             # Posed images that see many tracks but that the adjustment did not hold: the filters
             # dropped their observations, which their pose contradicts. They are posed anew like
@@ -224,8 +240,14 @@ def polish_poses(
         joined = _resect(poses, intrinsics, scale, track, image, uv, posed, left, images, config)
         if not joined:
             break
+        joiners = np.zeros(n, bool)
         for u, pose in joined.items():
-            poses[u], posed[u], resected[u] = pose, True, True
+            poses[u], posed[u], resected[u], joiners[u] = pose, True, True, True
+    if adjusted_since:
+        final = adjust(poses, posed[image], scale, refine_focal, quiet=True)
+        if final.polished.any():
+            result = final
+        # else the joiners spoilt the adjustment of everything: the last one stands, without them
     # A joiner the last adjustment did not hold (too few observations left) is dropped again.
     resected &= result.polished
     reposed = np.zeros(n, bool)

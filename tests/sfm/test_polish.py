@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from ace0_core.common.encoder import make_encoder
 from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.common.features import EncodedImages
-from ace0_core.common.geometry import make_pose, project
+from ace0_core.common.geometry import make_pose, project, rotation_angle_deg
 from ace0_core.io.images import load_image_collection
 from ace0_core.sfm.matching import SiftMatcher
 from ace0_core.sfm.polish import PolishConfig, bundle_adjust, polish_poses
@@ -162,6 +162,45 @@ def test_images_without_a_pose_join_by_pnp_on_the_tracks(orbit, solver):
     # Without the option they keep the pose they came with.
     kept = polish_poses(images, SiftMatcher(), start, posed, focal_scale=1.0)
     assert not kept.resected.any() and np.array_equal(kept.poses[missing], start[missing])
+
+
+def test_joiners_are_adjusted_alone_and_everything_once_after_the_last_pass(orbit, monkeypatch):
+    """Each resection pass adjusts only the tracks its joiners see, the rest held; one adjustment of
+    every observation follows the last pass; the poses match those of adjusting everything after
+    every pass."""
+    import ace0_core.sfm.polish as polish
+
+    scene, images = orbit
+    missing = np.argsort(scene.trajectory_index)[-3:]
+    start = _distorted(scene, degrees=2.0, shift=0.02)
+    start[missing] = np.eye(4)
+    posed = np.setdiff1d(np.arange(len(scene)), missing)
+    calls = []
+    adjust = polish.bundle_adjust
+
+    def counted(c2w, intrinsics, track, image, uv, **kwargs):
+        fixed = kwargs.get("fixed")
+        calls.append((len(track), set(np.unique(image)), 0 if fixed is None else int(np.sum(fixed))))
+        return adjust(c2w, intrinsics, track, image, uv, **kwargs)
+
+    monkeypatch.setattr(polish, "bundle_adjust", counted)
+    runs = {}
+    for local in (True, False):
+        calls.clear()
+        config = PolishConfig(local_resection_adjustment=local)
+        runs[local] = polish_poses(images, SiftMatcher(), start, posed, focal_scale=1.0, unposed=missing, config=config)
+        runs[local, "calls"] = list(calls)
+    local_calls, full_calls = runs[True, "calls"], runs[False, "calls"]
+    assert runs[True].resected[missing].all(), runs[True].message
+    assert len(local_calls) >= 3  # the first adjustment, at least one pass of joiners, the last adjustment
+    first, *passes, last = local_calls
+    assert first[2] == 0 and last[2] == 0  # nothing held: every posed image adjusted
+    assert last[1] == set(range(len(scene)))  # ... on every image's observations, the joiners' too
+    for observations, seen, held in passes:
+        assert held >= len(posed) and observations < last[0]  # the adjusted images held, a part of the tracks
+    assert all(held == 0 for _, _, held in full_calls)
+    assert rotation_angle_deg(runs[True].poses[:, :3, :3], runs[False].poses[:, :3, :3]).max() < 0.2
+    assert _metrics(runs[True].poses, scene).median_rotation_deg < 0.5
 
 
 def test_a_focal_15_percent_off_is_refined_where_the_tracks_fix_it(orbit):
