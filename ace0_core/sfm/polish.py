@@ -199,8 +199,8 @@ def polish_poses(
 
     for pass_ in range(config.max_resection_passes + 1):
         if pass_ > 0 and config.local_resection_adjustment:
-            # The joiners alone, on the tracks they see, the adjusted images held (as COLMAP's local
-            # refinement): a pass costs what the joiners see, not the whole model; one adjustment of
+            # The joiners alone, on the tracks they see, the adjusted images held (COLMAP's local
+            # refinement also frees the joiners' neighbours): a pass costs what the joiners see, not the whole model; one adjustment of
             # everything follows the last pass.
             seen = posed[image] & np.isin(track, track[joiners[image]])
             local = adjust(poses, seen, scale, False, True, hold=posed & ~joiners)
