@@ -157,12 +157,12 @@ def extend_reconstruction(
     factor = float(next(iter(grown.cameras.values())).params[0] / camera.fx)
     message = (
         f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
-        f"{int((~posed).sum())} images without a pose joined; {len(kept)} of {int(posed.sum())} posed images "
-        f"kept, {grown.num_points3D()} points, focal x{factor:.4f}"
+        f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int((posed & used).sum())} posed "
+        f"images it matched kept, {grown.num_points3D()} points, focal x{factor:.4f}"
         + (
-            f"; {int((posed & ~anchors).sum())} posed images disagreed with the two-view geometry of their pairs, "
-            f"{int(reposed.sum())} of them posed anew"
-            if (posed & ~anchors).any()
+            f"; {int((posed & used & ~anchors).sum())} of them disagreed with the two-view geometry of their pairs, "
+            f"{int(reposed.sum())} of those posed anew"
+            if (posed & used & ~anchors).any()
             else ""
         )
     )
