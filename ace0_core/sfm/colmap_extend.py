@@ -127,7 +127,8 @@ def extend_reconstruction(
         folder, names = _linked_images(tmp / "images", paths, used)
         database = tmp / "database.db"
         _features_and_matches(database, folder, names, used, camera, pairs, config)
-        anchors = posed & used
+        matched = posed & used  # the posed images COLMAP sees
+        anchors = matched
         if not keep_posed:
             anchors = _agreeing_group(database, names, c2w, anchors, config)
         grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
@@ -157,12 +158,12 @@ def extend_reconstruction(
     factor = float(next(iter(grown.cameras.values())).params[0] / camera.fx)
     message = (
         f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
-        f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int((posed & used).sum())} posed "
+        f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int(matched.sum())} posed "
         f"images it matched kept, {grown.num_points3D()} points, focal x{factor:.4f}"
         + (
-            f"; {int((posed & used & ~anchors).sum())} of them disagreed with the two-view geometry of their pairs, "
+            f"; {int((matched & ~anchors).sum())} of them disagreed with the two-view geometry of their pairs, "
             f"{int(reposed.sum())} of those posed anew"
-            if (posed & used & ~anchors).any()
+            if (matched & ~anchors).any()
             else ""
         )
     )

@@ -179,7 +179,6 @@ def polish_poses(
     candidates = unposed
     result, poses, scale = None, c2w, focal_scale
     joiners = np.zeros(n, bool)  # the last resection pass's
-    adjusted_since = False  # joiners adjusted alone since the last adjustment of everything
 
     def adjust(poses, seen, scale, refine, quiet, hold=fixed):
         """One adjustment of the posed images' observations (`seen`) from `poses` at focal `scale`,
@@ -200,13 +199,12 @@ def polish_poses(
     for pass_ in range(config.max_resection_passes + 1):
         if pass_ > 0 and config.local_resection_adjustment:
             # The joiners alone, on the tracks they see, the adjusted images held (COLMAP's local
-            # refinement also frees the joiners' neighbours): a pass costs what the joiners see, not the whole model; one adjustment of
-            # everything follows the last pass.
+            # refinement also frees the joiners' neighbours): a pass costs what the joiners see, not
+            # the whole model; one adjustment of everything follows the last pass.
             seen = posed[image] & np.isin(track, track[joiners[image]])
             local = adjust(poses, seen, scale, False, True, hold=posed & ~joiners)
             poses[joiners & local.polished] = local.poses[joiners & local.polished]
             posed[joiners & ~local.polished] = resected[joiners & ~local.polished] = False
-            adjusted_since = True
         else:
             attempt = adjust(poses, posed[image], scale, refine_focal, quiet=pass_ > 0)
             if not attempt.polished.any():
@@ -225,7 +223,6 @@ def polish_poses(
                     attempt, refine_focal = given, False
             result, scale = attempt, attempt.focal_scale
             poses = result.poses.copy()
-            adjusted_since = False
         if pass_ == 0:
             # Posed images that see many tracks but that the adjustment did not hold: the filters
             # dropped their observations, which their pose contradicts. They are posed anew like
@@ -243,7 +240,7 @@ def polish_poses(
         joiners = np.zeros(n, bool)
         for u, pose in joined.items():
             poses[u], posed[u], resected[u], joiners[u] = pose, True, True, True
-    if adjusted_since:
+    if config.local_resection_adjustment and pass_ > 0:  # joiners were adjusted alone since the first
         final = adjust(poses, posed[image], scale, refine_focal, quiet=True)
         if final.polished.any():
             result = final

@@ -168,22 +168,19 @@ def test_joiners_are_adjusted_alone_and_everything_once_after_the_last_pass(orbi
     """Each resection pass adjusts only the tracks its joiners see, the rest held; one adjustment of
     every observation follows the last pass; the poses match those of adjusting everything after
     every pass."""
-    import ace0_core.sfm.polish as polish
-
     scene, images = orbit
     missing = np.argsort(scene.trajectory_index)[-3:]
     start = _distorted(scene, degrees=2.0, shift=0.02)
     start[missing] = np.eye(4)
     posed = np.setdiff1d(np.arange(len(scene)), missing)
     calls = []
-    adjust = polish.bundle_adjust
 
     def counted(c2w, intrinsics, track, image, uv, **kwargs):
         fixed = kwargs.get("fixed")
         calls.append((len(track), set(np.unique(image)), 0 if fixed is None else int(np.sum(fixed))))
-        return adjust(c2w, intrinsics, track, image, uv, **kwargs)
+        return bundle_adjust(c2w, intrinsics, track, image, uv, **kwargs)
 
-    monkeypatch.setattr(polish, "bundle_adjust", counted)
+    monkeypatch.setattr("ace0_core.sfm.polish.bundle_adjust", counted)
     runs = {}
     for local in (True, False):
         calls.clear()
