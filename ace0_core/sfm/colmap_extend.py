@@ -61,7 +61,8 @@ class ExtendConfig:
     """A pair of posed images with this many verified matches checks their relative rotation."""
     check_max_deg: float = 5.0
     """Posed images whose relative rotation is further than this from their pair's two-view geometry
-    disagree; only the largest group of posed images that agree with each other anchors COLMAP's loop."""
+    disagree; the groups of posed images that agree with each other, but for those a checked pair
+    contradicts with a larger group, anchor COLMAP's loop."""
     check_max_translation_deg: float = 30.0
     """... or whose direction from one camera to the other is further than this from it (where the pair
     has a baseline: COLMAP's geometry is an essential or fundamental matrix, not a homography)."""
@@ -76,7 +77,7 @@ class ExtendResult:
     joined: np.ndarray
     """(N,) bool, images that were not posed before and joined."""
     reposed: np.ndarray
-    """(N,) bool, posed images outside the agreeing group that COLMAP's loop posed anew."""
+    """(N,) bool, posed images outside the agreeing groups that COLMAP's loop posed anew."""
     focal_scale: float
     """Factor on the given focal length, as COLMAP's adjustment refined it."""
     points: np.ndarray
@@ -221,10 +222,15 @@ def _features_and_matches(
 
 
 def _agreeing_group(database: Path, names, c2w: np.ndarray, posed: np.ndarray, config: ExtendConfig) -> np.ndarray:
-    """(N,) bool: the largest group of posed images linked by pairs whose relative pose agrees with
-    COLMAP's two-view geometry of their matches (rotation and direction of motion): the anchors of
-    COLMAP's loop. A posed image outside it (it disagrees, or no pair of it can be checked) is posed
-    again by the loop where its matches allow, else keeps its pose. No pair to check: all anchor."""
+    """(N,) bool: the posed images whose relative poses agree with COLMAP's two-view geometry of their
+    matches (rotation and direction of motion): the anchors of COLMAP's loop.
+
+    Posed images linked by agreeing pairs form groups; the groups are taken largest first, each unless
+    a checked pair contradicts it with a group taken before (the matches are only around the images
+    without a pose, so groups in different parts of the scene may share no checked pair: ACE0's poses
+    place them, and they all anchor). A posed image outside every group taken (it disagrees, or no pair
+    of it can be checked) is posed again by the loop where its matches allow, else keeps its pose.
+    No pair to check: all anchor."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -236,7 +242,7 @@ def _agreeing_group(database: Path, names, c2w: np.ndarray, posed: np.ndarray, c
     finally:
         db.close()
     w2c = invert_pose(c2w)
-    agree = []
+    agree, disagree = [], []
     for pair_id, geometry in zip(pair_ids, geometries):
         first, second = (ids[int(i)] for i in pycolmap.pair_id_to_image_pair(pair_id))
         if not (posed[first] and posed[second]) or len(geometry.inlier_matches) < config.check_min_inliers:
@@ -252,10 +258,8 @@ def _agreeing_group(database: Path, names, c2w: np.ndarray, posed: np.ndarray, c
         direction = np.asarray(geometry.cam2_from_cam1.translation)
         cosine = rel @ direction / (np.linalg.norm(rel) * np.linalg.norm(direction) + 1e-12)
         moved = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
-        if int(geometry.config) in _WITH_TRANSLATION and moved > config.check_max_translation_deg:
-            continue
-        if angle <= config.check_max_deg:
-            agree.append((first, second))
+        moved_too_far = int(geometry.config) in _WITH_TRANSLATION and moved > config.check_max_translation_deg
+        (agree if angle <= config.check_max_deg and not moved_too_far else disagree).append((first, second))
     n = len(c2w)
     if not agree:
         return posed.copy()  # nothing to check against: the poses stand as given
@@ -264,8 +268,14 @@ def _agreeing_group(database: Path, names, c2w: np.ndarray, posed: np.ndarray, c
     _, component = connected_components(graph, directed=False)
     linked = np.zeros(n, bool)
     linked[edges.ravel()] = True
-    largest = np.bincount(component[linked]).argmax()
-    return posed & linked & (component == largest)
+    sizes = np.bincount(component[linked], minlength=component.max() + 1)
+    # the groups of each disagreeing pair's images (a pair across two groups disagrees: an agreeing
+    # one would have joined them)
+    group_a, group_b = component[np.array(disagree, np.int64).reshape(-1, 2)].T
+    taken = np.zeros(len(sizes), bool)
+    for group in np.argsort(-sizes, kind="stable")[: np.count_nonzero(sizes)]:
+        taken[group] = not np.any(((group_a == group) & taken[group_b]) | ((group_b == group) & taken[group_a]))
+    return posed & linked & taken[component]
 
 
 _WITH_ROTATION = {

@@ -120,3 +120,22 @@ def test_only_the_images_of_the_pairs_are_matched(orbit):
     np.testing.assert_array_equal(result.poses[far], scene.c2w[far])
     metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
     assert metrics.per_frame[scene.names[index[3]]][0] < 1.0
+
+
+def test_posed_groups_that_share_no_checked_pair_all_anchor(orbit):
+    """Pairs only around two images without a pose on opposite sides of the orbit: the posed images
+    around one share no pair with those around the other, so neither group can contradict the other;
+    both anchor (ACE0's poses place them) and both images join."""
+    scene, folder = orbit
+    step = scene.trajectory_index
+    index = {int(s): i for i, s in enumerate(step)}
+    unposed = np.isin(step, [3, 9])
+    around = [(1, 2), (2, 3), (3, 4), (4, 5), (2, 4)]
+    pairs = sorted({tuple(sorted((index[a + k], index[b + k]))) for k in (0, 6) for a, b in around})
+    start = np.where(unposed[:, None, None], np.eye(4), scene.c2w)
+    paths = [folder / "images" / name for name in scene.names]
+    result = extend_reconstruction(paths, start, ~unposed, scene.intrinsics, pairs=pairs)
+    assert result.joined[unposed].all() and not result.reposed.any(), result.message
+    assert "disagreed" not in result.message, result.message
+    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
+    assert max(metrics.per_frame[name][0] for name in np.array(scene.names)[unposed]) < 1.0, metrics.summary()
