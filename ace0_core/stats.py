@@ -90,7 +90,7 @@ class ExtendStats:
     kept: int
     """Images posed before that anchored COLMAP's loop and stayed in its model."""
     reposed: int
-    """Posed images that disagreed with the two-view geometries and COLMAP's loop posed anew."""
+    """Posed images the two-view geometries did not confirm (a pair disagreed, or none could be checked) and COLMAP's loop posed anew."""
     points: int
     seconds: float
     focal_scale: float

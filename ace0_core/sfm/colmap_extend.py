@@ -162,7 +162,8 @@ def extend_reconstruction(
         f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int(matched.sum())} posed "
         f"images it matched kept, {grown.num_points3D()} points, focal x{factor:.4f}"
         + (
-            f"; {int((matched & ~anchors).sum())} of them disagreed with the two-view geometry of their pairs, "
+            f"; {int((matched & ~anchors).sum())} of them not confirmed by the two-view geometry of their pairs "
+            "(a pair disagreed, or none could be checked), "
             f"{int(reposed.sum())} of those posed anew"
             if (matched & ~anchors).any()
             else ""

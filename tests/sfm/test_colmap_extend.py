@@ -136,6 +136,6 @@ def test_posed_groups_that_share_no_checked_pair_all_anchor(orbit):
     paths = [folder / "images" / name for name in scene.names]
     result = extend_reconstruction(paths, start, ~unposed, scene.intrinsics, pairs=pairs)
     assert result.joined[unposed].all() and not result.reposed.any(), result.message
-    assert "disagreed" not in result.message, result.message
+    assert "not confirmed" not in result.message, result.message
     metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
     assert max(metrics.per_frame[name][0] for name in np.array(scene.names)[unposed]) < 1.0, metrics.summary()
