@@ -61,8 +61,8 @@ class ExtendConfig:
     """A pair of posed images with this many verified matches checks their relative rotation."""
     check_max_deg: float = 5.0
     """Posed images whose relative rotation is further than this from their pair's two-view geometry
-    disagree; the groups of posed images that agree with each other, but for those a checked pair
-    contradicts with a larger group, anchor COLMAP's loop."""
+    disagree. Posed images that agree with each other form groups; every group that no checked pair
+    contradicts with a larger anchoring group anchors COLMAP's loop."""
     check_max_translation_deg: float = 30.0
     """... or whose direction from one camera to the other is further than this from it (where the pair
     has a baseline: COLMAP's geometry is an essential or fundamental matrix, not a homography)."""
@@ -131,7 +131,7 @@ def extend_reconstruction(
         matched = posed & used  # the posed images COLMAP sees
         anchors = matched
         if not keep_posed:
-            anchors = _agreeing_group(database, names, c2w, anchors, config)
+            anchors = _agreeing_groups(database, names, c2w, anchors, config)
         grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
         if grown is not None:
             grown.extract_colors_for_all_images(str(folder))
@@ -210,7 +210,7 @@ def _features_and_matches(
         extraction_options=extraction,
     )
     verification = pycolmap.TwoViewGeometryOptions()
-    verification.compute_relative_pose = True  # the rotations `_agreeing_group` checks ACE0's poses against
+    verification.compute_relative_pose = True  # the rotations `_agreeing_groups` checks ACE0's poses against
     verification.ransac.random_seed = SEED
     if pairs is None:
         pycolmap.match_exhaustive(database, verification_options=verification)
@@ -222,7 +222,7 @@ def _features_and_matches(
     pycolmap.match_image_pairs(database, pairing_options=pairing, verification_options=verification)
 
 
-def _agreeing_group(database: Path, names, c2w: np.ndarray, posed: np.ndarray, config: ExtendConfig) -> np.ndarray:
+def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, config: ExtendConfig) -> np.ndarray:
     """(N,) bool: the posed images whose relative poses agree with COLMAP's two-view geometry of their
     matches (rotation and direction of motion): the anchors of COLMAP's loop.
 
