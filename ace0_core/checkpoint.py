@@ -46,6 +46,8 @@ class LoopState:
     focal_from_sweep: bool = False
     """The initial focal came from the multi-view sweep (image pairs could not fix it): mapping keeps
     it fixed, as the refiner drifts where the focal is weakly observed; the polish refines it."""
+    names: list[str] | None = None
+    """The images' file names, in the run's order (None: a state saved before they were kept)."""
 
     def __post_init__(self):
         if self.anchored is None:
@@ -69,6 +71,7 @@ class LoopState:
                 "focal_per_diagonal",
                 "focal_from_sweep",
                 "loop_done",
+                "names",
             )
         }
         blob["stats"] = [stats_to_dict(s) for s in self.stats]

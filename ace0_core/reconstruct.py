@@ -161,11 +161,13 @@ def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) ->
     config, n = run.config, len(run.collection)
     state = LoopState.latest(run.output) if resume else None
     if state is not None:
+        _check_same_images(state, run.collection.names, run.output)
         CONSOLE.print(f"resuming after round {state.round} ({int(state.registered.sum())}/{n} registered)")
         run.collection, run.encoded = _calibrated(run.collection, run.encoded, state.focal_per_diagonal)
         return state, TrainingBufferCache(run.encoded, run.engine.buffer, config.seed)
     if run.init_frames:
         state = _state_from_poses(run.collection, run.init_frames, config, run.refine_only)
+        state.names = list(run.collection.names)
         return state, TrainingBufferCache(run.encoded, run.engine.buffer, config.seed)
     if (run.output / STATE_DIR).exists():
         shutil.rmtree(run.output / STATE_DIR)
@@ -187,8 +189,33 @@ def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) ->
     state = seed_reconstruction(run.encoded, config, prior, buffers, run.check, candidates)
     run.timed("seed", start)
     state.focal_per_diagonal, state.focal_from_sweep = ratio, from_sweep
+    state.names = list(run.collection.names)
     state.save(run.output)
     return state, buffers
+
+
+def _check_same_images(state: LoopState, names: Sequence[str], output: Path) -> None:
+    """A saved run resumes only with the images it was started with (a state saved before the names
+    were kept: the same number of images)."""
+    names = list(names)
+    if state.names is None:
+        if len(state.registered) == len(names):
+            state.names = names
+            return
+        differs = f"it was started with {len(state.registered)} images, not these {len(names)}"
+    elif state.names == names:
+        return
+    else:
+        new, gone = sorted(set(names) - set(state.names)), sorted(set(state.names) - set(names))
+        parts = [f"{len(new)} not in it, e.g. {new[0]}"] if new else []
+        parts += [f"{len(gone)} of its own missing, e.g. {gone[0]}"] if gone else []
+        differs = f"it was started with {len(state.names)} images, these are {len(names)}: " + (
+            "; ".join(parts) or "in another order"
+        )
+    raise Ace0Error(
+        f"--resume: the run saved in {output} is of other images ({differs}): pass the images it was "
+        "started with, or --overwrite without --resume to start again"
+    )
 
 
 def _calibrate(run: _Run) -> tuple[float | None, bool]:

@@ -373,3 +373,27 @@ def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene,
 
     with pytest.raises(Ace0Error, match="no seed image could be initialised"):
         run_reconstruction(folder / "images", tmp_path / "without", dataclasses.replace(QUICK, extend=False))
+
+
+def test_resume_with_other_images_is_refused_in_one_line(scene, reconstruction, tmp_path):
+    """A saved run resumes only with the images it was started with; others get a message, not a
+    traceback from deep inside the loop."""
+    import shutil
+
+    _, folder = scene
+    _, out = reconstruction
+    saved = LoopState.latest(out)
+    assert saved.names == sorted(p.name for p in (folder / "images").iterdir())
+    copy = tmp_path / "out"
+    shutil.copytree(out / "state", copy / "state")
+    fewer = tmp_path / "fewer"
+    fewer.mkdir()
+    for name in saved.names[:-3]:
+        shutil.copy(folder / "images" / name, fewer / name)
+    with pytest.raises(Ace0Error, match=r"started with 24 images, these are 21: 3 of its own missing, e\.g\. "):
+        run_reconstruction(fewer, copy, QUICK, resume=True)
+    # A state saved before the names were kept: the count decides.
+    saved.names = None
+    saved.save(copy)
+    with pytest.raises(Ace0Error, match="started with 24 images, not these 21"):
+        run_reconstruction(fewer, copy, QUICK, resume=True)
