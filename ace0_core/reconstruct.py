@@ -162,6 +162,7 @@ def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) ->
     state = LoopState.latest(run.output) if resume else None
     if state is not None:
         _check_same_images(state, run.collection.names, run.output)
+        state.names = list(run.collection.names)  # a state saved before the names were kept gains them
         CONSOLE.print(f"resuming after round {state.round} ({int(state.registered.sum())}/{n} registered)")
         run.collection, run.encoded = _calibrated(run.collection, run.encoded, state.focal_per_diagonal)
         return state, TrainingBufferCache(run.encoded, run.engine.buffer, config.seed)
@@ -200,7 +201,6 @@ def _check_same_images(state: LoopState, names: Sequence[str], output: Path) -> 
     names = list(names)
     if state.names is None:
         if len(state.registered) == len(names):
-            state.names = names
             return
         differs = f"it was started with {len(state.registered)} images, not these {len(names)}"
     elif state.names == names:

@@ -129,9 +129,7 @@ def extend_reconstruction(
         database = tmp / "database.db"
         _features_and_matches(database, folder, names, used, camera, pairs, config)
         matched = posed & used  # the posed images COLMAP sees
-        anchors = matched
-        if not keep_posed:
-            anchors = _agreeing_groups(database, names, c2w, anchors, config)
+        anchors = matched if keep_posed else _agreeing_groups(database, names, c2w, matched, config)
         grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
         if grown is not None:
             grown.extract_colors_for_all_images(str(folder))
@@ -155,17 +153,18 @@ def extend_reconstruction(
     poses = c2w.copy()
     poses[registered] = sim.apply_to_poses(new[registered])
     joined = registered & ~posed
-    reposed = registered & posed & ~anchors
+    unconfirmed = matched & ~anchors
+    reposed = registered & unconfirmed  # a posed image COLMAP did not match is not in its model
     factor = float(next(iter(grown.cameras.values())).params[0] / camera.fx)
     message = (
         f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
         f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int(matched.sum())} posed "
         f"images it matched kept, {grown.num_points3D()} points, focal x{factor:.4f}"
         + (
-            f"; {int((matched & ~anchors).sum())} of them not confirmed by the two-view geometry of their pairs "
+            f"; {int(unconfirmed.sum())} of them not confirmed by the two-view geometry of their pairs "
             "(a pair disagreed, or none could be checked), "
             f"{int(reposed.sum())} of those posed anew"
-            if (matched & ~anchors).any()
+            if unconfirmed.any()
             else ""
         )
     )

@@ -178,7 +178,7 @@ def polish_poses(
     focal_note = ""
     candidates = unposed
     result, poses, scale = None, c2w, focal_scale
-    joiners = np.zeros(n, bool)  # the last resection pass's
+    joiners = np.zeros(n, bool)  # set by each resection; read from the second pass on
 
     def adjust(poses, seen, scale, refine, quiet, hold=fixed):
         """One adjustment of the posed images' observations (`seen`) from `poses` at focal `scale`,
@@ -202,9 +202,10 @@ def polish_poses(
             # refinement also frees the joiners' neighbours): a pass costs what the joiners see, not
             # the whole model; one adjustment of everything follows the last pass.
             seen = posed[image] & np.isin(track, track[joiners[image]])
-            local = adjust(poses, seen, scale, False, True, hold=posed & ~joiners)
-            poses[joiners & local.polished] = local.poses[joiners & local.polished]
-            posed[joiners & ~local.polished] = resected[joiners & ~local.polished] = False
+            local = adjust(poses, seen, scale, refine=False, quiet=True, hold=posed & ~joiners)
+            held_joiners, dropped = joiners & local.polished, joiners & ~local.polished
+            poses[held_joiners] = local.poses[held_joiners]
+            posed[dropped] = resected[dropped] = False
         else:
             attempt = adjust(poses, posed[image], scale, refine_focal, quiet=pass_ > 0)
             if not attempt.polished.any():
@@ -237,7 +238,7 @@ def polish_poses(
         joined = _resect(poses, intrinsics, scale, track, image, uv, posed, left, images, config)
         if not joined:
             break
-        joiners = np.zeros(n, bool)
+        joiners = np.zeros(n, bool)  # this pass's, adjusted alone in the next
         for u, pose in joined.items():
             poses[u], posed[u], resected[u], joiners[u] = pose, True, True, True
     if config.local_resection_adjustment and pass_ > 0:  # joiners were adjusted alone since the first
