@@ -256,10 +256,13 @@ def verified_matches(
 
 def tracks_from_matches(images: EncodedImages, matcher: KeypointMatcher, matches: dict):
     """Pairwise keypoint matches ({(first, second): indices (M, 2)}) joined into tracks:
-    (track id (M,), image index (M,), pixel (M, 2)), or None without matches.
+    (track id (M,), image index (M,), pixel (M, 2)), or None where no track is left.
 
-    Tracks are connected components of the matches; a track that sees one image twice joined two
-    different points and is dropped.
+    Tracks are connected components of the matches. Where a track sees one image twice, the
+    matches joined two keypoints of that image, so its observations in that image are dropped; the
+    rest of the track stays while it sees two images or more (the triangulation's filters judge
+    it). Dropping such a track whole loses the longest tracks of a video, which see the most images
+    and so are the likeliest to meet one doubtful match (docs/experiments.md).
     """
     offsets, counts = {}, 0
     edges = []
@@ -281,10 +284,12 @@ def tracks_from_matches(images: EncodedImages, matcher: KeypointMatcher, matches
     track, image = component[nodes], owner[nodes]
     order = np.lexsort((image, track))
     track, image, nodes = track[order], image[order], nodes[order]
-    twice = np.zeros(len(track), bool)
-    twice[1:] = (track[1:] == track[:-1]) & (image[1:] == image[:-1])
-    keep = ~np.isin(track, np.unique(track[twice]))
+    _, group, size = np.unique(np.stack([track, image], axis=1), axis=0, return_inverse=True, return_counts=True)
+    keep = size[group.ravel()] == 1  # an image seen once by its track
+    keep &= np.bincount(track[keep], minlength=counts)[track] >= 2
     track, image, nodes = track[keep], image[keep], nodes[keep]
+    if len(track) == 0:
+        return None
     uv = np.empty((len(nodes), 2))
     for index, start in offsets.items():
         sel = image == index

@@ -8,7 +8,13 @@ from scipy.spatial.transform import Rotation
 
 from ace0_core.common.features import FeatureCache
 from ace0_core.common.geometry import rotation_angle_deg
-from ace0_core.sfm.matching import RANSAC_MIN_ITERATIONS, KeypointMatcher, SiftMatcher, ransac_options
+from ace0_core.sfm.matching import (
+    RANSAC_MIN_ITERATIONS,
+    KeypointMatcher,
+    SiftMatcher,
+    ransac_options,
+    tracks_from_matches,
+)
 
 
 def test_feature_cache_spills_to_disk_and_gives_back_the_same_tensors():
@@ -84,3 +90,48 @@ def test_ransac_stops_as_soon_as_a_clean_pair_is_certain_and_runs_on_where_it_is
     _, info = poselib.estimate_relative_pose(x1, x2, camera, camera, ransac_options(max_epipolar_error=1.0), {})
     assert info["iterations"] > 10 * RANSAC_MIN_ITERATIONS
     assert np.asarray(info["inliers"])[inliers].mean() > 0.95
+
+
+class _FixedKeypoints(KeypointMatcher):
+    """Keypoint k of image i at pixel (k, i): no images needed."""
+
+    def __init__(self, counts: dict[int, int]) -> None:
+        super().__init__()
+        self.counts = counts
+
+    def keypoints(self, images, index):
+        return torch.zeros(self.counts[index], 2), torch.zeros(self.counts[index], 1)
+
+    def pixels(self, images, index, keypoints):
+        return np.stack([np.asarray(keypoints, float), np.full(len(keypoints), float(index))], axis=1)
+
+
+def test_a_track_that_meets_an_image_twice_loses_that_image_not_the_track():
+    # Images 0-3. Track one: keypoint 0 of every image, and a doubtful match that also joins
+    # keypoint 1 of image 0 (the track sees image 0 twice). Track two: keypoint 2 of 0-3, clean.
+    # Track three: 3 of image 1 matched to 3 and 4 of image 0: with image 0 gone one image is left.
+    matcher = _FixedKeypoints({0: 5, 1: 5, 2: 5, 3: 5})
+    m = lambda *rows: np.array(rows, dtype=np.int64)
+    matches = {
+        (0, 1): m([0, 0], [2, 2], [3, 3]),
+        (1, 2): m([0, 0], [2, 2]),
+        (2, 3): m([0, 0], [2, 2]),
+        (3, 0): m([0, 1]),
+        (1, 0): m([3, 4]),
+    }
+    track, image, uv = tracks_from_matches(None, matcher, matches)
+    observed = {(int(t), int(i), int(u)) for t, i, u in zip(track, image, uv[:, 0])}
+    tracks = {}
+    for t, i, k in observed:
+        tracks.setdefault(t, set()).add((i, k))
+    assert sorted(map(sorted, tracks.values())) == [
+        [(0, 2), (1, 2), (2, 2), (3, 2)],  # the clean track, whole
+        [(1, 0), (2, 0), (3, 0)],  # the doubtful one without image 0 (the old rule dropped it whole)
+    ]
+    assert np.array_equal(uv[:, 1], image)  # each observation's pixel is its own image's
+    assert set(np.unique(track)) == {0, 1}  # ids relabelled densely
+
+
+def test_tracks_that_all_fall_apart_give_none():
+    matcher = _FixedKeypoints({0: 2, 1: 1})
+    assert tracks_from_matches(None, matcher, {(0, 1): np.array([[0, 0], [1, 0]])}) is None
