@@ -9,8 +9,8 @@ share that error. This step:
    and the ratio test) and keeps the matches of a calibrated relative pose (poselib RANSAC),
    independently of ACE0's poses. SIFT, not the XFeat keypoints the rest of the engine uses:
    XFeat's sit on whole pixels, which biases the refined focal; SIFT's are sub-pixel,
-3. joins the matches into tracks (connected components; a track that sees one image twice is
-   dropped) and triangulates each track with ACE0's poses,
+3. joins the matches into tracks (connected components; where a track sees one image twice, its
+   observations in that image are dropped) and triangulates each track with ACE0's poses,
 4. refines all poses, the points and the shared focal length by robust least squares
    (Levenberg-Marquardt on the reduced camera system, the points eliminated by their Schur
    complement), twice, dropping the observations that do not fit after the first pass; where
