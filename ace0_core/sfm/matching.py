@@ -284,8 +284,11 @@ def tracks_from_matches(images: EncodedImages, matcher: KeypointMatcher, matches
     track, image = component[nodes], owner[nodes]
     order = np.lexsort((image, track))
     track, image, nodes = track[order], image[order], nodes[order]
-    _, group, size = np.unique(np.stack([track, image], axis=1), axis=0, return_inverse=True, return_counts=True)
-    keep = size[group.ravel()] == 1  # an image seen once by its track
+    same = (track[1:] == track[:-1]) & (image[1:] == image[:-1])  # sorted: a doubled image's run
+    doubled = np.zeros(len(track), bool)
+    doubled[1:] |= same
+    doubled[:-1] |= same
+    keep = ~doubled
     keep &= np.bincount(track[keep], minlength=counts)[track] >= 2
     track, image, nodes = track[keep], image[keep], nodes[keep]
     if len(track) == 0:
