@@ -55,13 +55,18 @@ class KeypointMatcher:
         self._descriptors = FeatureCache(max_cache_bytes, dtype=torch.float32)
         self._xfeat = None
 
-    def keypoints(self, images: EncodedImages, index: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(keypoints (K, 2) in pixels of the network-resolution image, descriptors (K, D)), cached."""
+    def points(self, images: EncodedImages, index: int) -> torch.Tensor:
+        """Keypoints (K, 2) in pixels of the network-resolution image, cached; unlike `keypoints`, a
+        descriptor the cache spilled to disk is not read back."""
         if index not in self._points:
             points, descriptors = self._detect(images, index)
             self._descriptors.put(index, descriptors)
             self._points[index] = points
-        return self._points[index], self._descriptors.get(index)
+        return self._points[index]
+
+    def keypoints(self, images: EncodedImages, index: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(keypoints (K, 2) in pixels of the network-resolution image, descriptors (K, D)), cached."""
+        return self.points(images, index), self._descriptors.get(index)
 
     def _detector(self, images: EncodedImages):
         if self._xfeat is None:
@@ -103,7 +108,7 @@ class KeypointMatcher:
     def pixels(self, images: EncodedImages, index: int, keypoints: np.ndarray) -> np.ndarray:
         """Pixel positions (M, 2) of keypoints (M,) of image `index`."""
         # XFeat's keypoints are integer pixel indices; +0.5 puts them at pixel centres.
-        return self.keypoints(images, index)[0][keypoints].double().numpy().reshape(-1, 2) + 0.5
+        return self.points(images, index)[keypoints].double().numpy().reshape(-1, 2) + 0.5
 
 
 class SiftMatcher(KeypointMatcher):
@@ -270,7 +275,7 @@ def tracks_from_matches(images: EncodedImages, matcher: KeypointMatcher, matches
         for index in (first, second):
             if index not in offsets:
                 offsets[index] = counts
-                counts += len(matcher.keypoints(images, index)[0])
+                counts += len(matcher.points(images, index))
         edges.append(np.stack([offsets[first] + pair[:, 0], offsets[second] + pair[:, 1]], axis=1))
     if not edges:
         return None
@@ -280,7 +285,7 @@ def tracks_from_matches(images: EncodedImages, matcher: KeypointMatcher, matches
     nodes = np.unique(edges)
     owner = np.empty(counts, np.int64)
     for index, start in offsets.items():
-        owner[start : start + len(matcher.keypoints(images, index)[0])] = index
+        owner[start : start + len(matcher.points(images, index))] = index
     track, image = component[nodes], owner[nodes]
     order = np.lexsort((image, track))
     track, image, nodes = track[order], image[order], nodes[order]

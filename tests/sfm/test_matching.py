@@ -46,6 +46,12 @@ def test_matchers_keep_descriptors_within_their_budget(synthetic_scene, encode):
             np.array_equal(a, b) for a, b in zip(free.match_indices(images, 0, 5), bounded.match_indices(images, 0, 5))
         )
 
+        # Pixel positions need no descriptors: looking them up reads nothing back from disk.
+        spilled = set(bounded._descriptors._on_disk)
+        for i in range(6):
+            assert np.array_equal(bounded.pixels(images, i, np.arange(3)), free.pixels(images, i, np.arange(3)))
+        assert bounded._descriptors._on_disk == spilled
+
 
 def test_descriptor_similarity_is_computed_once_and_shared(synthetic_scene, encode):
     scene, folder = synthetic_scene(6, 320, 240, trajectory="orbit", seed=4, arc_deg=60)
@@ -99,8 +105,8 @@ class _FixedKeypoints(KeypointMatcher):
         super().__init__()
         self.counts = counts
 
-    def keypoints(self, images, index):
-        return torch.zeros(self.counts[index], 2), torch.zeros(self.counts[index], 1)
+    def points(self, images, index):
+        return torch.zeros(self.counts[index], 2)
 
     def pixels(self, images, index, keypoints):
         return np.stack([np.asarray(keypoints, float), np.full(len(keypoints), float(index))], axis=1)
