@@ -90,6 +90,9 @@ class _Run:
     graph: ViewGraph | None = None
     extra_points: tuple[np.ndarray, np.ndarray] | None = None
     """Points (P, 3) and colours (P, 3) uint8 the extension triangulated, for the point cloud."""
+    radial: float = 0.0
+    """The shared camera's radial distortion term (`sfm.triangulation.radial_distort`), as the polish and
+    the extension refined it; the poses are adjusted with it, the exported cameras are pinhole."""
 
     def timed(self, stage: str, start: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
@@ -400,6 +403,7 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         fixed=state.anchored,
         unposed=unposed,
         config=PolishConfig(solver=run.config.polish_solver),
+        radial=run.radial,
     )
     CONSOLE.print(polished.message)
     state.poses = polished.poses
@@ -418,8 +422,10 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
             finite_or_none(polished.error_after_px),
             time.perf_counter() - start,
             polished.focal_scale,
+            polished.radial,
         )
     )
+    run.radial = polished.radial
     run.timed("polish", start)
     return polished.focal_scale, reliable | joined
 
@@ -439,7 +445,15 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     anchored = state.anchored is not None and bool(np.asarray(state.anchored).any())
     CONSOLE.print(f"extension: {int((~state.registered).sum())} images without a pose; COLMAP's SIFT and matching")
     extended = extend_reconstruction(
-        collection.paths, state.poses, state.registered, camera, pairs, refine_focal, keep_posed=anchored, config=config
+        collection.paths,
+        state.poses,
+        state.registered,
+        camera,
+        pairs,
+        refine_focal,
+        keep_posed=anchored,
+        config=config,
+        radial=run.radial,
     )
     CONSOLE.print(extended.message)
     joined = extended.joined
@@ -455,8 +469,10 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
             len(extended.points),
             time.perf_counter() - start,
             focal_scale * extended.focal_scale,
+            extended.radial,
         )
     )
+    run.radial = extended.radial
     run.timed("extend", start)
     if joined.any():
         run.extra_points = (extended.points, extended.colors)

@@ -78,6 +78,8 @@ class PolishStats:
     error_after_px: float | None
     seconds: float
     focal_scale: float
+    radial: float = 0.0
+    """Radial distortion term k the polish refined with the focal (0: none refined)."""
     round: Literal["polish"] = "polish"
 
 
@@ -94,6 +96,8 @@ class ExtendStats:
     points: int
     seconds: float
     focal_scale: float
+    radial: float = 0.0
+    """Radial distortion term k after COLMAP's adjustment."""
     round: Literal["extend"] = "extend"
 
 

@@ -1,7 +1,7 @@
 """COLMAP's bundle adjuster (Ceres, through pycolmap) on the polish's tracks.
 
 The problem is the one `polish.bundle_adjust` sets up: world-to-camera poses, triangulated
-points, their observations, one camera whose focal length may be refined. It becomes a
+points, their observations, one camera whose focal length and radial distortion may be refined. It becomes a
 `pycolmap.Reconstruction` (one camera on a trivial rig, every observing image on its own frame,
 one 3D point per track) and `pycolmap.create_default_bundle_adjuster(...).solve()` refines it
 with a soft-L1 loss; images that are not free keep their pose (constant rig-from-world). Ceres
@@ -34,25 +34,28 @@ def colmap_bundle_adjust(
     refine_focal: bool,
     robust_px: float,
     max_iterations: int,
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Refine `free` poses, all points and (optionally) the focal length.
+    radial: float = 0.0,
+    refine_radial: bool = False,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Refine `free` poses, all points and (optionally) the focal length and the radial term.
 
     w2c: (N, 4, 4) world-to-camera of every image; points: (P, 3); observations: track (M,),
-    image (M,), pixel uv (M, 2); camera: (fx, fy, cx, cy, width, height) shared by every image;
-    free: image indices whose pose is refined (every other observing image stays fixed).
-    -> (w2c (N, 4, 4), points (P, 3), factor on both focal lengths).
+    image (M,), pixel uv (M, 2) as seen (distorted); camera: (fx, fy, cx, cy, width, height) shared
+    by every image; radial: its radial term k (`triangulation.radial_distort`); free: image indices
+    whose pose is refined (every other observing image stays fixed).
+    -> (w2c (N, 4, 4), points (P, 3), factor on both focal lengths, radial term).
 
-    The camera is SIMPLE_PINHOLE with focal fx, and each observation's v is rescaled about cy by
-    fx / fy, which is exact: COLMAP then refines one factor on fx and fy together, as the polish
-    models it (a PINHOLE camera would have COLMAP refine fx and fy apart, though resizing leaves
-    them apart only by rounding).
+    The camera is SIMPLE_RADIAL with focal fx, and each observation's v is rescaled about cy by
+    fx / fy, which is exact (the distortion acts on normalized coordinates): COLMAP then refines one
+    factor on fx and fy together, as the polish models it (a PINHOLE camera would have COLMAP refine
+    fx and fy apart, though resizing leaves them apart only by rounding).
     """
     fx, fy, cx, cy, width, height = camera
     uv = np.asarray(uv, dtype=np.float64).copy()
     uv[:, 1] = cy + (uv[:, 1] - cy) * (fx / fy)
     rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", fx, int(width), int(height))
-    cam.params = np.asarray([fx, cx, cy], dtype=np.float64)
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", fx, int(width), int(height))
+    cam.params = np.asarray([fx, cx, cy, radial], dtype=np.float64)
     rec.add_camera_with_trivial_rig(cam)
 
     observing = np.unique(image)
@@ -77,7 +80,7 @@ def colmap_bundle_adjust(
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = refine_focal
     options.refine_principal_point = False
-    options.refine_extra_params = False
+    options.refine_extra_params = refine_radial
     options.print_summary = False
     options.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
     options.ceres.loss_function_scale = robust_px
@@ -90,7 +93,7 @@ def colmap_bundle_adjust(
         config.add_image(int(i) + 1)
         if int(i) not in free_set:
             config.set_constant_rig_from_world_pose(rec.image(int(i) + 1).frame_id)
-    if not refine_focal:
+    if not (refine_focal or refine_radial):
         config.set_constant_cam_intrinsics(1)
     if len(free_set) == len(observing):  # nothing holds the frame: COLMAP fixes the gauge by two cameras
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
@@ -100,5 +103,5 @@ def colmap_bundle_adjust(
     for i in observing:
         out[i, :3, :4] = rec.image(int(i) + 1).cam_from_world().matrix()
     refined = np.stack([rec.point3D(int(pid)).xyz for pid in point_ids])
-    factor = float(rec.camera(1).params[0] / fx)
-    return out, refined, factor
+    params = rec.camera(1).params
+    return out, refined, float(params[0] / fx), float(params[3])

@@ -80,6 +80,8 @@ class ExtendResult:
     """(N,) bool, posed images outside the agreeing groups that COLMAP's loop posed anew."""
     focal_scale: float
     """Factor on the given focal length, as COLMAP's adjustment refined it."""
+    radial: float
+    """The camera's radial distortion term (SIMPLE_RADIAL's k), as COLMAP's adjustment refined it."""
     points: np.ndarray
     """(P, 3) COLMAP's triangulated points, in ACE0's frame."""
     colors: np.ndarray
@@ -96,11 +98,13 @@ def extend_reconstruction(
     refine_focal: bool = True,
     keep_posed: bool = False,
     config: ExtendConfig = ExtendConfig(),
+    radial: float = 0.0,
 ) -> ExtendResult:
     """Register the images that are not `posed` by continuing the reconstruction with COLMAP.
 
     paths: (N,) image files; c2w: (N, 4, 4) camera-to-world; posed: (N,) bool; camera: the shared
-    pinhole camera at the images' original resolution; pairs: the image index pairs to match (None:
+    pinhole camera at the images' original resolution, with the radial distortion term `radial`
+    (COLMAP's SIMPLE_RADIAL camera; refined with the focal); pairs: the image index pairs to match (None:
     every pair); keep_posed: the posed
     images stay where they are (anchors of `--init-from`), else COLMAP's adjustment refines them too.
     """
@@ -113,6 +117,7 @@ def extend_reconstruction(
         np.zeros(n, bool),
         np.zeros(n, bool),
         1.0,
+        radial,
         np.zeros((0, 3)),
         np.zeros((0, 3), np.uint8),
         why,
@@ -127,7 +132,7 @@ def extend_reconstruction(
         used[np.ravel(pairs).astype(np.int64) if pairs is not None else slice(None)] = True
         folder, names = _linked_images(tmp / "images", paths, used)
         database = tmp / "database.db"
-        _features_and_matches(database, folder, names, used, camera, pairs, config)
+        _features_and_matches(database, folder, names, used, camera, radial, pairs, config)
         matched = posed & used  # the posed images COLMAP sees
         anchors = matched if keep_posed else _agreeing_groups(database, names, c2w, matched, config)
         grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
@@ -155,11 +160,13 @@ def extend_reconstruction(
     joined = registered & ~posed
     unconfirmed = matched & ~anchors
     reposed = registered & unconfirmed  # a posed image COLMAP did not match is not in its model
-    factor = float(next(iter(grown.cameras.values())).params[0] / camera.fx)
+    grown_camera = next(iter(grown.cameras.values()))
+    factor = float(grown_camera.params[0] / camera.fx)
+    radial = float(grown_camera.params[3 if grown_camera.model_name == "SIMPLE_RADIAL" else 4])
     message = (
         f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
         f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int(matched.sum())} posed "
-        f"images it matched kept, {grown.num_points3D()} points, focal x{factor:.4f}"
+        f"images it matched kept, {grown.num_points3D()} points, focal x{factor:.4f}, radial distortion k {radial:+.4f}"
         + (
             f"; {int(unconfirmed.sum())} of them not confirmed by the two-view geometry of their pairs "
             "(a pair disagreed, or none could be checked), "
@@ -171,7 +178,7 @@ def extend_reconstruction(
     points = grown.points3D.values()
     xyz = sim.apply_to_points(np.array([p.xyz for p in points]).reshape(-1, 3))
     rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
-    return ExtendResult(poses, registered, joined, reposed, factor, xyz, rgb, message)
+    return ExtendResult(poses, registered, joined, reposed, factor, radial, xyz, rgb, message)
 
 
 def _linked_images(folder: Path, paths, used: np.ndarray) -> tuple[Path, list[str]]:
@@ -188,14 +195,26 @@ def _linked_images(folder: Path, paths, used: np.ndarray) -> tuple[Path, list[st
 
 
 def _features_and_matches(
-    database: Path, folder: Path, names, used: np.ndarray, camera: Intrinsics, pairs, config: ExtendConfig
+    database: Path,
+    folder: Path,
+    names,
+    used: np.ndarray,
+    camera: Intrinsics,
+    radial: float,
+    pairs,
+    config: ExtendConfig,
 ) -> None:
     """COLMAP's SIFT of the `used` images into `database` with ACE0's camera, then its matching and
     verification of every pair or of `pairs` (indices into `names`)."""
     reader = pycolmap.ImageReaderOptions()
     simple = abs(camera.fx - camera.fy) <= 1e-9 * camera.fx
-    reader.camera_model = "SIMPLE_PINHOLE" if simple else "PINHOLE"
-    params = [camera.fx, camera.cx, camera.cy] if simple else [camera.fx, camera.fy, camera.cx, camera.cy]
+    # SIMPLE_RADIAL (f, cx, cy, k) or OPENCV (fx, fy, cx, cy, k1, k2, p1, p2): one radial term either way.
+    reader.camera_model = "SIMPLE_RADIAL" if simple else "OPENCV"
+    params = (
+        [camera.fx, camera.cx, camera.cy, radial]
+        if simple
+        else [camera.fx, camera.fy, camera.cx, camera.cy, radial, 0, 0, 0]
+    )
     reader.camera_params = ",".join(f"{v:.10g}" for v in params)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = config.max_image_size
@@ -302,8 +321,6 @@ def _continue(
     """COLMAP's incremental loop (as its mapper's `ReconstructSubModel`), started from the posed images:
     triangulate them, then register the next best image, triangulate its points and refine locally, until
     none joins; a global refinement at the end. -> the reconstruction, or None without points."""
-    options = _options(config, refine_focal, keep_posed)
-    mapper_options, triangulation = options.get_mapper(), options.get_triangulation()
     db = pycolmap.Database.open(database)
     try:
         cache_options = pycolmap.DatabaseCacheOptions()
@@ -313,6 +330,9 @@ def _continue(
         camera = db.read_all_cameras()[0]
     finally:
         db.close()
+    # The radial term is refined with the focal where it is the camera's only extra parameter.
+    options = _options(config, refine_focal, refine_focal and camera.model_name == "SIMPLE_RADIAL", keep_posed)
+    mapper_options, triangulation = options.get_mapper(), options.get_triangulation()
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(camera)
     for i in np.flatnonzero(posed):
@@ -360,14 +380,16 @@ def _continue(
     return rec
 
 
-def _options(config: ExtendConfig, refine_focal: bool, keep_posed: bool) -> pycolmap.IncrementalPipelineOptions:
+def _options(
+    config: ExtendConfig, refine_focal: bool, refine_radial: bool, keep_posed: bool
+) -> pycolmap.IncrementalPipelineOptions:
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = SEED
     options.fix_existing_frames = keep_posed
     options.min_num_matches = config.min_num_matches
     options.ba_refine_focal_length = refine_focal
     options.ba_refine_principal_point = False
-    options.ba_refine_extra_params = False
+    options.ba_refine_extra_params = refine_radial
     options.mapper.abs_pose_min_num_inliers = config.min_resection_inliers
     options.mapper.abs_pose_max_error = config.resection_px
     return options

@@ -11,9 +11,10 @@ share that error. This step:
    XFeat's sit on whole pixels, which biases the refined focal; SIFT's are sub-pixel,
 3. joins the matches into tracks (connected components; where a track sees one image twice, its
    observations in that image are dropped) and triangulates each track with ACE0's poses,
-4. refines all poses, the points and the shared focal length by robust least squares
-   (Levenberg-Marquardt on the reduced camera system, the points eliminated by their Schur
-   complement), twice, dropping the observations that do not fit after the first pass; where
+4. refines all poses, the points, the shared focal length and one radial distortion term
+   (COLMAP's SIMPLE_RADIAL camera) by robust least squares (COLMAP's Ceres adjuster; or our own
+   Levenberg-Marquardt on the reduced camera system, the points eliminated by their Schur
+   complement, which keeps the radial term as given), twice, dropping the observations that do not fit after the first pass; where
    that moves the focal far, also at the given focal, which stays unless refining it lowered
    the error enough for the move (`PolishConfig.focal_min_stiffness`),
 5. maps the result back into ACE0's world frame by the similarity of the camera centres, so
@@ -44,7 +45,14 @@ from ace0_core.common.geometry import camera_centers, fit_similarity, invert_pos
 from ace0_core.sfm.bundle_adjustment import levenberg_marquardt, skew
 from ace0_core.sfm.colmap_ba import colmap_bundle_adjust
 from ace0_core.sfm.matching import KeypointMatcher, keypoint_tracks, ransac_options
-from ace0_core.sfm.triangulation import pixel_rays, project_points, ray_spread, triangulate_rays
+from ace0_core.sfm.triangulation import (
+    pixel_rays,
+    project_points,
+    radial_distort,
+    radial_undistort,
+    ray_spread,
+    triangulate_rays,
+)
 
 
 @dataclass(frozen=True)
@@ -88,6 +96,9 @@ class PolishConfig:
     """... and the given focal stays unless refining it lowered the median reprojection error by at least
     this much relative to the focal's change (both as logarithms): a focal that moves far for little
     gain is not fixed by the tracks (a near-planar scene, little rotation between the views)."""
+    refine_radial: bool = True
+    """Refine one radial distortion term with the focal (COLMAP's SIMPLE_RADIAL camera), where the focal
+    is refined and COLMAP's adjuster solves; the poses are adjusted with it."""
     solver: str = "colmap"
     """The least-squares solver: "own" (Levenberg-Marquardt on the dense reduced camera system, numpy) or
     "colmap" (COLMAP's Ceres bundle adjuster through pycolmap, sparse)."""
@@ -112,6 +123,8 @@ class PolishResult:
     """Median reprojection error of the kept observations at ACE0's poses."""
     error_after_px: float
     message: str
+    radial: float = 0.0
+    """Radial distortion term k of the shared camera (`triangulation.radial_distort`), as refined."""
 
 
 def _pairs(c2w: np.ndarray, indices: np.ndarray, config: PolishConfig) -> list[tuple[int, int]]:
@@ -141,10 +154,12 @@ def polish_poses(
     fixed=None,
     config: PolishConfig = PolishConfig(),
     unposed=(),
+    radial: float = 0.0,
 ) -> PolishResult:
     """Bundle-adjust the poses of `indices` (posed images) on keypoint tracks; see the module docstring.
 
-    c2w: (N, 4, 4) poses of all images; focal_scale: factor on `images`' focal lengths.
+    c2w: (N, 4, 4) poses of all images; focal_scale: factor on `images`' focal lengths; radial: the
+    camera's radial term to start from (refined with the focal, `PolishConfig.refine_radial`).
     fixed: (N,) bool, images whose poses stay as given (anchors: they also fix the frame, so no
     similarity is applied afterwards).
     unposed: images without a pose that may join: each is matched with its most similar images,
@@ -159,7 +174,7 @@ def polish_poses(
     intrinsics = np.stack([images.intrinsics(i).vector for i in range(n)])
     if len(indices) < config.min_images:
         return _unchanged(
-            c2w, focal_scale, f"polish skipped: {len(indices)} posed images, it needs {config.min_images}"
+            c2w, focal_scale, f"polish skipped: {len(indices)} posed images, it needs {config.min_images}", radial
         )
     pairs = _pairs(c2w, indices, config)
     if len(unposed):
@@ -168,7 +183,9 @@ def polish_poses(
         images, matcher, pairs, config.min_pair_inliers, config.verify_px, focal_scale, label="polish: matching"
     )
     if got is None:
-        return _unchanged(c2w, focal_scale, "polish skipped: no image pair has enough verified keypoint matches")
+        return _unchanged(
+            c2w, focal_scale, "polish skipped: no image pair has enough verified keypoint matches", radial
+        )
     track, image, uv = got
     posed = np.zeros(n, bool)
     posed[indices] = True
@@ -181,8 +198,8 @@ def polish_poses(
     joiners = np.zeros(n, bool)  # set by each resection; read from the second pass on
 
     def adjust(poses, seen, scale, refine, quiet, hold=fixed):
-        """One adjustment of the posed images' observations (`seen`) from `poses` at focal `scale`,
-        the poses of `hold` staying as given."""
+        """One adjustment of the posed images' observations (`seen`) from `poses` at focal `scale` and
+        the current radial term, the poses of `hold` staying as given."""
         return bundle_adjust(
             poses,
             intrinsics,
@@ -194,6 +211,8 @@ def polish_poses(
             fixed=hold,
             config=config,
             quiet=quiet,
+            radial=radial,
+            refine_radial=refine and config.refine_radial,
         )
 
     for pass_ in range(config.max_resection_passes + 1):
@@ -222,7 +241,7 @@ def polish_poses(
                         f"{attempt.error_after_px:.3f} px against {given.error_after_px:.3f} px at the given focal"
                     )
                     attempt, refine_focal = given, False
-            result, scale = attempt, attempt.focal_scale
+            result, scale, radial = attempt, attempt.focal_scale, attempt.radial
             poses = result.poses.copy()
         if pass_ == 0:
             # Posed images that see many tracks but that the adjustment did not hold: the filters
@@ -235,7 +254,7 @@ def polish_poses(
             candidates = np.union1d(unposed, stray)
         if pass_ == config.max_resection_passes or not (left := candidates[~posed[candidates]]).size:
             break
-        joined = _resect(poses, intrinsics, scale, track, image, uv, posed, left, images, config)
+        joined = _resect(poses, intrinsics, scale, radial, track, image, uv, posed, left, images, config)
         if not joined:
             break
         joiners = np.zeros(n, bool)  # this pass's, adjusted alone in the next
@@ -284,8 +303,11 @@ def _unposed_pairs(images: EncodedImages, unposed: np.ndarray, posed: np.ndarray
     return sorted(pairs)
 
 
-def _resect(c2w, intrinsics, focal_scale, track, image, uv, posed, candidates, images, config: PolishConfig) -> dict:
+def _resect(
+    c2w, intrinsics, focal_scale, radial, track, image, uv, posed, candidates, images, config: PolishConfig
+) -> dict:
     """Poses (camera-to-world) of `candidates` from PnP on the tracks' points triangulated by the posed images."""
+    uv = radial_undistort(uv, intrinsics[image, :2] * focal_scale, intrinsics[image, 2:], radial)  # pinhole pixels
     sel = posed[image]
     num = int(track.max()) + 1
     f, c = intrinsics[image[sel], :2] * focal_scale, intrinsics[image[sel], 2:]
@@ -313,10 +335,10 @@ def _resect(c2w, intrinsics, focal_scale, track, image, uv, posed, candidates, i
     return joined
 
 
-def _unchanged(c2w: np.ndarray, focal_scale: float, why: str) -> PolishResult:
+def _unchanged(c2w: np.ndarray, focal_scale: float, why: str, radial: float = 0.0) -> PolishResult:
     n = len(c2w)
     none = np.zeros((3, n), bool)  # polished, resected, reposed: three arrays
-    return PolishResult(c2w.copy(), focal_scale, *none, 0, 0, float("nan"), float("nan"), why)
+    return PolishResult(c2w.copy(), focal_scale, *none, 0, 0, float("nan"), float("nan"), why, radial)
 
 
 def bundle_adjust(
@@ -330,19 +352,26 @@ def bundle_adjust(
     fixed=None,
     config: PolishConfig = PolishConfig(),
     quiet: bool = False,
+    radial: float = 0.0,
+    refine_radial: bool = False,
 ) -> PolishResult:
-    """Triangulate tracks with the given poses, then refine poses, points and the shared focal.
+    """Triangulate tracks with the given poses, then refine poses, points, the shared focal and
+    (with COLMAP's adjuster) the shared radial term.
 
     c2w: (N, 4, 4); intrinsics: (N, 4) fx, fy, cx, cy before `focal_scale`; observations: track
-    id (M,), image index (M,) and pixel (M, 2). fixed: (N,) bool, poses that stay as given.
+    id (M,), image index (M,) and pixel (M, 2) as seen; radial: the camera's radial term k
+    (`triangulation.radial_distort`). fixed: (N,) bool, poses that stay as given.
     quiet: no console line (the result's message says what happened).
     """
     c2w = np.asarray(c2w, dtype=np.float64).copy()
     n = len(c2w)
     fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
-    unchanged = lambda why: _unchanged(c2w, focal_scale, why)
+    unchanged = lambda why: _unchanged(c2w, focal_scale, why, radial)
     k = np.asarray(intrinsics, dtype=np.float64)
     f0, principal = k[image, :2] * focal_scale, k[image, 2:]
+    # Triangulation, the filters and our own solver work on pinhole pixels (at the given radial term);
+    # COLMAP's adjuster on the pixels as seen, its camera distorting them.
+    seen, uv = uv, radial_undistort(uv, f0, principal, radial)
 
     def triangulate_and_filter(track, image, uv, f0, principal):
         num = int(track.max()) + 1 if len(track) else 0
@@ -358,7 +387,14 @@ def bundle_adjust(
         keep, points, err = triangulate_and_filter(track, image, uv, f0, principal)
         count = np.bincount(track[keep], minlength=int(track.max()) + 1)
         keep &= count[track] >= 2
-        track, image, uv, f0, principal = track[keep], image[keep], uv[keep], f0[keep], principal[keep]
+        track, image, uv, seen, f0, principal = (
+            track[keep],
+            image[keep],
+            uv[keep],
+            seen[keep],
+            f0[keep],
+            principal[keep],
+        )
         _, track = np.unique(track, return_inverse=True)
     if len(track) == 0:
         return unchanged("polish skipped: no keypoint track fits ACE0's poses")
@@ -366,7 +402,7 @@ def bundle_adjust(
     # Wide enough rays only: a track seen along nearly one ray fixes no depth.
     rays = pixel_rays(image, uv, c2w, (f0, principal))
     wide = ray_spread(track, rays, len(points))[track] >= 0.5 * config.min_triangulation_deg
-    track, image, uv, f0, principal = track[wide], image[wide], uv[wide], f0[wide], principal[wide]
+    track, image, uv, seen, f0, principal = track[wide], image[wide], uv[wide], seen[wide], f0[wide], principal[wide]
     used_tracks, track = np.unique(track, return_inverse=True)
     points = points[used_tracks]
     per_image = np.bincount(image, minlength=n)
@@ -376,8 +412,16 @@ def bundle_adjust(
         return unchanged(
             f"polish skipped: only {len(free)} images have {config.min_observations} or more track observations"
         )
+
+    def residuals(w2c, points, track, image, seen, focal, principal, radial):
+        """Reprojection residuals (M, 2) against the pixels as seen."""
+        pinhole = project_points(points[track], w2c[image], focal, principal)[0]
+        return radial_distort(pinhole, focal, principal, radial) - seen
+
     before = float(
-        np.median(np.linalg.norm(project_points(points[track], invert_pose(c2w)[image], f0, principal)[0] - uv, axis=1))
+        np.median(
+            np.linalg.norm(residuals(invert_pose(c2w), points, track, image, seen, f0, principal, radial), axis=1)
+        )
     )
 
     # Parameters: per free image a rotation vector (delta on its world-to-camera rotation) and
@@ -444,6 +488,7 @@ def bundle_adjust(
         np.ptp(f0, axis=0).max() <= 1e-9 * f0.max() and np.ptp(principal, axis=0).max() <= 1e-9
     ):
         solver = "own"  # COLMAP's adjuster here shares one camera; per-image cameras go to our own
+    refine_radial = refine_radial and solver == "colmap"  # our own solver keeps the radial term as given
     if not quiet:
         CONSOLE.print(f"polish: adjusting {m} poses and {p} points on {len(track)} observations")
     x = np.concatenate([np.zeros(3 * m), w2c0[free, :3, 3].ravel(), points.ravel(), [0.0]])
@@ -453,23 +498,42 @@ def bundle_adjust(
             fx, fy = f0[0] * np.exp(log_f)
             cx, cy = principal[0]
             camera = (fx, fy, cx, cy, max(1, round(2 * cx)), max(1, round(2 * cy)))
-            w2c, points, factor = colmap_bundle_adjust(
-                w2c, points, track, image, uv, camera, free, refine_focal, config.robust_px, config.max_evaluations
+            w2c, points, factor, radial = colmap_bundle_adjust(
+                w2c,
+                points,
+                track,
+                image,
+                seen,
+                camera,
+                free,
+                refine_focal,
+                config.robust_px,
+                config.max_evaluations,
+                radial=radial,
+                refine_radial=refine_radial,
             )
             log_f += np.log(factor)
-            res = project_points(points[track], w2c[image], f0 * np.exp(log_f), principal)[0] - uv
+            res = residuals(w2c, points, track, image, seen, f0 * np.exp(log_f), principal, radial)
         else:
             args = (track, image, uv, f0, principal)
             x, res = levenberg_marquardt(
                 lambda x: blocks(x, *args), x, columns(image), track, m, p, config.robust_px, config.max_evaluations
             )
-            w2c, _, log_f = unpack(x)
+            w2c, own_points, log_f = unpack(x)
+            res = residuals(w2c, own_points, track, image, seen, f0 * np.exp(log_f), principal, radial)
         err = np.linalg.norm(res, axis=1)
         if pass_ == 0:
             keep = err < config.reprojection_px
             if solver == "colmap":  # a point left with one observation has no depth: it goes
                 keep &= np.bincount(track[keep], minlength=len(points))[track] >= 2
-            track, image, uv, f0, principal = track[keep], image[keep], uv[keep], f0[keep], principal[keep]
+            track, image, uv, seen, f0, principal = (
+                track[keep],
+                image[keep],
+                uv[keep],
+                seen[keep],
+                f0[keep],
+                principal[keep],
+            )
             if solver == "colmap":
                 used, track = np.unique(track, return_inverse=True)
                 points = points[used]
@@ -496,6 +560,7 @@ def bundle_adjust(
     message = (
         f"polish: {len(free)} images, {points} points, {len(track)} observations; median reprojection "
         f"error {before:.2f} -> {after:.2f} px, focal x{np.exp(log_f):.4f}"
+        + (f", radial distortion k {radial:+.4f}" if refine_radial or radial != 0.0 else "")
     )
     return PolishResult(
         out,
@@ -508,4 +573,5 @@ def bundle_adjust(
         before,
         after,
         message,
+        radial,
     )

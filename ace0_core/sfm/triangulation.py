@@ -38,6 +38,24 @@ def ray_spread(track, rays, num_tracks):
     return spread
 
 
+def radial_distort(uv, focal, principal, k):
+    """Pinhole pixels uv (M, 2) seen through one radial term k (COLMAP's SIMPLE_RADIAL): the normalized
+    point x goes to x (1 + k |x|^2); focal and principal (M, 2) or (2,)."""
+    x = (uv - principal) / focal
+    return x * (1.0 + k * (x**2).sum(1, keepdims=True)) * focal + principal
+
+
+def radial_undistort(uv, focal, principal, k, iterations: int = 20):
+    """Inverse of `radial_distort` (fixed-point iterations; exact for k = 0)."""
+    if k == 0.0:
+        return np.array(uv, dtype=np.float64)
+    d = (uv - principal) / focal
+    x = d.copy()
+    for _ in range(iterations):
+        x = d / (1.0 + k * (x**2).sum(1, keepdims=True))
+    return x * focal + principal
+
+
 def project_points(points, w2c, focal, principal):
     """Pixels (M, 2) and depths (M,) of world points (M, 3) in cameras w2c (M, 4, 4) with focal and principal (M, 2)."""
     cam = np.einsum("mij,mj->mi", w2c[:, :3, :3], points) + w2c[:, :3, 3]

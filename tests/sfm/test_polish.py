@@ -13,6 +13,7 @@ from ace0_core.common.geometry import make_pose, project, rotation_angle_deg
 from ace0_core.io.images import load_image_collection
 from ace0_core.sfm.matching import SiftMatcher
 from ace0_core.sfm.polish import PolishConfig, bundle_adjust, polish_poses
+from ace0_core.sfm.triangulation import radial_distort, radial_undistort
 from benchmark.synthetic import make_scene, write_scene_folder
 
 
@@ -96,6 +97,46 @@ def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit, solver, as
     assert result.error_after_px < 0.5
     assert after.median_rotation_deg < 0.4 and after.median_centre_error < 0.015
     assert result.focal_scale == pytest.approx(1.0, abs=0.01)
+
+
+def test_bundle_adjustment_refines_a_radial_distortion_term_with_the_focal(orbit):
+    """Tracks seen through a lens with radial distortion (SIMPLE_RADIAL, k = 0.08: about 4% at the
+    image corners): COLMAP's adjuster recovers k, the focal and the poses; a pinhole camera cannot fit
+    them as well."""
+    scene, _ = orbit
+    camera, k = scene.intrinsics, 0.08
+    rng = np.random.default_rng(1)
+    track, image, uv = [], [], []
+    points = np.concatenate(
+        [scene.point_at(i, rng.integers(0, 320, 100), rng.integers(0, 240, 100)) for i in range(len(scene))]
+    )
+    focal, principal = np.array([camera.fx, camera.fy]), np.array([camera.cx, camera.cy])
+    for j in range(len(scene)):
+        pixels, depth = project(points, scene.c2w[j], camera)
+        seen = np.flatnonzero((depth > 0) & (pixels >= 0).all(1) & (pixels < [320, 240]).all(1))
+        track += list(seen)
+        image += [j] * len(seen)
+        uv.append(radial_distort(pixels[seen], focal, principal, k) + rng.normal(0, 0.3, (len(seen), 2)))
+    _, track = np.unique(np.array(track), return_inverse=True)
+    image, uv = np.array(image), np.concatenate(uv)
+    assert np.allclose(radial_undistort(radial_distort(uv, focal, principal, k), focal, principal, k), uv, atol=1e-6)
+    intrinsics = np.tile(camera.vector, (len(scene), 1))
+    start = _distorted(scene, degrees=3.0, shift=0.04)
+
+    def adjust(refine_radial):
+        return bundle_adjust(start, intrinsics, track, image, uv, 1.04, refine_radial=refine_radial)
+
+    radial, pinhole = adjust(True), adjust(False)
+    after, after_pinhole = _metrics(radial.poses, scene), _metrics(pinhole.poses, scene)
+    print(radial.message, "|", after.summary(), "||", pinhole.message, "|", after_pinhole.summary())
+    assert radial.polished.all()
+    assert radial.radial == pytest.approx(k, abs=0.01) and pinhole.radial == 0.0
+    assert radial.focal_scale == pytest.approx(1.0, abs=0.01)
+    assert radial.error_after_px < 0.5 and after.median_rotation_deg < 0.4 and after.median_centre_error < 0.015
+    # A pinhole camera bends its focal to the distortion, and the poses with it.
+    assert abs(pinhole.focal_scale - 1.0) > 0.05
+    assert after.median_rotation_deg < after_pinhole.median_rotation_deg
+    assert after.median_centre_error < after_pinhole.median_centre_error / 2
 
 
 @SOLVERS
