@@ -156,7 +156,10 @@ def _start(images, output, config: ReconstructionConfig, init_from, refine_only,
         f"ACE0: {len(collection)} images, preset {config.preset_name}, {config.device} "
         f"({device_name(config.device)}, {torch.get_num_threads()} threads), {config.precision}"
     )
-    return _Run(config, output, collection, encoded, matcher, sift, check, match, init_frames, refine_only, engine)
+    run = _Run(config, output, collection, encoded, matcher, sift, check, match, init_frames, refine_only, engine)
+    if init_frames:  # the given cameras' radial distortion, where they have one: the polish starts from it
+        run.radial = float(np.median([frame.radial for frame in init_frames]))
+    return run
 
 
 def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) -> tuple[LoopState, TrainingBufferCache]:
@@ -532,6 +535,7 @@ def _export(
         points=points,
         colors=colors,
         rounds=[stats_to_dict(s) for s in state.stats],
+        radial=run.radial,
     )
     k = run.encoded.intrinsics(0).with_focal_scale(head_focal_scale)
     SceneModel(head, run.encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(run.output)

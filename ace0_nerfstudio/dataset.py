@@ -59,6 +59,7 @@ def training_frames(reconstruction: Reconstruction, keep_unreliable: bool = Fals
             file_path=f"{IMAGES_FOLDER}/{reconstruction.names[i]}",
             c2w=reconstruction.poses[i],
             intrinsics=reconstruction.intrinsics[i],
+            radial=reconstruction.radial,
             confidence=float(reconstruction.confidence[i]),
         )
         for i in indices

@@ -1,4 +1,5 @@
-"""COLMAP through pycolmap: SIFT, matching, a mapper, one SIMPLE_PINHOLE camera.
+"""COLMAP through pycolmap: SIFT, matching, a mapper, one SIMPLE_RADIAL camera (COLMAP's default
+model: a focal and one radial distortion term, as ACE0's polish refines them).
 
 `colmap` runs pycolmap's defaults: exhaustive matching and the incremental mapper.
 `colmap-fast` stands for the paper's faster COLMAP variant and uses COLMAP's own "low quality"
@@ -37,6 +38,8 @@ from benchmark.scenes import Scene
 
 SEED = 0
 """COLMAP's random seed, so that a rerun gives the same model."""
+CAMERA_MODEL = "SIMPLE_RADIAL"
+"""One shared camera of this model (COLMAP's default)."""
 SEQUENTIAL_OVERLAP = 10
 """Sequential matching: each image with this many following images (and quadratically spaced ones)."""
 
@@ -58,7 +61,7 @@ class ColmapMethod:
             extra["matching"] = self.matching
         if self.mapper != "incremental":
             extra["mapper"] = self.mapper
-        return {"fast": self.fast, "pycolmap": pycolmap.__version__, **extra}
+        return {"fast": self.fast, "pycolmap": pycolmap.__version__, "camera": CAMERA_MODEL, **extra}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
         colmap_dir = workdir / "colmap"
@@ -69,7 +72,7 @@ class ColmapMethod:
         image_dir = scene.folder / "images"
 
         reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "SIMPLE_PINHOLE"
+        reader.camera_model = CAMERA_MODEL
         extraction = pycolmap.FeatureExtractionOptions()
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.random_seed = SEED
@@ -121,6 +124,7 @@ class ColmapMethod:
             reliable={f.name: True for f in frames},
             confidence={f.name: float(observed[f.file_path]) for f in frames},
             details={**details, "model": str(sparse / str(index)), "points3D": model.num_points3D()},
+            radial=frames[0].radial,
         )
 
 

@@ -82,6 +82,8 @@ class MethodResult:
     """Wall time of the method's run."""
     details: dict = field(default_factory=dict)
     """Method-specific facts (e.g. COLMAP's number of models), JSON-serialisable."""
+    radial: float = 0.0
+    """The cameras' radial distortion k1 (`ace0_core.io.poses.PosedFrame.radial`); 0: pinhole."""
 
     def to_json(self) -> dict:
         frames = [
@@ -101,6 +103,7 @@ class MethodResult:
             "names": self.names,
             "seconds": self.seconds,
             "details": self.details,
+            "radial": self.radial,
             "frames": frames,
         }
 
@@ -119,6 +122,7 @@ class MethodResult:
             confidence={f["name"]: float(f["confidence"]) for f in frames if "confidence" in f},
             seconds=float(data["seconds"]),
             details=dict(data["details"]),
+            radial=float(data.get("radial", 0.0)),
         )
 
 
@@ -387,4 +391,5 @@ def reconstruction_result(name: str, rec, details: dict) -> MethodResult:
         reliable={rec.names[i]: bool(rec.reliable[i]) for i in posed},
         confidence={rec.names[i]: float(rec.confidence[i]) for i in posed},
         details={"reliable": int(rec.reliable.sum()), "rounds": len(rec.rounds), **details},
+        radial=rec.radial,
     )

@@ -183,7 +183,12 @@ def nerf_frames(
         c2w[:3, 3] *= scale
         frames.append(
             PosedFrame(
-                name, os.path.relpath(images[name], folder), c2w, intrinsics, extra={"posed": name in result.poses}
+                name,
+                os.path.relpath(images[name], folder),
+                c2w,
+                intrinsics,
+                radial=result.radial,
+                extra={"posed": name in result.poses},
             )
         )
     return frames, train, test

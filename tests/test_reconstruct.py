@@ -111,6 +111,11 @@ def test_outputs_are_written_and_consistent(reconstruction):
     polish = stats["rounds"][-1]
     assert polish["round"] == "polish" and polish["polished"] + polish["joined"] >= 0.8 * stats["registered"]
     assert polish["error_after_px"] < polish["error_before_px"]
+    # ... and refined a radial distortion term with the focal, which the rendered pinhole images do
+    # not have; transforms.json carries it as nerfstudio's OPENCV k1.
+    assert stats["radial"] == polish["radial"] == rec.radial and abs(rec.radial) < 0.02
+    assert {f.radial for f in frames.values()} == {rec.radial}
+    assert json.loads((out / "transforms.json").read_text())["camera_model"] == ("OPENCV" if rec.radial else "PINHOLE")
 
 
 def test_the_loop_ends_by_the_papers_rule_or_the_given_share():

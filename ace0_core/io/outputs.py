@@ -128,6 +128,7 @@ def write_reconstruction(rec: Reconstruction, folder: Path) -> None:
             file_path=os.path.relpath(Path(path).resolve(), folder.resolve()),
             c2w=rec.poses[i],
             intrinsics=rec.intrinsics[i],
+            radial=rec.radial,
             confidence=float(rec.confidence[i]),
             extra={
                 "registered": bool(rec.registered[i]),
@@ -152,6 +153,7 @@ def write_reconstruction(rec: Reconstruction, folder: Path) -> None:
         "reliable": int(rec.reliable.sum()),
         "images": len(rec),
         "focal": [k.fx for k in rec.intrinsics][:1],
+        "radial": rec.radial,
         "run": rec.run,
         "separate_parts": rec.parts,
         "rounds": rec.rounds,

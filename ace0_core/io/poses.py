@@ -13,7 +13,7 @@ import logging
 import math
 import os
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
 from typing import Any, Sequence
 
@@ -38,6 +38,9 @@ class PosedFrame:
     """Camera-to-world pose (4, 4), OpenCV axes."""
     intrinsics: Intrinsics
     """Pinhole camera at the resolution the file gives."""
+    radial: float = 0.0
+    """The lens' radial distortion k1 (COLMAP's SIMPLE_RADIAL k, OpenCV's k1) on normalized image
+    coordinates (`sfm.triangulation.radial_distort`); 0: a pinhole camera."""
     confidence: float | None = None
     """How sure the reconstruction is of this pose, where the file says."""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -71,7 +74,8 @@ def read_transforms(path: Path | str) -> list[PosedFrame]:
 
     Intrinsics may be at the top level, per frame (overriding the top level), or given as
     instant-ngp's `camera_angle_x` / `camera_angle_y` with the image size; a missing principal
-    point is the image centre. Distortion coefficients are ignored with a warning.
+    point is the image centre. A radial k1 alone is read into `radial`; other distortion
+    coefficients are ignored (k1 with them) with a warning.
     """
     path = Path(path)
     if not path.is_file():
@@ -84,8 +88,12 @@ def read_transforms(path: Path | str) -> list[PosedFrame]:
         raise Ace0Error(f'{path} has no frames: a transforms file needs a non-empty "frames" list')
 
     frames = [_parse_frame(entry, data, path, index) for index, entry in enumerate(data["frames"])]
-    if any(source.get(key, 0) != 0 for source in (data, *data["frames"]) for key in _DISTORTION_KEYS):
-        LOGGER.warning("%s has lens distortion, which is ignored: poses are read as pinhole cameras", path)
+    beyond_k1 = [key for key in _DISTORTION_KEYS if key != "k1"]
+    sources = (data, *data["frames"])
+    fisheye = any("FISHEYE" in str(source.get("camera_model", "")).upper() for source in sources)
+    if fisheye or any(source.get(key, 0) != 0 for source in sources for key in beyond_k1):
+        LOGGER.warning("%s has lens distortion beyond k1, which is ignored: poses are read as pinhole cameras", path)
+        frames = [replace(frame, radial=0.0) for frame in frames]
     _check_unique_names(frames, path)
     return frames
 
@@ -105,11 +113,15 @@ def _parse_frame(entry: Any, top: dict, path: Path, index: int) -> PosedFrame:
     confidence = entry.get("confidence")
     if not (confidence is None or isinstance(confidence, (int, float))):
         raise Ace0Error(f'{path}: frame {file_path} has a "confidence" that is not a number: fix or remove it')
+    radial = next((source["k1"] for source in (entry, top) if "k1" in source), 0.0)
+    if not isinstance(radial, (int, float)):
+        raise Ace0Error(f'{path}: frame {file_path} has a "k1" that is not a number: fix or remove it')
     return PosedFrame(
         name=image_name(file_path),
         file_path=file_path,
         c2w=nerfstudio_to_c2w(matrix),
         intrinsics=_transforms_intrinsics((entry, top), path, file_path),
+        radial=float(radial),
         confidence=None if confidence is None else float(confidence),
         extra={key: value for key, value in entry.items() if key not in _FRAME_KEYS},
     )
@@ -153,17 +165,20 @@ def _transforms_intrinsics(sources: tuple[dict, dict], path: Path, file_path: st
 
 
 def write_transforms(path: Path | str, frames: Sequence[PosedFrame], extra_top_level: dict | None = None) -> None:
-    """Write a nerfstudio transforms.json (PINHOLE, OpenGL `transform_matrix`), atomically.
+    """Write a nerfstudio transforms.json (OpenGL `transform_matrix`), atomically: PINHOLE cameras,
+    or OPENCV with k1 (k2, p1, p2 zero) where a frame has a radial distortion.
 
     Intrinsics go to the top level when every frame shares them, else into each frame.
     `extra_top_level` adds keys to the top level (e.g. "ply_file_path").
     """
     if not frames:
         raise ValueError("write_transforms needs at least one frame")
-    shared = frames[0].intrinsics if all(f.intrinsics == frames[0].intrinsics for f in frames) else None
+    distorted = any(frame.radial != 0.0 for frame in frames)
+    camera = lambda frame: _intrinsics_json(frame.intrinsics) | (_distortion_json(frame.radial) if distorted else {})
+    shared = camera(frames[0]) if all(camera(f) == camera(frames[0]) for f in frames) else None
     top: dict[str, Any] = {
-        "camera_model": "PINHOLE",
-        **(_intrinsics_json(shared) if shared is not None else {}),
+        "camera_model": "OPENCV" if distorted else "PINHOLE",
+        **(shared or {}),
         "frames": [],
     }
     _add_keys(top, extra_top_level or {}, "extra_top_level")
@@ -171,7 +186,7 @@ def write_transforms(path: Path | str, frames: Sequence[PosedFrame], extra_top_l
         entry: dict[str, Any] = {
             "file_path": frame.file_path,
             "transform_matrix": c2w_to_nerfstudio(frame.c2w).tolist(),
-            **(_intrinsics_json(frame.intrinsics) if shared is None else {}),
+            **(camera(frame) if shared is None else {}),
         }
         if frame.confidence is not None:
             entry["confidence"] = float(frame.confidence)
@@ -189,6 +204,11 @@ def _intrinsics_json(intrinsics: Intrinsics) -> dict[str, float | int]:
         "w": intrinsics.width,
         "h": intrinsics.height,
     }
+
+
+def _distortion_json(radial: float) -> dict[str, float]:
+    """nerfstudio's OPENCV coefficients of a radial-only lens."""
+    return {"k1": float(radial), "k2": 0.0, "p1": 0.0, "p2": 0.0}
 
 
 def _add_keys(target: dict, extra: dict, what: str) -> None:
@@ -223,8 +243,9 @@ def is_colmap_model(folder: Path) -> bool:
 def read_colmap_model(path: Path | str) -> list[PosedFrame]:
     """The registered images of a COLMAP sparse model (binary or text), sorted by name.
 
-    Cameras must be SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV; distortion is
-    ignored with a warning. `file_path` is COLMAP's image name (relative to its image folder).
+    Cameras must be SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV; a radial k1 alone is
+    read into `radial`, other distortion is ignored (k1 with it) with a warning. `file_path` is
+    COLMAP's image name (relative to its image folder).
     """
     import pycolmap  # heavy; only the COLMAP functions need it
 
@@ -248,7 +269,10 @@ def read_colmap_model(path: Path | str) -> list[PosedFrame]:
             raise Ace0Error(
                 f"{path}: camera {camera.camera_id} uses the {camera.model.name} model: undistort the images first (colmap image_undistorter), or use one of {', '.join(_COLMAP_PINHOLE_LIKE)}"
             )
-        distorted |= bool(np.any(camera.params[camera.extra_params_idxs()] != 0.0))
+        extra = np.asarray(camera.params)[camera.extra_params_idxs()]
+        radial = float(extra[0]) if len(extra) else 0.0
+        if np.any(extra[1:] != 0.0):
+            distorted, radial = True, 0.0
         intrinsics = Intrinsics(
             camera.focal_length_x,
             camera.focal_length_y,
@@ -258,11 +282,11 @@ def read_colmap_model(path: Path | str) -> list[PosedFrame]:
             camera.height,
         )
         c2w = w2c_matrix_to_c2w(image.cam_from_world().matrix())
-        frames.append(PosedFrame(image_name(image.name), image.name, c2w, intrinsics))
+        frames.append(PosedFrame(image_name(image.name), image.name, c2w, intrinsics, radial))
     if not frames:
         raise Ace0Error(f"the COLMAP model in {path} has no registered images: pass a model with posed images")
     if distorted:
-        LOGGER.warning("%s has lens distortion, which is ignored: poses are read as pinhole cameras", path)
+        LOGGER.warning("%s has lens distortion beyond k1, which is ignored: poses are read as pinhole cameras", path)
     frames.sort(key=lambda frame: frame.file_path)
     _check_unique_names(frames, path)
     return frames
@@ -276,7 +300,8 @@ def write_colmap_model(
 ) -> None:
     """Write a binary COLMAP sparse model into the folder `path`, atomically.
 
-    One camera per distinct intrinsics (SIMPLE_PINHOLE when fx == fy, else PINHOLE); image
+    One camera per distinct intrinsics (SIMPLE_PINHOLE when fx == fy, else PINHOLE; SIMPLE_RADIAL or
+    OPENCV with k1 alone where the frame has a radial distortion); image
     names are the frames' `name`. Points (N, 3) get empty tracks and colours `points_rgb`
     (N, 3) uint8, grey if not given. A new folder appears complete at once; into an existing
     folder each model file is replaced atomically and other files there are left alone.
@@ -287,18 +312,25 @@ def write_colmap_model(
     if path.exists() and not path.is_dir():
         raise Ace0Error(f"{path} exists and is not a folder: pass a folder for the COLMAP model")
     reconstruction = pycolmap.Reconstruction()
-    camera_ids: dict[Intrinsics, int] = {}
+    camera_ids: dict[tuple[Intrinsics, float], int] = {}
     for image_id, frame in enumerate(frames, start=1):
-        k = frame.intrinsics
-        if k not in camera_ids:
-            camera_ids[k] = len(camera_ids) + 1
-            model, params = (
-                ("SIMPLE_PINHOLE", [k.fx, k.cx, k.cy]) if k.fx == k.fy else ("PINHOLE", [k.fx, k.fy, k.cx, k.cy])
-            )
+        k, radial = frame.intrinsics, frame.radial
+        if (k, radial) not in camera_ids:
+            camera_ids[k, radial] = len(camera_ids) + 1
+            if radial == 0.0:
+                model, params = (
+                    ("SIMPLE_PINHOLE", [k.fx, k.cx, k.cy]) if k.fx == k.fy else ("PINHOLE", [k.fx, k.fy, k.cx, k.cy])
+                )
+            elif k.fx == k.fy:
+                model, params = "SIMPLE_RADIAL", [k.fx, k.cx, k.cy, radial]
+            else:
+                model, params = "OPENCV", [k.fx, k.fy, k.cx, k.cy, radial, 0.0, 0.0, 0.0]
             reconstruction.add_camera_with_trivial_rig(
-                pycolmap.Camera(camera_id=camera_ids[k], model=model, width=k.width, height=k.height, params=params)
+                pycolmap.Camera(
+                    camera_id=camera_ids[k, radial], model=model, width=k.width, height=k.height, params=params
+                )
             )
-        image = pycolmap.Image(name=frame.name, camera_id=camera_ids[k], image_id=image_id)
+        image = pycolmap.Image(name=frame.name, camera_id=camera_ids[k, radial], image_id=image_id)
         reconstruction.add_image_with_trivial_frame(image, pycolmap.Rigid3d(invert_pose(frame.c2w)[:3, :]))
 
     if points_xyz is not None:

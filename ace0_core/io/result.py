@@ -34,6 +34,9 @@ class Reconstruction:
     """(N, 4, 4) camera-to-world, OpenCV axes."""
     intrinsics: list[Intrinsics]
     """Per image, at its original resolution, with the refined focal length."""
+    radial: float = field(default=0.0, kw_only=True)
+    """The shared camera's radial distortion k1 (SIMPLE_RADIAL; `sfm.triangulation.radial_distort`), as
+    the polish refined it with the focal; the poses are adjusted with it. 0: pinhole."""
     confidence: np.ndarray
     """(N,) RANSAC inlier count of the final registration."""
     registered: np.ndarray

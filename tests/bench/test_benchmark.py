@@ -183,6 +183,18 @@ def test_normalisation_is_nerfstudios(scene, tmp_path):
         np.testing.assert_allclose(c2w, ours[Path(path).name], atol=1e-5)
 
 
+def test_a_methods_radial_distortion_reaches_nerfstudios_cameras(scene, tmp_path):
+    from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
+
+    reference = replace(ReferenceMethod().run(scene, tmp_path), radial=0.05)
+    frames, _, _ = nerf_frames(scene, reference, resized_images(scene, 48, tmp_path / "images"), tmp_path)
+    write_transforms(tmp_path / "transforms.json", frames)
+    parser = NerfstudioDataParserConfig(data=tmp_path / "transforms.json", downscale_factor=1, eval_mode="all").setup()
+    distortion = parser.get_dataparser_outputs("train").cameras.distortion_params.numpy()
+    np.testing.assert_allclose(distortion[:, 0], 0.05)
+    assert not distortion[:, 1:].any()
+
+
 # --- pose accuracy ----------------------------------------------------------------------------
 
 

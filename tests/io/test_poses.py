@@ -7,6 +7,7 @@ import logging
 import math
 import os
 import stat
+from dataclasses import replace
 
 import numpy as np
 import pycolmap
@@ -161,7 +162,7 @@ def test_per_frame_intrinsics_override_the_top_level(tmp_path, caplog):
             "cy": 240.0,
             "w": 640,
             "h": 480,
-            "k1": 0.1,
+            "k2": 0.1,
             "frames": [
                 {"file_path": "images/a.jpg", "transform_matrix": identity},
                 {
@@ -184,6 +185,31 @@ def test_per_frame_intrinsics_override_the_top_level(tmp_path, caplog):
     assert b.intrinsics == Intrinsics(900.0, 901.0, 641.0, 479.0, 1280, 960)
     assert c.intrinsics.fx == pytest.approx(320.0) and c.intrinsics.fy == 510.0
     assert caplog.text.count("distortion") == 1
+    assert a.radial == b.radial == c.radial == 0.0  # distortion beyond k1: read as pinhole
+
+
+def test_a_radial_distortion_round_trips_through_transforms_and_colmap(tmp_path, caplog):
+    """k1 alone (the polish's SIMPLE_RADIAL) is written as nerfstudio's OPENCV camera and COLMAP's
+    SIMPLE_RADIAL (OPENCV where fx != fy), and read back without a warning."""
+    frames = [replace(f, radial=0.04) for f in random_frames(4, [CAMERA, OTHER_CAMERA], seed=5)]
+    path = tmp_path / "transforms.json"
+    write_transforms(path, frames)
+    data = json.loads(path.read_text())
+    assert data["camera_model"] == "OPENCV"
+    assert [(f["k1"], f["k2"], f["p1"], f["p2"]) for f in data["frames"]] == [(0.04, 0.0, 0.0, 0.0)] * 4
+    model = tmp_path / "model"
+    write_colmap_model(model, frames)
+    cameras = pycolmap.Reconstruction(model).cameras.values()
+    assert sorted((c.model.name, float(c.params[3 if c.model.name == "SIMPLE_RADIAL" else 4])) for c in cameras) == [
+        ("OPENCV", 0.04),
+        ("SIMPLE_RADIAL", 0.04),
+    ]
+    with caplog.at_level(logging.WARNING, logger="ace0_core.io.poses"):
+        for back in (read_transforms(path), read_colmap_model(model)):
+            assert [(f.name, f.intrinsics, f.radial) for f in back] == [(f.name, f.intrinsics, 0.04) for f in frames]
+    assert "distortion" not in caplog.text
+    write_transforms(path, random_frames(2, [CAMERA]))  # pinhole frames: no distortion keys
+    assert "k1" not in path.read_text() and json.loads(path.read_text())["camera_model"] == "PINHOLE"
 
 
 def test_transforms_errors_name_the_file(tmp_path):
