@@ -90,6 +90,9 @@ class _Run:
     graph: ViewGraph | None = None
     extra_points: tuple[np.ndarray, np.ndarray] | None = None
     """Points (P, 3) and colours (P, 3) uint8 the extension triangulated, for the point cloud."""
+    camera_adjusted: bool = False
+    """The polish adjusted poses with the camera (focal, radial term): the extension keeps it, else
+    the images it does not see would keep poses adjusted with another camera."""
     radial: float = 0.0
     """The shared camera's radial distortion term (`sfm.triangulation.radial_distort`), as the polish and
     the extension refined it; the poses are adjusted with it, the exported cameras are pinhole."""
@@ -429,6 +432,7 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         )
     )
     run.radial = polished.radial
+    run.camera_adjusted = bool(polished.polished.any())
     run.timed("polish", start)
     return polished.focal_scale, reliable | joined
 
@@ -453,7 +457,7 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         state.registered,
         camera,
         pairs,
-        refine_focal,
+        refine_focal and not run.camera_adjusted,
         keep_posed=anchored,
         config=config,
         radial=run.radial,

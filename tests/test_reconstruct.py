@@ -330,7 +330,21 @@ def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, t
     assert np.abs(rec.poses[given] - exact).max() < 1e-6 and rec.reliable[given].all()
 
 
-def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_larger(synthetic_scene, tmp_path):
+def _camera_refined_by_the_extension(monkeypatch) -> list[bool]:
+    """Records, per call of the extension, whether it may refine the camera."""
+    calls, extend = [], reconstruct_module.extend_reconstruction
+
+    def recording(paths, c2w, posed, camera, pairs, refine_focal, **kwargs):
+        calls.append(refine_focal)
+        return extend(paths, c2w, posed, camera, pairs, refine_focal, **kwargs)
+
+    monkeypatch.setattr(reconstruct_module, "extend_reconstruction", recording)
+    return calls
+
+
+def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_larger(
+    synthetic_scene, tmp_path, monkeypatch
+):
     """16 views of one world and 6 of another with no shared views: with connected seeds, the larger
     world is reconstructed and the other is reported as a separate part, not forced into the model."""
     import shutil
@@ -343,7 +357,10 @@ def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_large
         for path in sorted((source / "images").iterdir()):
             shutil.copy(path, folder / f"{prefix}_{path.name}")
     config = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6, seed_choice="connected")
+    extension_refines = _camera_refined_by_the_extension(monkeypatch)
     rec = run_reconstruction(folder, tmp_path / "out", config)
+    # The polish adjusted the poses with its camera: the extension (tried on the other world) keeps it.
+    assert extension_refines == [False]
     registered = {n for n, ok in zip(rec.names, rec.registered) if ok}
     assert {n[0] for n in registered} == {"a"} and len(registered) >= 15
     truth_a, _ = worlds["a"]
@@ -357,7 +374,7 @@ def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_large
     assert parts and all(name.startswith("b_") for name in reported) and len(reported) >= 4
 
 
-def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene, tmp_path):
+def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene, tmp_path, monkeypatch):
     """12 views around the whole room, neighbours about 30 deg apart, names shuffled: no seed model
     registers another view, so the loop keeps a two-view seed and COLMAP's incremental registration
     (the extension) poses the rest."""
@@ -367,8 +384,10 @@ def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene,
     axes = scene.c2w[np.argsort(scene.trajectory_index), :3, 2]
     apart = np.degrees(np.arccos(np.clip(np.sum(axes * np.roll(axes, -1, axis=0), axis=1), -1, 1)))
     assert apart.min() > 20  # wide baselines indeed: every view is over 20 deg from its neighbours
+    extension_refines = _camera_refined_by_the_extension(monkeypatch)
     rec = run_reconstruction(folder / "images", tmp_path / "out", QUICK)
     assert rec.registered.all()
+    assert extension_refines == [True]  # two posed views: no polish, so the extension refines the camera
     metrics = evaluate_poses(dict(zip(rec.names, rec.poses)), dict(zip(scene.names, scene.c2w)))
     assert metrics.share_5deg_5pct >= 0.9 and metrics.median_rotation_deg < 1.0, metrics.summary()
     extension = [
