@@ -561,7 +561,9 @@ def _export(
     stages = ", ".join(f"{name} {s:.0f} s" for name, s in run.seconds.items() if name != "total")
     CONSOLE.print(
         f"ACE0: {int(rec.registered.sum())}/{n} registered, {int(reliable.sum())} reliable, "
-        f"focal {rec.intrinsics[0].fx:.1f} px, {run.seconds['total']:.0f} s ({stages}); results in {run.output}"
+        f"focal {rec.intrinsics[0].fx:.1f} px"
+        + (f", radial distortion k1 {rec.radial:+.4f}" if rec.radial else "")
+        + f", {run.seconds['total']:.0f} s ({stages}); results in {run.output}"
     )
     return rec
 
