@@ -366,7 +366,7 @@ def bundle_adjust(
     c2w = np.asarray(c2w, dtype=np.float64).copy()
     n = len(c2w)
     fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
-    unchanged = lambda why: _unchanged(c2w, focal_scale, why, radial)
+    unchanged = lambda why, given=radial: _unchanged(c2w, focal_scale, why, given)  # the camera as given
     k = np.asarray(intrinsics, dtype=np.float64)
     f0, principal = k[image, :2] * focal_scale, k[image, 2:]
     # Triangulation, the filters and our own solver work on pinhole pixels (at the given radial term);
@@ -382,19 +382,16 @@ def bundle_adjust(
         keep = np.isfinite(err) & (err < config.triangulation_px) & (z > 0)
         return keep, points, err
 
+    def observations(keep):
+        """The observations' arrays (tracks, images, pinhole and seen pixels, focals, principal points) at `keep`."""
+        return track[keep], image[keep], uv[keep], seen[keep], f0[keep], principal[keep]
+
     # Triangulate, drop what does not fit, triangulate again from the rest.
     for _ in range(2):
         keep, points, err = triangulate_and_filter(track, image, uv, f0, principal)
         count = np.bincount(track[keep], minlength=int(track.max()) + 1)
         keep &= count[track] >= 2
-        track, image, uv, seen, f0, principal = (
-            track[keep],
-            image[keep],
-            uv[keep],
-            seen[keep],
-            f0[keep],
-            principal[keep],
-        )
+        track, image, uv, seen, f0, principal = observations(keep)
         _, track = np.unique(track, return_inverse=True)
     if len(track) == 0:
         return unchanged("polish skipped: no keypoint track fits ACE0's poses")
@@ -402,7 +399,7 @@ def bundle_adjust(
     # Wide enough rays only: a track seen along nearly one ray fixes no depth.
     rays = pixel_rays(image, uv, c2w, (f0, principal))
     wide = ray_spread(track, rays, len(points))[track] >= 0.5 * config.min_triangulation_deg
-    track, image, uv, seen, f0, principal = track[wide], image[wide], uv[wide], seen[wide], f0[wide], principal[wide]
+    track, image, uv, seen, f0, principal = observations(wide)
     used_tracks, track = np.unique(track, return_inverse=True)
     points = points[used_tracks]
     per_image = np.bincount(image, minlength=n)
@@ -526,14 +523,7 @@ def bundle_adjust(
             keep = err < config.reprojection_px
             if solver == "colmap":  # a point left with one observation has no depth: it goes
                 keep &= np.bincount(track[keep], minlength=len(points))[track] >= 2
-            track, image, uv, seen, f0, principal = (
-                track[keep],
-                image[keep],
-                uv[keep],
-                seen[keep],
-                f0[keep],
-                principal[keep],
-            )
+            track, image, uv, seen, f0, principal = observations(keep)
             if solver == "colmap":
                 used, track = np.unique(track, return_inverse=True)
                 points = points[used]
