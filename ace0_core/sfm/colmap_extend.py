@@ -162,7 +162,7 @@ def extend_reconstruction(
     reposed = registered & unconfirmed  # a posed image COLMAP did not match is not in its model
     grown_camera = next(iter(grown.cameras.values()))
     factor = float(grown_camera.params[0] / camera.fx)
-    radial = float(grown_camera.params[3 if grown_camera.model_name == "SIMPLE_RADIAL" else 4])
+    radial = float(grown_camera.params[grown_camera.extra_params_idxs()[0]])  # k (SIMPLE_RADIAL) or k1 (OPENCV)
     message = (
         f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
         f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int(matched.sum())} posed "
