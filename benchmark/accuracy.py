@@ -1,4 +1,5 @@
-"""Pose accuracy of a method against a scene's reference, also when nothing can be aligned."""
+"""Pose accuracy of a method against a scene's reference, also when nothing can be aligned, and
+how closely two methods agree with each other."""
 
 from __future__ import annotations
 
@@ -35,3 +36,29 @@ def pose_accuracy(
         per_frame={name: (np.inf, np.inf, np.inf) for name in reference},
         similarity=Similarity(1.0, np.eye(3), np.zeros(3)),
     ), reason
+
+
+def method_agreement(first: dict[str, np.ndarray], second: dict[str, np.ndarray]) -> dict | None:
+    """How closely two methods' poses (name -> camera-to-world) agree on the frames both posed.
+
+    `first` is aligned to `second` by the same robust similarity as against a reference
+    (`evaluate_poses`); centre differences are shares of `second`'s scene size. Where two
+    methods agree with each other far more closely than either does with the reference, the
+    error they have in common lies in the reference or in a bias both methods share.
+
+    Returns None where fewer than 2 frames are common or no similarity can be fit, else
+    {"num_common", "median_rotation_deg", "median_centre_error", "share_2deg_2pct", "share_5deg_5pct"}
+    (shares of the common frames).
+    """
+    common = sorted(set(first) & set(second))
+    try:
+        metrics = evaluate_poses({n: first[n] for n in common}, {n: second[n] for n in common})
+    except ValueError:
+        return None
+    return {
+        "num_common": len(common),
+        "median_rotation_deg": metrics.median_rotation_deg,
+        "median_centre_error": metrics.median_centre_error,
+        "share_2deg_2pct": metrics.share_2deg_2pct,
+        "share_5deg_5pct": metrics.share_5deg_5pct,
+    }

@@ -16,6 +16,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Literal, Optional
 
+import numpy as np
 import torch
 import tyro
 from rich.table import Table
@@ -24,7 +25,7 @@ from ace0_core.common.console import CONSOLE, log, progress_bar
 from ace0_core.common.device import default_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.io.files import atomic_write_text
-from benchmark.accuracy import pose_accuracy
+from benchmark.accuracy import method_agreement, pose_accuracy
 from benchmark.methods import Method, MethodFailed, NotRun, OverBudget, exit_on_sigterm, run_method
 from benchmark.nerf import PRESETS, NerfPreset, run_view_synthesis
 from benchmark.registry import make_methods
@@ -160,13 +161,17 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
         overall = progress.add_task("benchmark", total=sum(steps) * len(methods), info="")
         for scene, steps_per_pair in zip(scenes, steps):
             scene_preset = preset if scene.name in nerf_scenes else None
-            entries = {}
-            results["scenes"][scene.name] = scene_summary(scene, entries)
+            entries, posed = {}, {}
+            results["scenes"][scene.name] = scene_entry = scene_summary(scene, entries)
             for method in methods:
                 progress.update(overall, info=f"{scene.name} / {method.name}")
-                entries[method.name] = benchmark_method(
+                entries[method.name], poses = benchmark_method(
                     scene, method, scene_preset, output, progress, isolate, config.time_budget, config.report_only
                 )
+                if poses is not None:
+                    posed[method.name] = poses
+                if len(posed) > 1:
+                    scene_entry["agreement"] = agreements(posed)
                 progress.advance(overall, steps_per_pair)
                 write_report(results, output)
     print_summary(results, output)
@@ -187,6 +192,16 @@ def scene_summary(scene: Scene, entries: dict) -> dict:
     }
 
 
+def agreements(posed: dict[str, dict[str, np.ndarray]]) -> dict[str, dict | None]:
+    """ "first / second" -> `method_agreement` for every pair of methods that posed frames, in run order."""
+    names = list(posed)
+    return {
+        f"{first} / {second}": method_agreement(posed[first], posed[second])
+        for i, first in enumerate(names)
+        for second in names[i + 1 :]
+    }
+
+
 def benchmark_method(
     scene: Scene,
     method: Method,
@@ -196,11 +211,13 @@ def benchmark_method(
     isolate: bool = False,
     time_budget: float | None = None,
     cached_only: bool = False,
-) -> dict:
+) -> tuple[dict, dict[str, np.ndarray] | None]:
     """One method on one scene: poses (cached), pose accuracy, trajectory plot, view synthesis (cached).
 
     A method or NeRF that fails is recorded with its error (traceback in error.log beside its
     cache) and the benchmark goes on; so is a method stopped at its time budget (isolated runs).
+
+    Returns (the method's entry in results.json, its poses: None where it posed nothing).
     """
     folder = output / scene.name / method.name
     label = f"{scene.name} / {method.name}"
@@ -208,7 +225,7 @@ def benchmark_method(
         result, cached = run_method(method, scene, folder, isolate, time_budget, cached_only)
     except NotRun:
         log(f"{label}: not run (--report-only, nothing cached)")
-        return {"status": "not_run"}
+        return {"status": "not_run"}, None
     except OverBudget as over:
         log(f"[yellow]{label}[/yellow]: {over}{' (cached)' if over.cached else ''}")
         return {
@@ -217,9 +234,9 @@ def benchmark_method(
             "seconds": over.seconds,
             "budget_s": over.budget,
             "peak_rss_bytes": over.peak_rss_bytes,
-        }
+        }, None
     except Exception as err:  # noqa: BLE001 (any method failure is a result, not the benchmark's end)
-        return {"status": "failed", "error": _failure(err, folder, label)}
+        return {"status": "failed", "error": _failure(err, folder, label)}, None
 
     entry = {
         "status": "ok",
@@ -276,7 +293,7 @@ def benchmark_method(
             )
         elif "skipped" in nerf:
             log(f"{label}: view synthesis skipped: {nerf['skipped']}")
-    return entry
+    return entry, (result.poses or None)
 
 
 def _failure(err: Exception, folder: Path, label: str) -> str:

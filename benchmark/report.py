@@ -223,6 +223,8 @@ def results_markdown(results: dict) -> str:
             pose_rows,
         )
 
+    lines += agreement_markdown(results)
+
     nerf_rows = []
     for name, _, method, entry in _entries(results):
         nerf = entry.get("nerf")
@@ -279,6 +281,57 @@ def results_markdown(results: dict) -> str:
     if failures:
         lines += ["", "## Failures", "", *failures]
     return "\n".join(lines) + "\n"
+
+
+def agreement_markdown(results: dict) -> list[str]:
+    """The methods' agreement with each other (`benchmark.accuracy.method_agreement`), beside each
+    one's median rotation error against the reference; [] where no scene has two posed methods."""
+    rows = []
+    for name, scene in results["scenes"].items():
+        for pair, agreement in (scene.get("agreement") or {}).items():
+            if agreement is None:
+                rows.append([name, pair, *["–"] * 6])
+                continue
+            against = [
+                _fmt(p["median_rotation_deg"]) if (p := scene["methods"][m].get("poses")) else "–"
+                for m in pair.split(" / ")
+            ]
+            rows.append(
+                [
+                    name,
+                    pair,
+                    str(agreement["num_common"]),
+                    _fmt(agreement["median_rotation_deg"]),
+                    _fmt(100 * agreement["median_centre_error"], 2, "%"),
+                    _fmt(100 * agreement["share_2deg_2pct"], 1, "%"),
+                    _fmt(100 * agreement["share_5deg_5pct"], 1, "%"),
+                    " / ".join(against),
+                ]
+            )
+    if not rows:
+        return []
+    return [
+        "",
+        "## Agreement between methods",
+        "",
+        "One method's poses aligned to the other's on the frames both posed, as against a reference; centres in % "
+        "of the second method's scene size. Where two methods agree far more closely than either does with the "
+        "reference, the error they have in common lies in the reference or in a bias both share.",
+        "",
+        *_table(
+            [
+                "Scene",
+                "Methods",
+                "Common",
+                "Rot. between (°)",
+                "Centre between",
+                "2°/2%",
+                "5°/5%",
+                "Rot. vs reference (°)",
+            ],
+            rows,
+        ),
+    ]
 
 
 # --- plots --------------------------------------------------------------------------------------

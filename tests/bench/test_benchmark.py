@@ -344,6 +344,12 @@ def test_benchmark_writes_the_report_and_skips_finished_work(scene_folder, tmp_p
     markdown = (out / "results.md").read_text()
     assert "| synthetic | perturbed | 16/17 (94%) |" in markdown and "## Summary" in markdown
     assert " at commit " in markdown and " threads, torch " in markdown  # the machine it ran on
+    # The two methods against each other: the 16 frames both posed, the 2 turned ones apart by 10 degrees.
+    agreement = results["scenes"]["synthetic"]["agreement"]["reference / perturbed"]
+    assert agreement["num_common"] == NUM_IMAGES - 1 and agreement["median_rotation_deg"] < 1e-4
+    assert agreement["share_5deg_5pct"] == pytest.approx((NUM_IMAGES - 3) / (NUM_IMAGES - 1))
+    assert "## Agreement between methods" in markdown
+    assert "| synthetic | reference / perturbed | 16 | 0.00 | 0.00% | 87.5% | 87.5% | 0.00 / 0.00 |" in markdown
     for plot in (
         "trajectory_synthetic_reference",
         "trajectory_synthetic_perturbed",
