@@ -168,10 +168,11 @@ def run_benchmark(config: BenchmarkConfig) -> dict:
                 entries[method.name], poses = benchmark_method(
                     scene, method, scene_preset, output, progress, isolate, config.time_budget, config.report_only
                 )
-                if poses is not None:
+                if poses is not None:  # its agreement with each method before it; earlier pairs are kept
+                    for earlier, their_poses in posed.items():
+                        pair = f"{earlier} / {method.name}"
+                        scene_entry.setdefault("agreement", {})[pair] = method_agreement(their_poses, poses)
                     posed[method.name] = poses
-                if len(posed) > 1:
-                    scene_entry["agreement"] = agreements(posed)
                 progress.advance(overall, steps_per_pair)
                 write_report(results, output)
     print_summary(results, output)
@@ -189,16 +190,6 @@ def scene_summary(scene: Scene, entries: dict) -> dict:
         "metric": scene.metric,
         "split": {"source": scene.split_source, "train": len(scene.train), "test": len(scene.test)},
         "methods": entries,
-    }
-
-
-def agreements(posed: dict[str, dict[str, np.ndarray]]) -> dict[str, dict | None]:
-    """ "first / second" -> `method_agreement` for every pair of methods that posed frames, in run order."""
-    names = list(posed)
-    return {
-        f"{first} / {second}": method_agreement(posed[first], posed[second])
-        for i, first in enumerate(names)
-        for second in names[i + 1 :]
     }
 
 
