@@ -4,7 +4,8 @@ Nerfacto's constructor builds torchmetrics' LPIPS, whose AlexNet backbone loads 
 ImageNet weights from the torch hub cache or downloads them; offline and without the cache
 that raises and no Nerfacto can be built. Here the standard LPIPS is used whenever its
 weights can be had; otherwise an `UnavailableLPIPS` scores NaN and carries the reason.
-No other weights are ever substituted. Importing this module imports nerfstudio.
+No other weights are ever substituted (`benchmark.lpips_weights` puts the standard ones in the
+cache offline, checked). Importing this module imports nerfstudio.
 """
 
 from __future__ import annotations
@@ -39,7 +40,8 @@ def standard_lpips(**kwargs) -> torch.nn.Module:
         cache = Path(torch.hub.get_dir()) / "checkpoints"
         reason = " ".join(str(err).split()) or type(err).__name__
         return UnavailableLPIPS(
-            f"torchvision's ImageNet AlexNet weights are not in {cache} and could not be downloaded ({reason})"
+            f"torchvision's ImageNet AlexNet weights are not in {cache} and could not be downloaded ({reason}); "
+            "python3 -m benchmark.lpips_weights (or ./install.sh) puts checked standard weights there"
         )
 
 
