@@ -46,6 +46,12 @@ class LoopState:
     focal_from_sweep: bool = False
     """The initial focal came from the multi-view sweep (image pairs could not fix it): mapping keeps
     it fixed, as the refiner drifts where the focal is weakly observed; the polish refines it."""
+    focal_source: str = ""
+    """Where the initial focal came from (`sfm.calibration.FocalStart.source`)."""
+    focal_uncertain: bool = False
+    """No two pieces of evidence agreed on the initial focal (`FocalStart.uncertain`)."""
+    focal_pass: int = 1
+    """1, or 2 for a second pass from the focal the first pass's tracks found (`reconstruct._second_start`)."""
     names: list[str] | None = None
     """The images' file names, in the run's order (None: a state saved before they were kept)."""
 
@@ -70,6 +76,9 @@ class LoopState:
                 "anchored",
                 "focal_per_diagonal",
                 "focal_from_sweep",
+                "focal_source",
+                "focal_uncertain",
+                "focal_pass",
                 "loop_done",
                 "names",
             )

@@ -15,12 +15,12 @@ from ace0_core.common.console import CONSOLE
 from ace0_core.common.device import check_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
 from ace0_core.common.geometry import Intrinsics
-from ace0_core.config import ComputeOptions, ReconstructionConfig, StartOptions
+from ace0_core.config import OPTION_GROUPS, ComputeOptions, ReconstructionConfig, StartOptions
 from ace0_core.io.files import prepare_output_folder
 from ace0_core.io.images import load_image_collection, with_cameras
 from ace0_core.io.poses import PosedFrame, read_poses, write_transforms
 from ace0_core.presets import PRESETS
-from ace0_core.reconstruct import run_reconstruction
+from ace0_core.reconstruct import require_reliable, run_reconstruction
 
 
 @dataclass
@@ -143,11 +143,12 @@ class Reconstruct:
     """Folder of images (jpg, png, bmp, tif), not searched recursively."""
     output: Path
     """Folder for transforms.json, poses.txt, scene_model.pt, point_cloud.ply, cameras.ply, reconstruction.png."""
-    engine: Annotated[ReconstructionConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=ReconstructionConfig)
-    start: Annotated[StartOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=StartOptions)
+    engine: Annotated[ReconstructionConfig, tyro.conf.arg(name="")] = field(default_factory=ReconstructionConfig)
+    start: Annotated[StartOptions, tyro.conf.arg(name="")] = field(default_factory=StartOptions)
 
     def main(self) -> None:
-        run_reconstruction(self.images, self.output, self.engine, **dataclasses.asdict(self.start.check()))
+        rec = run_reconstruction(self.images, self.output, self.engine, **dataclasses.asdict(self.start.check()))
+        require_reliable(rec, self.engine.allow_partial)
 
 
 Commands = Union[
@@ -160,7 +161,7 @@ Commands = Union[
 @exit_on_user_error
 def entrypoint() -> None:
     """Console entry point of `ace0`."""
-    tyro.cli(Commands).main()
+    tyro.cli(Commands, registry=OPTION_GROUPS).main()
 
 
 if __name__ == "__main__":

@@ -1,10 +1,18 @@
-"""The options of a reconstruction, declared once: `ace0 reconstruct` and `ns-process-data ace0` nest them."""
+"""The options of a reconstruction, declared once: `ace0 reconstruct` and `ns-process-data ace0` nest them.
+
+`ReconstructionConfig` is one flat dataclass made of two groups, which `--help` shows apart: the
+everyday options (`ReconstructionOptions`, beside the command's own) and the ablations and tuning
+knobs (`AdvancedOptions`, under "advanced options"). `OPTION_GROUPS` tells tyro to split it so.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Any, Literal, Optional
+
+import tyro
+from tyro.constructors import ConstructorRegistry, StructConstructorSpec, StructFieldSpec, StructTypeInfo
 
 from ace0_core.common.device import check_device, default_device
 from ace0_core.common.errors import Ace0Error
@@ -13,12 +21,17 @@ from ace0_core.scr.mapping import scaled_schedule
 from ace0_core.scr.precision import Precision, PrecisionChoice, resolve_precision
 
 
+def _default(words: str, metavar: Optional[str] = None) -> Any:
+    """`--help`'s "(default: ...)" in words, where the value would not say it (None) or depends on the machine."""
+    return tyro.conf.arg(help_behavior_hint=f"(default: {words})", metavar=metavar)
+
+
 @dataclass(frozen=True)
 class ComputeOptions:
     """Where the head runs and in which precision (every `ace0` command and `ns-process-data ace0`)."""
 
-    device: str = field(default_factory=default_device)
-    """Torch device, e.g. cuda, cuda:1 or cpu (default: cuda if available)."""
+    device: Annotated[str, _default("cuda if available, else cpu")] = field(default_factory=default_device)
+    """Torch device, e.g. cuda, cuda:1 or cpu."""
     precision: PrecisionChoice = "auto"
     """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
 
@@ -28,58 +41,75 @@ class ComputeOptions:
         return resolve_precision(self.precision, self.device)
 
 
+@tyro.conf.configure(tyro.conf.DisallowNone)
 @dataclass(frozen=True)
-class ReconstructionConfig(ComputeOptions):
-    """Settings of an ACE0 reconstruction (the options of `ace0 reconstruct` and `ns-process-data ace0`)."""
+class ReconstructionOptions(ComputeOptions):
+    """The options a user decides: device, preset, masks, camera, which images."""
 
-    preset: Optional[Literal["cpu", "paper"]] = None
-    """paper: the published schedules (for a GPU); cpu: 128-wide head, 25x shorter schedules (default without cuda)."""
-    focal: Optional[float] = None
-    """Initial focal length in pixels of the original images (default: self-calibrated from image pairs)."""
-    self_calibrate: bool = True
-    """Without --focal, estimate the initial focal from image pairs, or a multi-view sweep where they disagree."""
+    preset: Annotated[Optional[Literal["cpu", "paper"]], _default("paper with a cuda --device, else cpu")] = None
+    """paper: the published schedules (for a GPU); cpu: 128-wide head, 25x shorter schedules."""
+    masks: Annotated[Optional[Path], _default("none, every pixel is used", "DIR")] = None
+    """Folder of one mask per image, <image stem>.png, white = keep, black = ignore (e.g. the backdrop of a turntable): masked pixels take part in nothing."""
+    focal: Annotated[Optional[float], _default("self-calibrated from image pairs", "PX")] = None
+    """Initial focal length in pixels of the original images."""
     fixed_focal: bool = False
     """Keep the focal length fixed instead of refining it."""
-    max_images: Optional[int] = None
+    max_images: Annotated[Optional[int], _default("all")] = None
     """Use at most this many images, spread evenly over the sorted names."""
+    skip_corrupt: bool = False
+    """Leave out unreadable images with a warning instead of stopping."""
+    allow_partial: bool = False
+    """Exit with status 0 even where fewer than half of the images end reliably posed (the results are written either way)."""
+
+
+@tyro.conf.configure(tyro.conf.DisallowNone)
+@dataclass(frozen=True)
+class AdvancedOptions:
+    """Ablations and tuning knobs: the preset sets what matters; these are for studying the method."""
+
     seed: int = 0
     """Random seed; the same seed on the same machine gives the same result."""
+    self_calibrate: bool = True
+    """Without --focal, estimate the initial focal from image pairs, or a multi-view sweep where they disagree (--no-self-calibrate: 70% of the image diagonal)."""
     depth_prior: Literal["two-view", "constant"] = "two-view"
     """Seed depth: triangulated with the best-matching partner image, or a constant depth."""
     seed_choice: Literal["random", "connected"] = "random"
     """Seed images to try: random (the paper), or the best-connected images of the largest part of the keypoint-match view graph (not in the paper)."""
-    num_seeds: Optional[int] = None
-    """Seed images to try (default: the preset's, 3 for cpu, 5 for paper)."""
+    num_seeds: Annotated[Optional[int], _default("the preset's, 3 for cpu, 5 for paper")] = None
+    """Seed images to try."""
     short_side: int = 480
     """Images are resized so their shorter side has this many pixels for the network."""
     max_rounds: int = 50
     """Safety cap on mapping/registration rounds."""
     min_new_share: float = 0.0
     """Also end the loop after a round that registers fewer new images than this share of all images, e.g. 0.05: fewer rounds, the polish poses the rest, less accurate poses (not in the paper; 0: only the paper's rule, under 1% growth)."""
-    skip_corrupt: bool = False
-    """Leave out unreadable images with a warning instead of stopping."""
     schedule_scale: float = 1.0
     """Multiply every mapping iteration count (below 1: a quicker, rougher result)."""
-    refit_scale: Optional[float] = None
-    """The final refit's iterations relative to a round's (default: the preset's, 0.5 for cpu, 1 for paper)."""
-    refit_from_scratch: Optional[bool] = None
-    """Final refit with a new head or with the last round's head trained further (default: the preset's)."""
-    buffer_passes: Optional[int] = None
-    """Augmented passes per image in the training buffer (default: the preset's)."""
-    refine_poses: Optional[bool] = None
-    """Train ACE0's pose refiner with the head (default: only with --refine-only; it bends two-view-checked poses)."""
+    refit_scale: Annotated[Optional[float], _default("the preset's, 0.5 for cpu, 1 for paper")] = None
+    """The final refit's iterations relative to a round's."""
+    refit_from_scratch: Annotated[Optional[bool], _default("the preset's, no for cpu, yes for paper")] = None
+    """Final refit with a new head, or with the last round's head trained further."""
+    buffer_passes: Annotated[Optional[int], _default("the preset's, 10")] = None
+    """Augmented passes per image in the training buffer."""
+    refine_poses: Annotated[Optional[bool], _default("only with --refine-only")] = None
+    """Train ACE0's pose refiner with the head (it bends two-view-checked poses)."""
     two_view_check: bool = True
     """Turn a new registration to the two-view rotation to its nearest mapped image if they disagree (not in the paper)."""
     match_register: bool = False
     """Each round, pose the images the head cannot register from keypoint matches to mapped images, with the head's scene coordinates there (not in the paper)."""
     polish: bool = True
-    """After ACE0, bundle-adjust the poses and focal on SIFT keypoint tracks (not in the paper)."""
+    """After ACE0, bundle-adjust the poses, focal and a radial term on SIFT keypoint tracks, with COLMAP's bundle adjuster via pycolmap unless --polish-solver own (not in the paper)."""
     polish_register: bool = True
     """The polish also poses the images ACE0 left unregistered, by PnP on its tracks (not in the paper)."""
     polish_solver: Literal["colmap", "own"] = "colmap"
     """The polish's least-squares solver: colmap (COLMAP's sparse Ceres bundle adjuster, via pycolmap) or own (a dense Levenberg-Marquardt in numpy, whose steps cost the cube of the images)."""
     extend: bool = True
-    """Images still without a pose after the polish join by COLMAP's features, matching and incremental registration, continuing ACE0's model (not in the paper); a seed that registers no other image then stands as a two-view seed."""
+    """Images still without a pose after the polish join by COLMAP's SIFT features, matching and incremental registration (pycolmap), continuing ACE0's model (not in the paper); a seed that registers no other image then stands as a two-view seed."""
+
+
+@dataclass(frozen=True)
+class ReconstructionConfig(ReconstructionOptions, AdvancedOptions):
+    """Settings of an ACE0 reconstruction (the options of `ace0 reconstruct` and `ns-process-data ace0`)."""
 
     @property
     def preset_name(self) -> str:
@@ -95,11 +125,42 @@ class ReconstructionConfig(ComputeOptions):
         return engine if self.precision == "auto" else engine.with_precision(self.precision)
 
 
+OPTION_GROUPS = ConstructorRegistry()
+"""`tyro.cli(..., registry=OPTION_GROUPS)` shows a `ReconstructionConfig` field marked
+`tyro.conf.arg(name="")` as its everyday options among the command's own and its
+`AdvancedOptions` under "advanced options", with the flag names of the fields."""
+
+
+@OPTION_GROUPS.struct_rule
+def _everyday_and_advanced(info: StructTypeInfo) -> Optional[StructConstructorSpec]:
+    """A `ReconstructionConfig` as two nested groups, "options" (no prefix) and "advanced", its defaults split between them."""
+    if info.type is not ReconstructionConfig:
+        return None
+    default = info.default if isinstance(info.default, ReconstructionConfig) else ReconstructionConfig()
+
+    def part(group: type) -> Any:
+        return group(**{f.name: getattr(default, f.name) for f in fields(group)})
+
+    def join(options: ReconstructionOptions, advanced: AdvancedOptions) -> ReconstructionConfig:
+        return ReconstructionConfig(**{f.name: getattr(g, f.name) for g in (options, advanced) for f in fields(g)})
+
+    return StructConstructorSpec(
+        instantiate=join,
+        fields=(
+            StructFieldSpec(
+                "options", Annotated[ReconstructionOptions, tyro.conf.arg(name="")], part(ReconstructionOptions)
+            ),
+            StructFieldSpec("advanced", Annotated[AdvancedOptions, tyro.conf.OmitArgPrefixes], part(AdvancedOptions)),
+        ),
+    )
+
+
+@tyro.conf.configure(tyro.conf.DisallowNone)
 @dataclass(frozen=True)
 class StartOptions:
     """How a run starts: from scratch, from given poses, or where a killed run stopped."""
 
-    init_from: Optional[Path] = None
+    init_from: Annotated[Optional[Path], _default("none, start from the images alone")] = None
     """Register onto given poses (COLMAP sparse model folder or transforms.json), kept as given with their cameras."""
     refine_only: bool = False
     """With --init-from: refine the given poses and focal instead of keeping them; add no other images."""

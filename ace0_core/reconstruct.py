@@ -35,11 +35,19 @@ from ace0_core.common.errors import Ace0Error
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics
 from ace0_core.config import ReconstructionConfig
+from ace0_core.diagnosis import (
+    FOCAL_REJECTED,
+    camera_motion,
+    failure_lines,
+    failure_reason,
+    focal_rejected,
+    still_cameras,
+)
 from ace0_core.io.files import prepare_output_folder
-from ace0_core.io.images import ImageCollection, load_image_collection, with_cameras
+from ace0_core.io.images import ImageCollection, exif_focal, load_image_collection, with_cameras
 from ace0_core.io.outputs import write_reconstruction
 from ace0_core.io.poses import read_poses
-from ace0_core.io.result import Reconstruction
+from ace0_core.io.result import STATS_FILE, Reconstruction
 from ace0_core.presets import EnginePreset
 from ace0_core.scr.buffer import TrainingBufferCache
 from ace0_core.scr.head import seeded_head
@@ -49,7 +57,7 @@ from ace0_core.scr.refiners import FocalRefiner
 from ace0_core.scr.registration import RegistrationResult, register_images
 from ace0_core.scr.relocalizer import SceneModel, mapping_prior_depth
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
-from ace0_core.sfm.calibration import self_calibrate
+from ace0_core.sfm.calibration import FocalStart, choose_start, self_calibrate
 from ace0_core.sfm.colmap_extend import ExtendConfig, extend_reconstruction
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from ace0_core.sfm.polish import PolishConfig, polish_poses
@@ -96,6 +104,15 @@ class _Run:
     radial: float = 0.0
     """The shared camera's radial distortion term (`sfm.triangulation.radial_distort`), as the polish and
     the extension refined it; the poses are adjusted with it, the exported cameras are pinhole."""
+    given_radial: float = 0.0
+    """The radial term the given cameras (--init-from) came with: where every pass starts from."""
+    tracks_focal_scale: float = 1.0
+    """The factor the polish's tracks would move the loop's focal by, at a lower error (1: not refined)."""
+    focal_kept: bool = True
+    """The polish kept the loop's focal (it did not take the tracks' focal)."""
+    unconfirmed: np.ndarray | None = None
+    """(N,) bool: posed images the extension found contradicted by their pairs' two-view geometry and
+    could not pose anew (None: the extension did not run)."""
 
     def timed(self, stage: str, start: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
@@ -124,10 +141,79 @@ def run_reconstruction(
     overwrite: bool = False,
     depth_prior: DepthPrior | None = None,
 ) -> Reconstruction:
-    """Pose the images with ACE0 and write the results into `output` (see `io.outputs.write_reconstruction`)."""
+    """Pose the images with ACE0 and write the results into `output` (see `io.outputs.write_reconstruction`).
+
+    Where the polish's tracks reject the focal the loop ran with (`_second_start`), the loop runs once
+    more from the tracks' focal, and the pass the checks trust more is written (`_better`)."""
     start = time.perf_counter()
     run = _start(images, output, config, init_from, refine_only, overwrite, resume)
     state, buffers = _start_or_resume(run, resume, depth_prior)
+    final = _pass(run, state, buffers)
+    corrected = _second_start(run, final)
+    if corrected is not None:
+        CONSOLE.print(
+            f"[yellow]second pass[/yellow]: the SIFT tracks would move the focal x{final.tracks_focal_scale:.2f}; "
+            f"the loop starts again from {corrected.per_diagonal * _working_diagonal(run):.1f} px"
+        )
+        first = final
+        run.collection, run.encoded = _calibrated(run.collection, run.encoded, corrected.per_diagonal)
+        try:
+            second = _pass(run, *_seed(run, corrected, depth_prior, focal_pass=2))
+        except Ace0Error as err:
+            CONSOLE.print(f"second pass: {err}; the first pass stands")
+            second = None
+        final = first if second is None else _better(first, second)
+        final.first_pass = first.summary() if final is second else None
+        if final is first:
+            if second is not None:
+                CONSOLE.print("second pass: its own tracks reject its focal too and it posed fewer; the first stands")
+            run.collection, run.encoded = first.collection, first.encoded
+        for name in ("extra_points", "camera_adjusted", "radial", "tracks_focal_scale", "focal_kept", "unconfirmed"):
+            setattr(run, name, getattr(final, name))
+    return _export(run, final, start)
+
+
+@dataclass
+class _Pass:
+    """One run of the loop, the polish and the extension, with what the export needs of it."""
+
+    state: LoopState
+    head: object
+    head_poses: np.ndarray
+    """ACE0's own poses, before the polish: the head's point cloud and relocalizer use them."""
+    head_focal_scale: float
+    focal_scale: float
+    reliable: np.ndarray
+    cloud_images: np.ndarray
+    collection: ImageCollection
+    encoded: EncodedImages
+    extra_points: tuple[np.ndarray, np.ndarray] | None
+    camera_adjusted: bool
+    radial: float
+    tracks_focal_scale: float
+    focal_kept: bool
+    unconfirmed: np.ndarray | None
+    first_pass: dict | None = None
+    """The first pass, where this is the second (`summary`)."""
+
+    def tracks_reject(self) -> bool:
+        return max(self.tracks_focal_scale, 1 / self.tracks_focal_scale) > FOCAL_REJECTED
+
+    def summary(self) -> dict:
+        k = self.collection.intrinsics(0).with_focal_scale(self.focal_scale)
+        return {
+            "focal_source": self.state.focal_source,
+            "focal": k.fx,
+            "registered": int(self.state.registered.sum()),
+            "reliable": int(self.reliable.sum()),
+            "tracks_focal_scale": self.tracks_focal_scale,
+        }
+
+
+def _pass(run: _Run, state: LoopState, buffers: TrainingBufferCache) -> _Pass:
+    """Grow, refit, polish and extend from a seeded (or resumed) state."""
+    run.extra_points, run.camera_adjusted, run.radial = None, False, run.given_radial
+    run.tracks_focal_scale, run.focal_kept, run.unconfirmed = 1.0, True, None
     focal = FocalRefiner(state.focal_alpha)
     mapping, refine_focal, refine_in_mapping = _mapping_settings(run, state)
     _grow(run, state, buffers, focal, mapping, refine_in_mapping)
@@ -140,7 +226,58 @@ def run_reconstruction(
         focal_scale, reliable = _polish(run, state, head_focal_scale, refine_focal, reliable)
     if run.config.extend and not run.refine_only and not state.registered.all():
         focal_scale, reliable = _extend(run, state, focal_scale, refine_focal, reliable)
-    return _export(run, state, head, head_poses, head_focal_scale, focal_scale, reliable, cloud_images, start)
+    return _Pass(
+        state,
+        head,
+        head_poses,
+        head_focal_scale,
+        focal_scale,
+        reliable,
+        cloud_images,
+        run.collection,
+        run.encoded,
+        run.extra_points,
+        run.camera_adjusted,
+        run.radial,
+        run.tracks_focal_scale,
+        run.focal_kept,
+        run.unconfirmed,
+    )
+
+
+def _working_diagonal(run: _Run) -> float:
+    k = run.encoded.intrinsics(0)
+    return float(np.hypot(k.width, k.height))
+
+
+def _second_start(run: _Run, done: _Pass) -> FocalStart | None:
+    """The focal of a second pass where the first pass's tracks reject its focal: beyond
+    `SECOND_PASS_CHANGE` (`SECOND_PASS_CHANGE_UNSURE` from an uncertain start); None where the focal
+    was given (--focal, --init-from, --fixed-focal) or this already is the second pass."""
+    state, config = done.state, run.config
+    if state.focal_pass > 1 or run.init_frames or config.fixed_focal or config.focal is not None:
+        return None
+    limit = SECOND_PASS_CHANGE_UNSURE if state.focal_uncertain else SECOND_PASS_CHANGE
+    if max(done.tracks_focal_scale, 1 / done.tracks_focal_scale) <= limit:
+        return None
+    if still_cameras(_loop_motion(done, _cloud(run, done)[0]), False) is not None:
+        return None  # cameras without a baseline observe no focal: the check says what is wrong
+    k = run.encoded.intrinsics(0)
+    focal = k.fx * done.head_focal_scale * done.tracks_focal_scale
+    return FocalStart(focal / _working_diagonal(run), f"the first pass's polish (x{done.tracks_focal_scale:.2f})")
+
+
+SECOND_PASS_CHANGE = 1.5
+"""A second pass follows where the first pass's tracks would move its focal by more than this factor ..."""
+SECOND_PASS_CHANGE_UNSURE = 1.2
+"""... or by more than this where no two pieces of evidence agreed on the first pass's start."""
+
+
+def _better(first: _Pass, second: _Pass) -> _Pass:
+    """The second pass, unless its own tracks reject its focal too and it posed fewer images reliably."""
+    if second.tracks_reject() and first.reliable.sum() > second.reliable.sum():
+        return first
+    return second
 
 
 def _start(images, output, config: ReconstructionConfig, init_from, refine_only, overwrite, resume) -> _Run:
@@ -161,7 +298,7 @@ def _start(images, output, config: ReconstructionConfig, init_from, refine_only,
     )
     run = _Run(config, output, collection, encoded, matcher, sift, check, match, init_frames, refine_only, engine)
     if init_frames:  # the given cameras' radial distortion, where they have one: the polish starts from it
-        run.radial = float(np.median([frame.radial for frame in init_frames]))
+        run.given_radial = float(np.median([frame.radial for frame in init_frames]))
     return run
 
 
@@ -179,10 +316,19 @@ def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) ->
         state = _state_from_poses(run.collection, run.init_frames, config, run.refine_only)
         state.names = list(run.collection.names)
         return state, TrainingBufferCache(run.encoded, run.engine.buffer, config.seed)
+    focal_start = _calibrate(run)
+    run.collection, run.encoded = _calibrated(run.collection, run.encoded, focal_start.per_diagonal)
+    return _seed(run, focal_start, depth_prior)
+
+
+def _seed(
+    run: _Run, focal_start: FocalStart, depth_prior: DepthPrior | None, focal_pass: int = 1
+) -> tuple[LoopState, TrainingBufferCache]:
+    """A new reconstruction from the best seed image, at the collection's focal (from `focal_start`);
+    any saved state of an earlier start is removed."""
+    config = run.config
     if (run.output / STATE_DIR).exists():
         shutil.rmtree(run.output / STATE_DIR)
-    ratio, from_sweep = _calibrate(run)
-    run.collection, run.encoded = _calibrated(run.collection, run.encoded, ratio)
     prior = depth_prior or (
         TwoViewPrior(matcher=run.matcher) if config.depth_prior == "two-view" else DEPTH_PRIORS[config.depth_prior]()
     )
@@ -198,7 +344,9 @@ def _start_or_resume(run: _Run, resume: bool, depth_prior: DepthPrior | None) ->
         )
     state = seed_reconstruction(run.encoded, config, prior, buffers, run.check, candidates)
     run.timed("seed", start)
-    state.focal_per_diagonal, state.focal_from_sweep = ratio, from_sweep
+    state.focal_per_diagonal, state.focal_from_sweep = focal_start.per_diagonal, focal_start.from_sweep
+    state.focal_source, state.focal_uncertain = focal_start.source, focal_start.uncertain
+    state.focal_pass = focal_pass
     state.names = list(run.collection.names)
     state.save(run.output)
     return state, buffers
@@ -227,28 +375,51 @@ def _check_same_images(state: LoopState, names: Sequence[str], output: Path) -> 
     )
 
 
-def _calibrate(run: _Run) -> tuple[float | None, bool]:
-    """The initial focal over the image diagonal (None: --focal or the default guess), and whether
-    it came from the multi-view sweep."""
-    if not run.config.self_calibrate or run.config.focal is not None:
-        return None, False
-    start = time.perf_counter()
-    estimate = self_calibrate(run.encoded, run.matcher, track_matcher=run.sift)
+def _calibrate(run: _Run) -> FocalStart:
+    """The loop's initial focal: --focal, else the images' EXIF, else self-calibration (`choose_start`)."""
+    config, collection = run.config, run.collection
     k = run.encoded.intrinsics(0)
-    CONSOLE.print(estimate.describe(float(np.hypot(k.width, k.height)), k.fx))
-    run.timed("calibrate", start)
-    ratio = estimate.focal_per_diagonal
-    return ratio, ratio is not None and estimate.multiview is not None
+    diagonal = float(np.hypot(k.width, k.height))
+    if config.focal is not None:
+        start = FocalStart(None, "--focal")
+    elif (exif := _exif_start(collection)) is not None:
+        start = exif
+    elif not config.self_calibrate:
+        start = FocalStart(None, "default guess (70% of the diagonal)", uncertain=True)
+    else:
+        begin = time.perf_counter()
+        estimate = self_calibrate(run.encoded, run.matcher, track_matcher=run.sift)
+        start = choose_start(estimate, k.width, k.height)
+        CONSOLE.print(estimate.describe(start, diagonal))
+        run.timed("calibrate", begin)
+        return start
+    focal = k.fx if start.per_diagonal is None else start.per_diagonal * diagonal
+    CONSOLE.print(f"focal: {focal:.1f} px (at the working resolution) from {start.source}")
+    return start
+
+
+def _exif_start(collection: ImageCollection) -> FocalStart | None:
+    """The EXIF focal, where at least half of the images carry one: their median over the diagonal."""
+    found = [
+        (focal / float(np.hypot(*size)))
+        for path, size in zip(collection.paths, collection.sizes)
+        if (focal := exif_focal(path)) is not None
+    ]
+    if len(found) < max(1, len(collection) / 2):
+        return None
+    return FocalStart(float(np.median(found)), f"EXIF ({len(found)} of {len(collection)} images)")
 
 
 def _mapping_settings(run: _Run, state: LoopState) -> tuple[MappingConfig, bool, bool]:
     """The rounds' mapping config, whether the focal is refined at all, and whether during mapping."""
     # Anchored (given) poses come with their intrinsics: both stay as given.
     refine_focal = not run.config.fixed_focal and not state.anchored.any()
-    # A focal only the multi-view sweep could fix is weakly observed and the mapping refiner drifts
-    # with it, so only the polish refines it.
-    refine_in_mapping = refine_focal and not state.focal_from_sweep
-    if refine_focal and state.focal_from_sweep:
+    # A focal only the multi-view sweep could fix, or one no two pieces of evidence agree on, is weakly
+    # observed: the mapping refiner drifts with it (round after round, in one direction: a poorly fit
+    # head's errors shrink with the focal), so only the polish refines it, on SIFT tracks.
+    weak = state.focal_from_sweep or state.focal_uncertain
+    refine_in_mapping = refine_focal and not weak
+    if refine_focal and weak:
         CONSOLE.print("focal: kept during mapping (image pairs could not fix it); the polish refines it on SIFT tracks")
     refine_poses = run.refine_only if run.config.refine_poses is None else run.config.refine_poses
     mapping = replace(run.engine.mapping, refine_poses=refine_poses and run.engine.mapping.refine_poses)
@@ -433,6 +604,8 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     )
     run.radial = polished.radial
     run.camera_adjusted = bool(polished.polished.any())
+    run.tracks_focal_scale = polished.tracks_focal_scale
+    run.focal_kept = abs(np.log(polished.focal_scale / focal_scale)) < 0.01
     run.timed("polish", start)
     return polished.focal_scale, reliable | joined
 
@@ -461,6 +634,7 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         keep_posed=anchored,
         config=config,
         radial=run.radial,
+        masks=collection.masks,
     )
     CONSOLE.print(extended.message)
     joined = extended.joined
@@ -480,6 +654,7 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         )
     )
     run.radial = extended.radial
+    run.unconfirmed = extended.unconfirmed & ~extended.reposed
     run.timed("extend", start)
     if joined.any():
         run.extra_points = (extended.points, extended.colors)
@@ -507,31 +682,19 @@ def _extension_pairs(images: EncodedImages, registered: np.ndarray, count: int =
     return sorted(pairs)
 
 
-def _export(
-    run: _Run,
-    state: LoopState,
-    head,
-    head_poses,
-    head_focal_scale: float,
-    focal_scale: float,
-    reliable: np.ndarray,
-    cloud_images: np.ndarray,
-    start: float,
-) -> Reconstruction:
-    """Write the reconstruction's folder; the point cloud comes from the head at ACE0's own poses."""
+def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
+    """Check the reconstruction, write its folder; the point cloud comes from the head at ACE0's own poses."""
     config, engine, collection, n = run.config, run.engine, run.collection, len(run.collection)
+    state, reliable = final.state, final.reliable.copy()
     parts = _report_parts(run, state) if (~state.registered).sum() >= 2 and not run.init_frames else []
     export_start = time.perf_counter()
-    points, colors = scene_point_cloud(
-        head, run.encoded, cloud_images, head_poses, head_focal_scale, min_texture=engine.registration.min_cell_texture
-    )
-    if run.extra_points is not None:  # the part of the scene only the extension's images see
-        points, colors = np.concatenate([points, run.extra_points[0]]), np.concatenate([colors, run.extra_points[1]])
+    points, colors = _cloud(run, final)
+    checks, flagged = _check(run, final, reliable, points, parts)
     rec = Reconstruction(
         names=collection.names,
         paths=list(collection.paths),
         poses=state.poses,
-        intrinsics=[collection.intrinsics(i).with_focal_scale(focal_scale) for i in range(n)],
+        intrinsics=[collection.intrinsics(i).with_focal_scale(final.focal_scale) for i in range(n)],
         confidence=state.inliers.astype(float),
         registered=state.registered.copy(),
         reliable=reliable,
@@ -540,9 +703,15 @@ def _export(
         colors=colors,
         rounds=[stats_to_dict(s) for s in state.stats],
         radial=run.radial,
+        focal_source=state.focal_source,
+        checks=checks,
+        failures=_failures(run, state, reliable, flagged, parts),
+        stage_posed=_stage_posed(state),
     )
-    k = run.encoded.intrinsics(0).with_focal_scale(head_focal_scale)
-    SceneModel(head, run.encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(run.output)
+    k = run.encoded.intrinsics(0).with_focal_scale(final.head_focal_scale)
+    SceneModel(final.head, run.encoded.encoder.name, config.short_side, k.fy / k.height, engine.registration).save(
+        run.output
+    )
     run.timed("export", export_start)
     run.seconds["total"] = time.perf_counter() - start
     # After the timings, so that stats.json has the export and the total too.
@@ -555,17 +724,133 @@ def _export(
         cpu_kernels(),
     )
     rec.run = dataclasses.asdict(info)
+    if final.first_pass is not None:
+        rec.run["first_pass"] = final.first_pass
     rec.parts = [[collection.names[i] for i in part] for part in parts]
     write_reconstruction(rec, run.output)
     run.encoded.cache.close()
+    _summarize(run, rec)
+    return rec
+
+
+def _cloud(run: _Run, done: _Pass) -> tuple[np.ndarray, np.ndarray]:
+    """The point cloud (P, 3) and colours (P, 3) uint8 of a pass: its head's scene coordinates at ACE0's
+    own poses, and the points only the extension's images see."""
+    points, colors = scene_point_cloud(
+        done.head,
+        done.encoded,
+        done.cloud_images,
+        done.head_poses,
+        done.head_focal_scale,
+        min_texture=run.engine.registration.min_cell_texture,
+    )
+    if done.extra_points is not None:
+        points, colors = np.concatenate([points, done.extra_points[0]]), np.concatenate([colors, done.extra_points[1]])
+    return points, colors
+
+
+def _loop_motion(done: _Pass, points: np.ndarray):
+    """How the cameras ACE0's loop posed reliably move (`diagnosis.camera_motion`), at the loop's own
+    poses: an adjustment of cameras without a baseline has no well-defined focal to settle on."""
+    return camera_motion(done.head_poses[done.cloud_images], points)
+
+
+def _check(run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, parts) -> tuple[list[str], dict]:
+    """The whole-reconstruction checks (`diagnosis`): what they found, and the reason of every image
+    they take the reliable mark from (by index). `reliable` is updated in place."""
+    state, checks, flagged = final.state, [], {}
+    free = reliable & ~state.anchored
+    motion = _loop_motion(final, points) if free.sum() >= 3 else None
+    problem = still_cameras(motion, run.collection.masks is not None)
+    if problem is None and not state.anchored.any() and final.focal_kept:
+        problem = focal_rejected(final.tracks_focal_scale)
+    if problem is not None:
+        checks.append(problem)
+        flagged.update({int(i): problem.split(";")[0] for i in np.flatnonzero(free)})
+    if run.unconfirmed is not None and (contradicted := run.unconfirmed & free).any():
+        checks.append(
+            f"{int(contradicted.sum())} posed images are contradicted by their pairs' two-view geometry "
+            "(the extension could not pose them anew): they are not marked reliable"
+        )
+        flagged.update(
+            {int(i): "its pose contradicts its pairs' two-view geometry" for i in np.flatnonzero(contradicted)}
+        )
+    if parts:
+        checks.append(
+            f"the collection falls apart: {sum(map(len, parts))} images in {len(parts)} other part(s) share no "
+            "verified matches with the reconstruction; reconstruct each part's images on their own"
+        )
+    reliable[list(flagged)] = False
+    for check in checks:
+        if not check.startswith("the collection falls apart"):  # `_report_parts` said it, with the names
+            CONSOLE.print(f"[yellow]check[/yellow]: {check}")
+    return checks, flagged
+
+
+def _failures(run: _Run, state: LoopState, reliable: np.ndarray, flagged: dict, parts) -> dict[str, str]:
+    """One line for every image not reliably posed: why (`diagnosis.failure_reason`)."""
+    failed = np.flatnonzero(~reliable)
+    if not len(failed):
+        return {}
+    part_size = {int(i): len(part) for part in parts for i in part}
+    keypoints = np.array([len(run.matcher.points(run.encoded, i)) for i in range(len(run.collection))])
+    graph = run.view_graph(involving=~reliable)
+    overlaps = np.zeros(len(reliable), bool)
+    for i, j in graph.edges:
+        overlaps[i] |= bool(reliable[j])
+        overlaps[j] |= bool(reliable[i])
+    names, registration = run.collection.names, run.engine.registration
+    return {
+        names[i]: flagged.get(int(i))
+        or failure_reason(
+            int(keypoints[i]),
+            float(np.median(keypoints)),
+            bool(state.registered[i]),
+            part_size.get(int(i), 0),
+            bool(overlaps[i]),
+            float(state.inliers[i]),
+            registration.thresholds(int(run.encoded.cell_mask(i).sum())),
+        )
+        for i in failed
+    }
+
+
+def _stage_posed(state: LoopState) -> dict[str, int]:
+    """How many images ACE0's loop (the seed, the rounds and the refit), the polish and the extension posed."""
+    joined = state.joined_round[state.registered]
+    loop = int(((joined >= 0) & (joined <= state.round + 1)).sum())
+    return {
+        "loop": loop,
+        "polish": int((joined == state.round + 2).sum()),
+        "extension": int((joined == state.round + 3).sum()),
+    }
+
+
+def _summarize(run: _Run, rec: Reconstruction) -> None:
+    """The run's last lines: what it posed, by which stage, and why the others failed."""
+    n = len(rec)
     stages = ", ".join(f"{name} {s:.0f} s" for name, s in run.seconds.items() if name != "total")
+    posed = rec.stage_posed
     CONSOLE.print(
-        f"ACE0: {int(rec.registered.sum())}/{n} registered, {int(reliable.sum())} reliable, "
-        f"focal {rec.intrinsics[0].fx:.1f} px"
+        f"ACE0: {int(rec.registered.sum())}/{n} registered (the loop {posed['loop']}, the polish {posed['polish']}, "
+        f"the extension {posed['extension']}), {int(rec.reliable.sum())} reliable, focal {rec.intrinsics[0].fx:.1f} px "
+        f"(started from {rec.focal_source or 'the given cameras'})"
         + (f", radial distortion k1 {rec.radial:+.4f}" if rec.radial else "")
         + f", {run.seconds['total']:.0f} s ({stages}); results in {run.output}"
     )
-    return rec
+    for line in failure_lines(rec.failures, str(run.output / STATS_FILE)):
+        CONSOLE.print(line, markup=False, highlight=False)
+
+
+def require_reliable(rec: Reconstruction, allow_partial: bool) -> None:
+    """Stop with an error (non-zero exit status) where fewer than half of the images are reliably
+    posed, unless `allow_partial`; the results are written either way."""
+    if allow_partial or 2 * int(rec.reliable.sum()) >= len(rec):
+        return
+    raise Ace0Error(
+        f"only {int(rec.reliable.sum())} of {len(rec)} images are reliably posed (stats.json: checks, failures; the "
+        "results are written): see the checks above, or pass --allow-partial to keep a partial result with exit status 0"
+    )
 
 
 def _report_parts(run: _Run, state: LoopState) -> list[np.ndarray]:
@@ -586,14 +871,10 @@ def _report_parts(run: _Run, state: LoopState) -> list[np.ndarray]:
 
 def _collection(images, config: ReconstructionConfig, init_frames) -> ImageCollection:
     collection = load_image_collection(
-        images, short_side=config.short_side, focal=config.focal, skip_corrupt=config.skip_corrupt
+        images, short_side=config.short_side, focal=config.focal, skip_corrupt=config.skip_corrupt, masks=config.masks
     )
     if config.max_images is not None and len(collection) > config.max_images:
-        keep = np.linspace(0, len(collection) - 1, config.max_images).round().astype(int)
-        # A subset of the scanned collection: no second decode of every image.
-        collection = dataclasses.replace(
-            collection, paths=tuple(collection.paths[i] for i in keep), sizes=tuple(collection.sizes[i] for i in keep)
-        )
+        collection = collection.subset(np.linspace(0, len(collection) - 1, config.max_images).round().astype(int))
     if init_frames:
         collection = with_cameras(collection, _init_cameras(collection, init_frames, config.focal))
     return collection
@@ -739,6 +1020,7 @@ def seed_reconstruction(
         state.head = result.head
         others = rng.permutation([i for i in range(n) if i not in seeded.indices])[:1000]
         state.registered[seeded.indices] = True  # the seed round's mapping set
+        state.joined_round[seeded.indices] = 0
         _register(result.head, images, state, config, 1.0, 0, np.r_[seeded.indices, others].astype(int), check)
         rate = state.registered[others].mean() if len(others) else 1.0
         # A seed model that registers no other image is no seed, unless the extension can grow its two views.

@@ -1,4 +1,4 @@
-"""`ns-process-data ace0`: pose images with ACE0 instead of COLMAP and write a nerfstudio dataset.
+"""`ns-process-data ace0`: pose images with ACE0 and write a nerfstudio dataset.
 
 nerfstudio has no plugin hook for process-data subcommands, so this module's `entrypoint` is
 a whole `ns-process-data`: nerfstudio's own subcommands (`images`, `video`, `polycam`, ...),
@@ -23,15 +23,17 @@ import numpy as np
 import tyro
 from nerfstudio.scripts import process_data as nerfstudio_process_data
 from nerfstudio.utils.rich_utils import CONSOLE as NERFSTUDIO_CONSOLE
+from rich.markup import escape
 from typing_extensions import Annotated
 
 from ace0_core.common.console import CONSOLE
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
-from ace0_core.config import ReconstructionConfig, StartOptions
-from ace0_core.io.images import list_images, load_image_collection
+from ace0_core.config import OPTION_GROUPS, ReconstructionConfig, StartOptions
+from ace0_core.diagnosis import failure_lines
+from ace0_core.io.images import list_images, load_image_collection, mask_files
 from ace0_core.io.poses import read_poses
-from ace0_core.io.result import POINT_CLOUD_FILE, Reconstruction
-from ace0_core.reconstruct import run_reconstruction
+from ace0_core.io.result import POINT_CLOUD_FILE, STATS_FILE, Reconstruction
+from ace0_core.reconstruct import require_reliable, run_reconstruction
 from ace0_nerfstudio.dataset import COLMAP_MODEL_FOLDER, training_frames, write_colmap_export, write_nerfstudio_dataset
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mts")
@@ -43,24 +45,30 @@ ENGINE_FOLDER = "ace0"
 VIDEO_FRAMES_FOLDER = "video_frames"
 """Frames extracted from a video, inside the output folder."""
 
+STAGE_NAMES = {"loop": "ACE0's loop", "polish": "the polish", "extension": "COLMAP's extension"}
+"""How the summary names the stages of `Reconstruction.stage_posed`."""
+
 
 @dataclass
 class ProcessAce0:
-    """Pose images with ACE0 (learning-based structure-from-motion, no COLMAP) into a nerfstudio dataset.
+    """Pose images with ACE0 (learning-based structure-from-motion) into a nerfstudio dataset.
 
     1. Extracts frames if --data is a video.
-    2. Reconstructs the scene: poses, focal length and a point cloud, in OUTPUT_DIR/ace0.
-    3. Writes transforms.json, images/ with downscaled copies and the point cloud link in OUTPUT_DIR.
+    2. Reconstructs the scene, poses, focal length and a point cloud, in OUTPUT_DIR/ace0: ACE0's
+       loop (PyTorch), then COLMAP's parts through pycolmap: its bundle adjuster in the polish,
+       and its SIFT features, matching and incremental registration for the images still left out.
+    3. Writes transforms.json, images/ with downscaled copies (and masks/ with --masks) and the
+       point cloud link in OUTPUT_DIR.
     """
 
     data: Path
     """Folder of images (not searched recursively), or a video file to extract frames from at --fps."""
     output_dir: Path
     """New or empty folder for the dataset; train on it with `ns-train nerfacto --data OUTPUT_DIR`."""
-    engine: Annotated[ReconstructionConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=ReconstructionConfig)
-    start: Annotated[StartOptions, tyro.conf.OmitArgPrefixes] = field(default_factory=StartOptions)
+    engine: Annotated[ReconstructionConfig, tyro.conf.arg(name="")] = field(default_factory=ReconstructionConfig)
+    start: Annotated[StartOptions, tyro.conf.arg(name="")] = field(default_factory=StartOptions)
     num_downscales: int = 3
-    """Number of halved copies of the images: 3 writes images_2, images_4 and images_8."""
+    """Number of halved copies of the images (and masks): 3 writes images_2, images_4 and images_8."""
     keep_unreliable: bool = False
     """Also train on registered frames below the reliable confidence (left out by default)."""
     colmap_export: bool = False
@@ -99,10 +107,12 @@ class ProcessAce0:
             num_downscales=self.num_downscales,
             keep_unreliable=self.keep_unreliable,
             ply=ply if ply.is_file() else None,
+            masks=self.engine.masks,
         )
         if self.colmap_export:
             write_colmap_export(reconstruction, output_dir, keep_unreliable=self.keep_unreliable)
         self._print_summary(reconstruction, time.perf_counter() - start)
+        require_reliable(reconstruction, self.engine.allow_partial)
 
     def _check_inputs(self) -> tuple[bool, set[str] | None]:
         """Every check that needs no reconstruction, so that bad input fails at once.
@@ -134,6 +144,10 @@ class ProcessAce0:
             )
         if not is_video:
             list_images(self.data)
+        if self.engine.masks is not None:
+            # The folder only: the engine checks each image's mask before it writes anything, and
+            # a video's frames (frame_00001.jpg, ...) are not extracted yet.
+            mask_files(self.engine.masks, [])
         posed_names = (
             None if self.start.init_from is None else {frame.name for frame in read_poses(self.start.init_from)}
         )
@@ -148,26 +162,43 @@ class ProcessAce0:
         return is_video, posed_names
 
     def _print_summary(self, reconstruction: Reconstruction, seconds: float) -> None:
-        """nerfstudio's closing rule: what was posed, and where everything is."""
+        """nerfstudio's closing rule: what was posed, what went wrong, and where everything is."""
         frames = training_frames(reconstruction, self.keep_unreliable)
         focals = sorted({round(frame.intrinsics.fx, 1) for frame in frames})
         focal = f"{focals[0]} px" if len(focals) == 1 else f"{focals[0]} to {focals[-1]} px"
         out = self.output_dir
-        downscales = ", ".join(f"images_{2**level}" for level in range(1, self.num_downscales + 1))
+        levels = range(1, self.num_downscales + 1)
+        folders = ["images/", *(f"images_{2**level}" for level in levels)]
+        if self.engine.masks is not None:
+            folders += ["masks/", *(f"masks_{2**level}" for level in levels)]
         cpu_flag = "" if self.engine.device.startswith("cuda") else " --machine.device-type cpu"
 
         CONSOLE.rule("[bold green]:tada: ACE0 reconstruction done :tada:")
         CONSOLE.print(
-            f"registered {int(np.count_nonzero(reconstruction.registered))} of {len(reconstruction)} images, "
-            f"{int(np.count_nonzero(reconstruction.reliable))} reliable; {len(frames)} in the dataset; "
+            f"reliably posed {int(np.count_nonzero(reconstruction.reliable))} of {len(reconstruction)} images "
+            f"({int(np.count_nonzero(reconstruction.registered))} registered); {len(frames)} in the dataset; "
             f"focal {focal}; {f'{seconds:.0f} s' if seconds < 120 else f'{seconds / 60:.1f} min'}"
         )
-        CONSOLE.print(f"dataset:      {out / 'transforms.json'}, images/{', ' + downscales if downscales else ''}")
+        if reconstruction.stage_posed:
+            (first, count), *rest = reconstruction.stage_posed.items()
+            CONSOLE.print(
+                f"{STAGE_NAMES.get(first, first)} posed {count}"
+                + "".join(f", {STAGE_NAMES.get(stage, stage)} {count}" for stage, count in rest)
+            )
+        for check in reconstruction.checks:
+            CONSOLE.print(f"[yellow]warning:[/yellow] {escape(check)}")
+        self._print_failures(reconstruction.failures)
+        CONSOLE.print(f"dataset:      {out / 'transforms.json'}, {', '.join(folders)}")
         CONSOLE.print(f"ACE0 outputs: {out / ENGINE_FOLDER} (poses, scene model, point cloud, plot)")
         if self.colmap_export:
             CONSOLE.print(f"COLMAP model: {out / COLMAP_MODEL_FOLDER}")
         CONSOLE.print(f"train with:   ns-train nerfacto --data {out}{cpu_flag}")
         CONSOLE.rule()
+
+    def _print_failures(self, failures: dict[str, str]) -> None:
+        """Why images are not reliably posed: the engine's table (`diagnosis.failure_lines`)."""
+        for line in failure_lines(failures, str(self.output_dir / ENGINE_FOLDER / STATS_FILE)):
+            CONSOLE.print(escape(line))
 
 
 def extract_video_frames(video: Path, folder: Path, fps: float) -> list[Path]:
@@ -231,7 +262,7 @@ Commands = Union[
 def entrypoint() -> None:
     """`ns-process-data` and `ns-process-data-ace0`: nerfstudio's subcommands plus `ace0`."""
     tyro.extras.set_accent_color("bright_yellow")
-    command = tyro.cli(Commands)
+    command = tyro.cli(Commands, registry=OPTION_GROUPS)
     if isinstance(command, ProcessAce0):
         command.main()
         return

@@ -356,10 +356,16 @@ class Ace0Method:
     """Register images from keypoint matches to mapped images during the loop (`--match-register`)."""
     short_side: int | None = None
     """The network's working resolution (`ace0 reconstruct --short-side`; None: the engine's default)."""
+    masks: bool = False
+    """Use the scene's masks/ folder (`ace0 reconstruct --masks`)."""
+    extend: bool = True
+    """Continue the model with COLMAP's incremental registration (`ace0 reconstruct --no-extend` when False)."""
 
     def settings(self) -> dict:
         extra = {"match_register": True} if self.match_register else {}  # earlier caches stay valid
         extra.update({"short_side": self.short_side} if self.short_side is not None else {})
+        extra.update({"masks": True} if self.masks else {})
+        extra.update({"extend": False} if not self.extend else {})
         return {"device": self.device, "depth_prior": self.depth_prior, "polish": self.polish, **extra}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
@@ -369,11 +375,16 @@ class Ace0Method:
 
         output = workdir / "reconstruction"
         resumed = (output / STATE_DIR).is_dir()
+        masks = scene.folder / "masks" if self.masks else None
+        if masks is not None and not masks.is_dir():
+            raise Ace0Error(f"{self.name}: scene {scene.name} has no masks/ folder: leave the method out for it")
         config = ReconstructionConfig(
             device=self.device,
             depth_prior=self.depth_prior,
             polish=self.polish,
             match_register=self.match_register,
+            masks=masks,
+            extend=self.extend,
             **({"short_side": self.short_side} if self.short_side is not None else {}),
         )
         rec = run_reconstruction(scene.images, output, config, resume=True)
@@ -390,6 +401,14 @@ def reconstruction_result(name: str, rec, details: dict) -> MethodResult:
         intrinsics={rec.names[i]: rec.intrinsics[i] for i in posed},
         reliable={rec.names[i]: bool(rec.reliable[i]) for i in posed},
         confidence={rec.names[i]: float(rec.confidence[i]) for i in posed},
-        details={"reliable": int(rec.reliable.sum()), "rounds": len(rec.rounds), **details},
+        details={
+            "reliable": int(rec.reliable.sum()),
+            "rounds": len(rec.rounds),
+            "stage_posed": rec.stage_posed,
+            "focal_source": rec.focal_source,
+            "checks": rec.checks,
+            "stage_seconds": {k: v for k, v in rec.run.get("seconds", {}).items() if k != "total"},
+            **details,
+        },
         radial=rec.radial,
     )

@@ -14,6 +14,8 @@ METHODS: dict[str, Callable[[str], Method]] = {
     "ace0-no-polish": lambda device: Ace0Method(device, "ace0-no-polish", polish=False),
     "ace0-match-register": lambda device: Ace0Method(device, "ace0-match-register", match_register=True),
     "ace0-short-side-240": lambda device: Ace0Method(device, "ace0-short-side-240", short_side=240),
+    "ace0-masks": lambda device: Ace0Method(device, "ace0-masks", masks=True),
+    "ace0-loop": lambda device: Ace0Method(device, "ace0-loop", polish=False, extend=False),
     "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
     "colmap": lambda device: ColmapMethod("colmap", fast=False),
     "colmap-fast": lambda device: ColmapMethod("colmap-fast", fast=True),

@@ -224,6 +224,7 @@ def results_markdown(results: dict) -> str:
         )
 
     lines += agreement_markdown(results)
+    lines += stages_markdown(results)
 
     nerf_rows = []
     for name, _, method, entry in _entries(results):
@@ -281,6 +282,43 @@ def results_markdown(results: dict) -> str:
     if failures:
         lines += ["", "## Failures", "", *failures]
     return "\n".join(lines) + "\n"
+
+
+def stages_markdown(results: dict) -> list[str]:
+    """What each of ACE0's stages posed, where its focal started, what its checks found, and its
+    seconds per stage (`benchmark.methods.reconstruction_result`'s details)."""
+    rows, checks = [], []
+    for name, _, method, entry in _entries(results):
+        details = entry.get("details") or {}
+        if "stage_posed" not in details:
+            continue
+        posed = details["stage_posed"]
+        seconds = ", ".join(f"{stage} {s:.0f}" for stage, s in details.get("stage_seconds", {}).items())
+        rows.append(
+            [
+                name,
+                method,
+                *(str(posed.get(stage, 0)) for stage in ("loop", "polish", "extension")),
+                str(entry.get("num_reliable", "–")),
+                details.get("focal_source") or "–",
+                seconds or "–",
+            ]
+        )
+        checks += [f"- {name} / {method}: {check}" for check in details.get("checks", [])]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "## ACE0's stages",
+        "",
+        "Images posed by ACE0's loop (seed, rounds and refit), by the polish (PnP on its SIFT tracks) and by the "
+        "extension (COLMAP's incremental registration); where the loop's focal started; seconds per stage.",
+        "",
+    ]
+    lines += _table(["Scene", "Method", "Loop", "Polish", "Extension", "Reliable", "Focal from", "Seconds"], rows)
+    if checks:
+        lines += ["", "What the checks found:", "", *checks]
+    return lines
 
 
 def agreement_markdown(results: dict) -> list[str]:

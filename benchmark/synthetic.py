@@ -14,7 +14,11 @@ gives coordinates in this convention: a world point that projects to (x, y) is s
 (floor(x), floor(y)).
 
 A seed fixes the world (textures and boxes); the trajectory kind only chooses the cameras, so
-scenes of one seed with different trajectories share their world coordinates.
+scenes of one seed with different trajectories share their world coordinates. The turntable is
+the exception: an object of three boxes turns in front of a still camera in the room, and its
+reference poses are the camera's in the object's frame, where the camera orbits the object and
+the room turns. Each frame renders the object alone from the camera's pose in its frame and the
+room from the still camera, and keeps the nearer hit of each pixel's ray.
 """
 
 from __future__ import annotations
@@ -36,10 +40,12 @@ from ace0_core.common.geometry import Intrinsics, c2w_to_nerfstudio, default_foc
 ROOM = np.array([[-3.5, -2.8, 0.0], [3.5, 2.8, 2.8]])
 """The room's inner bounds (min, max) in metres, world z up."""
 
-TRAJECTORIES = ("orbit", "walk", "random")
+TRAJECTORIES = ("orbit", "walk", "random", "turntable")
 
-# 128 texels per metre is about one texel per pixel for a wall 2 m away at 320 x 240.
+# 128 texels per metre is about one texel per pixel for a wall 2 m away at 320 x 240; the
+# turntable's object, about 1.3 m from its camera, gets twice as many.
 _TEXELS_PER_METRE = 128.0
+_OBJECT_TEXELS_PER_METRE = 256.0
 # Mip levels keep far, oblique surfaces from aliasing (level l has 2^-l of the texels).
 _MIP_LEVELS = 5
 # The orbit's ellipse (semi-axes in x and y); central boxes stay well inside it and the corner
@@ -47,17 +53,35 @@ _MIP_LEVELS = 5
 _ELLIPSE = np.array([2.4, 1.8])
 _LIGHT = np.array([0.35, 0.5, 0.8]) / np.linalg.norm([0.35, 0.5, 0.8])
 
+# The turntable's object in its own frame (origin on its vertical axis, at mid-height): a base,
+# a tall block and a small block on it, so that it has depth and no symmetry. Its swept cylinder
+# (0.5 m around the axis) at TURNTABLE_CENTRE keeps clear of the camera, the near wall's box and
+# the central boxes (within 0.8 m of the room's centre) of every seed.
+_TURNTABLE_BOXES = np.array(
+    [
+        [[-0.40, -0.30, -0.40], [0.40, 0.30, 0.00]],
+        [[-0.30, -0.22, 0.00], [0.12, 0.18, 0.38]],
+        [[0.16, -0.05, 0.00], [0.40, 0.25, 0.22]],
+    ]
+)
+TURNTABLE_CENTRE = np.array([-1.5, 0.0, 1.0])
+"""Where the turntable's object turns in the room: its centre, on its vertical axis."""
+_TURNTABLE_EYE = np.array([-2.85, 0.0, 1.5])
+# Seen from above, the object's base is nearer and larger than its top: aiming a little below
+# its centre puts it in the middle of the frame.
+_TURNTABLE_TARGET = TURNTABLE_CENTRE - [0.0, 0.0, 0.14]
+
 
 @dataclass(frozen=True, eq=False)
 class SyntheticWorld:
-    """A textured room with boxes on its floor, rendered by analytic ray casting."""
+    """A textured room with boxes on its floor (or boxes alone), rendered by analytic ray casting."""
 
-    room: np.ndarray
-    """Inner bounds of the room, (2, 3): min and max corner."""
+    room: Optional[np.ndarray]
+    """Inner bounds of the room, (2, 3): min and max corner; None for boxes in empty space."""
     boxes: np.ndarray
-    """Boxes standing on the floor, (B, 2, 3): min and max corner of each."""
+    """Boxes (B, 2, 3), on the room's floor if there is one: min and max corner of each."""
     _face_id: np.ndarray = field(repr=False)
-    """(1 + B, 3, 2) face index of object (0 = room), normal axis, side (0 = min, 1 = max)."""
+    """(1 + B, 3, 2) face index of object (0 = room, -1 without one), normal axis, side (0 = min, 1 = max)."""
     _face_axes: np.ndarray = field(repr=False)
     """(F, 3) normal axis and the two tangent axes of each face."""
     _face_origin: np.ndarray = field(repr=False)
@@ -68,39 +92,47 @@ class SyntheticWorld:
     """(L, F) index of each texture's first texel in `_texels`."""
     _tex_size: np.ndarray = field(repr=False)
     """(L, F, 2) width and height of each texture."""
+    texels_per_metre: float = _TEXELS_PER_METRE
+    """Texture resolution of every face."""
 
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest hit of rays from one `origin` (3,) inside the room along `dirs` (P, 3).
 
-        Returns (t (P,), face (P,) int) with the hit point at origin + t * dirs.
+        Returns (t (P,), face (P,) int) with the hit point at origin + t * dirs; without a room,
+        t = inf and face = -1 where a ray meets no box.
         """
         safe = np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
         inv = 1.0 / safe
-        lows = np.concatenate([self.room[None, 0], self.boxes[:, 0]])  # (O, 3)
-        highs = np.concatenate([self.room[None, 1], self.boxes[:, 1]])
-        t_low = (lows[:, None, :] - origin) * inv  # (O, P, 3)
-        t_high = (highs[:, None, :] - origin) * inv
-        t_enter, t_exit = np.minimum(t_low, t_high), np.maximum(t_low, t_high)
         rows = np.arange(len(dirs))
         positive = (safe > 0).astype(np.int64)  # (P, 3): a ray moving + leaves through max sides
 
-        # From inside, a ray meets the room where it leaves the room's slab.
-        axis = t_exit[0].argmin(axis=1)
-        t = t_exit[0, rows, axis]
-        face = self._face_id[0, axis, positive[rows, axis]]
+        if self.room is None:
+            t, face = np.full(len(dirs), np.inf), np.full(len(dirs), -1)
+        else:
+            # From inside, a ray meets the room where it leaves the room's slab.
+            room_exit = np.maximum((self.room[0] - origin) * inv, (self.room[1] - origin) * inv)  # (P, 3)
+            axis = room_exit.argmin(axis=1)
+            t = room_exit[rows, axis]
+            face = self._face_id[0, axis, positive[rows, axis]]
 
-        near = t_enter[1:].max(axis=2)  # (B, P)
-        far = t_exit[1:].min(axis=2)
+        t_low = (self.boxes[:, None, 0] - origin) * inv  # (B, P, 3)
+        t_high = (self.boxes[:, None, 1] - origin) * inv
+        t_enter, t_exit = np.minimum(t_low, t_high), np.maximum(t_low, t_high)
+        near = t_enter.max(axis=2)  # (B, P)
+        far = t_exit.min(axis=2)
         near = np.where((near <= far) & (near > 0.0), near, np.inf)
         box = near.argmin(axis=0)
         t_box = near[box, rows]
-        box_axis = t_enter[1 + box, rows].argmax(axis=1)
+        box_axis = t_enter[box, rows].argmax(axis=1)
         box_face = self._face_id[1 + box, box_axis, 1 - positive[rows, box_axis]]
         closer = t_box < t
         return np.where(closer, t_box, t), np.where(closer, box_face, face)
 
     def render(self, c2w: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-        """Render one view: -> (image (H, W, 3) uint8 RGB, depth (H, W) float32, z in camera)."""
+        """Render one view: -> (image (H, W, 3) uint8 RGB, depth (H, W) float32, z in camera).
+
+        Without a room, pixels that see no box are black with depth inf.
+        """
         c2w = np.asarray(c2w, dtype=np.float64)
         w, h = intrinsics.width, intrinsics.height
         xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
@@ -108,21 +140,28 @@ class SyntheticWorld:
         dirs = rays @ c2w[:3, :3].T
         origin = c2w[:3, 3]
         t, face = self.cast(origin, dirs)  # t is the camera z, as the rays have z = 1
+        hit = face >= 0
+        colour = np.zeros((len(t), 3))
+        colour[hit] = self._shade(origin, dirs[hit], t[hit], face[hit], intrinsics)
+        image = np.clip(np.rint(colour * 255.0), 0, 255).astype(np.uint8).reshape(h, w, 3)
+        return image, t.astype(np.float32).reshape(h, w)
+
+    def _shade(
+        self, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, face: np.ndarray, intrinsics: Intrinsics
+    ) -> np.ndarray:
+        """Colours (P, 3) in [0, 1] of the hits at origin + t * dirs on `face`, (P,) each."""
         points = origin + t[:, None] * dirs
         rows = np.arange(len(t))
 
         normal_axis, u_axis, v_axis = self._face_axes[face].T
-        u = (points[rows, u_axis] - self._face_origin[face, 0]) * _TEXELS_PER_METRE
-        v = (points[rows, v_axis] - self._face_origin[face, 1]) * _TEXELS_PER_METRE
+        u = (points[rows, u_axis] - self._face_origin[face, 0]) * self.texels_per_metre
+        v = (points[rows, v_axis] - self._face_origin[face, 1]) * self.texels_per_metre
         # Texels one pixel spans: depth / focal along the view, stretched by obliquity.
         cos = np.abs(dirs[rows, normal_axis]) / np.linalg.norm(dirs, axis=1)
         focal = np.sqrt(intrinsics.fx * intrinsics.fy)
-        footprint = t * _TEXELS_PER_METRE / focal / np.sqrt(np.maximum(cos, 0.05))
+        footprint = t * self.texels_per_metre / focal / np.sqrt(np.maximum(cos, 0.05))
         level = np.clip(np.rint(np.log2(np.maximum(footprint, 1.0))), 0, _MIP_LEVELS - 1).astype(np.int64)
-
-        colour = self._sample(level, face, u, v)
-        image = np.clip(np.rint(colour * 255.0), 0, 255).astype(np.uint8).reshape(h, w, 3)
-        return image, t.astype(np.float32).reshape(h, w)
+        return self._sample(level, face, u, v)
 
     def _sample(self, level: np.ndarray, face: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Bilinear texture lookup at level-0 texel coordinates (u, v), (P,) each -> (P, 3)."""
@@ -302,11 +341,21 @@ def _boxes(rng: np.random.Generator) -> np.ndarray:
 def make_world(seed: int = 0) -> SyntheticWorld:
     """The textured room with boxes of `seed` (cached: building the textures is the slow part)."""
     rng = np.random.default_rng([seed, 0])
-    boxes = _boxes(rng)
-    objects = np.concatenate([ROOM[None], boxes])  # (O, 2, 3), object 0 is the room
-    face_id = np.zeros((len(objects), 3, 2), dtype=np.int64)
+    return _textured_world(rng, ROOM.copy(), _boxes(rng))
+
+
+def _textured_world(
+    rng: np.random.Generator,
+    room: Optional[np.ndarray],
+    boxes: np.ndarray,
+    texels_per_metre: float = _TEXELS_PER_METRE,
+) -> SyntheticWorld:
+    """A world of `room` (2, 3) or None and `boxes` (B, 2, 3), every face with its own texture."""
+    objects = [(0, room)] if room is not None else []
+    objects += [(1 + b, box) for b, box in enumerate(boxes)]
+    face_id = np.full((1 + len(boxes), 3, 2), -1, dtype=np.int64)
     axes, origins, textures = [], [], []
-    for obj, (low, high) in enumerate(objects):
+    for obj, (low, high) in objects:
         for normal_axis in range(3):
             u_axis, v_axis = [a for a in range(3) if a != normal_axis]
             for side in range(2):
@@ -315,7 +364,7 @@ def make_world(seed: int = 0) -> SyntheticWorld:
                 normal = np.zeros(3)
                 normal[normal_axis] = outward
                 brightness = 0.72 + 0.2 * max(0.0, float(normal @ _LIGHT)) + rng.uniform(0.0, 0.08)
-                size = np.ceil((high - low)[[u_axis, v_axis]] * _TEXELS_PER_METRE).astype(int) + 1
+                size = np.ceil((high - low)[[u_axis, v_axis]] * texels_per_metre).astype(int) + 1
                 face_id[obj, normal_axis, side] = len(textures)
                 axes.append((normal_axis, u_axis, v_axis))
                 origins.append(low[[u_axis, v_axis]])
@@ -328,10 +377,11 @@ def make_world(seed: int = 0) -> SyntheticWorld:
     counts = sizes.prod(axis=2).ravel()
     offsets = (np.cumsum(counts) - counts).reshape(sizes.shape[:2])
     texels = np.concatenate([t.reshape(-1, 3) for level in levels for t in level]).astype(np.float32)
-    arrays = (ROOM.copy(), boxes, face_id, np.array(axes), np.array(origins), texels, offsets, sizes)
+    arrays = (room, boxes, face_id, np.array(axes), np.array(origins), texels, offsets, sizes)
     for array in arrays:
-        array.flags.writeable = False  # the cache shares the world between callers
-    return SyntheticWorld(*arrays)
+        if array is not None:
+            array.flags.writeable = False  # the caches share worlds between callers
+    return SyntheticWorld(*arrays, texels_per_metre=texels_per_metre)
 
 
 # --- trajectories --------------------------------------------------------------------------
@@ -347,11 +397,16 @@ def look_at(eyes: np.ndarray, targets: np.ndarray) -> np.ndarray:
     return make_pose(np.stack([right, down, forward], axis=2), eyes)
 
 
-def _orbit(n: int, rng: np.random.Generator, arc_deg: float) -> np.ndarray:
-    """Cameras on the ellipse looking at the room's centre, height gently varying."""
+def _arc(n: int, rng: np.random.Generator, arc_deg: float) -> np.ndarray:
+    """`n` angles (radians) evenly over `arc_deg` from a random start; a full circle ends a step short of it."""
     full = arc_deg >= 360.0
     steps = np.arange(n) / (n if full or n == 1 else n - 1)
-    angle = rng.uniform(0.0, 2 * np.pi) + np.radians(arc_deg) * steps
+    return rng.uniform(0.0, 2 * np.pi) + np.radians(arc_deg) * steps
+
+
+def _orbit(n: int, rng: np.random.Generator, arc_deg: float) -> np.ndarray:
+    """Cameras on the ellipse looking at the room's centre, height gently varying."""
+    angle = _arc(n, rng, arc_deg)
     eyes = np.stack([_ELLIPSE[0] * np.cos(angle), _ELLIPSE[1] * np.sin(angle), 1.5 + 0.15 * np.sin(3 * angle)], 1)
     targets = np.tile([0.0, 0.0, 0.8], (n, 1))
     return look_at(eyes, targets)
@@ -390,6 +445,51 @@ def _random(n: int, rng: np.random.Generator, boxes: np.ndarray) -> np.ndarray:
     return look_at(np.array(eyes), targets)
 
 
+TURNTABLE_CAMERA = look_at(_TURNTABLE_EYE[None], _TURNTABLE_TARGET[None])[0]
+"""The turntable's still camera in the room (4, 4), looking down a little at the object."""
+TURNTABLE_CAMERA.flags.writeable = False
+
+
+def _turntable(n: int, rng: np.random.Generator, arc_deg: float) -> np.ndarray:
+    """The still camera's poses in the frame of the object, which turns by `arc_deg` about its axis.
+
+    The object frame is the room's, moved to TURNTABLE_CENTRE and turned with the object: the
+    object turning by +angle about world z puts the camera at -angle about the object's axis.
+    """
+    angle = -_arc(n, rng, arc_deg)
+    cos, sin, zero, one = np.cos(angle), np.sin(angle), np.zeros(n), np.ones(n)
+    turn = np.stack([cos, -sin, zero, sin, cos, zero, zero, zero, one], 1).reshape(n, 3, 3)
+    camera = TURNTABLE_CAMERA.copy()
+    camera[:3, 3] -= TURNTABLE_CENTRE
+    return make_pose(turn, np.zeros((n, 3))) @ camera
+
+
+@functools.lru_cache(maxsize=2)
+def _turntable_object(seed: int) -> SyntheticWorld:
+    """The turntable's object of `seed` alone, in its own frame.
+
+    Its faces' shading follows their normals in that frame, as under a light turning with the
+    object: each face keeps its colours in every frame, as an SfM or ACE0 pipeline assumes.
+    """
+    return _textured_world(np.random.default_rng([seed, 3]), None, _TURNTABLE_BOXES.copy(), _OBJECT_TEXELS_PER_METRE)
+
+
+def _render_turntable(
+    room: SyntheticWorld, subject: SyntheticWorld, poses: np.ndarray, intrinsics: Intrinsics
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Views of `subject` at `poses` (N, 4, 4) in its frame over the still room -> (image, depth, mask) each.
+
+    Both renders cast the same camera rays, so the nearer of their depths is the one surface seen.
+    """
+    background, background_depth = room.render(TURNTABLE_CAMERA, intrinsics)
+    views = []
+    for pose in poses:
+        image, depth = subject.render(pose, intrinsics)
+        mask = depth < background_depth
+        views.append((np.where(mask[..., None], image, background), np.where(mask, depth, background_depth), mask))
+    return views
+
+
 # --- scenes --------------------------------------------------------------------------------
 
 
@@ -408,11 +508,13 @@ class SyntheticScene:
     intrinsics: Intrinsics
     """The one pinhole camera of every image."""
     bounds: np.ndarray
-    """The scene's bounding box (2, 3): min and max corner (the room)."""
+    """The scene's bounding box (2, 3): min and max corner (the room, or a turntable's object)."""
     trajectory_index: np.ndarray
     """(N,) int: where each image lies along the camera path (0 = first)."""
     world: SyntheticWorld = field(repr=False)
-    """The world the images show; `world.render` renders further views of it."""
+    """The world the images show (a turntable's object alone); `world.render` renders further views of it."""
+    masks: Optional[list[np.ndarray]] = None
+    """A turntable's object in each image, (H, W) bool; None for the other trajectories."""
 
     def __len__(self) -> int:
         return len(self.names)
@@ -442,8 +544,14 @@ def make_scene(
 
     trajectory: "orbit" (an ellipse around the central boxes, looking in; `arc_deg` of it),
     "walk" (forward along the room with gentle yaw), "random" (random places around the centre,
-    looking at random points near it). focal defaults to `geometry.default_focal(width, height)`.
+    looking at random points near it), "turntable" (a still camera in the room and an object of
+    three boxes in front of it, turning by `arc_deg` about its vertical axis; the poses, `bounds`
+    and `world` are the object's, in its frame, and `masks` mark it). focal defaults to
+    `geometry.default_focal(width, height)`.
     shuffle: name the images in a seeded random order, so that sorted names are not the path.
+
+    A narrow field of view that a reconstruction can still pose: `focal=3 * default_focal(w, h)`
+    (22 degrees across at 4:3) on `arc_deg=90` of the orbit with 20 to 30 views.
     """
     if trajectory not in TRAJECTORIES:
         raise Ace0Error(f"unknown trajectory {trajectory!r}; choose one of {', '.join(TRAJECTORIES)}")
@@ -455,8 +563,10 @@ def make_scene(
         path = _orbit(num_images, rng, arc_deg)
     elif trajectory == "walk":
         path = _walk(num_images, rng)
-    else:
+    elif trajectory == "random":
         path = _random(num_images, rng, world.boxes)
+    else:
+        path = _turntable(num_images, rng, arc_deg)
     intrinsics = Intrinsics.centered(default_focal(width, height) if focal is None else focal, width, height)
 
     name_of_step = np.arange(num_images)
@@ -466,16 +576,24 @@ def make_scene(
             name_of_step = np.roll(name_of_step, 1)
     order = np.argsort(name_of_step)  # image j (by name) is step order[j] of the path
     digits = max(3, len(str(num_images - 1)))
-    views = [world.render(path[step], intrinsics) for step in order]
+    if trajectory == "turntable":
+        subject = _turntable_object(seed)
+        views = _render_turntable(world, subject, path[order], intrinsics)
+        bounds = np.stack([subject.boxes[:, 0].min(axis=0), subject.boxes[:, 1].max(axis=0)])
+        world, masks = subject, [mask for _, _, mask in views]
+    else:
+        views = [world.render(path[step], intrinsics) for step in order]
+        bounds, masks = world.room.copy(), None
     return SyntheticScene(
         names=[f"frame_{j:0{digits}d}.png" for j in range(num_images)],
-        images=[image for image, _ in views],
-        depths=[depth for _, depth in views],
+        images=[view[0] for view in views],
+        depths=[view[1] for view in views],
         c2w=path[order],
         intrinsics=intrinsics,
-        bounds=world.room.copy(),
+        bounds=bounds,
         trajectory_index=order,
         world=world,
+        masks=masks,
     )
 
 
@@ -490,27 +608,33 @@ def write_scene_folder(scene: SyntheticScene, path: Path | str, subset: Optional
     """Write `path/images/<name>` PNGs and `path/reference.json` (nerfstudio style) -> `path`.
 
     subset: indices of the images to write (all by default). The reference poses are the
-    nerfstudio `transform_matrix` (OpenGL axes) of the exact camera-to-world poses.
+    nerfstudio `transform_matrix` (OpenGL axes) of the exact camera-to-world poses. A scene with
+    masks also gets `path/masks/<image stem>.png` (8 bit, 255 = the object) and each frame their
+    `mask_path`.
     """
     path = _require_empty_folder(path)
     indices = range(len(scene)) if subset is None else list(subset)
     (path / "images").mkdir(parents=True, exist_ok=True)
+    if scene.masks is not None:
+        (path / "masks").mkdir()
     intr = scene.intrinsics
     frames = []
     for i in indices:
         Image.fromarray(scene.images[i]).save(path / "images" / scene.names[i])
-        frames.append(
-            {
-                "file_path": f"images/{scene.names[i]}",
-                "transform_matrix": c2w_to_nerfstudio(scene.c2w[i]).tolist(),
-                "fl_x": intr.fx,
-                "fl_y": intr.fy,
-                "cx": intr.cx,
-                "cy": intr.cy,
-                "w": intr.width,
-                "h": intr.height,
-            }
-        )
+        frame = {
+            "file_path": f"images/{scene.names[i]}",
+            "transform_matrix": c2w_to_nerfstudio(scene.c2w[i]).tolist(),
+            "fl_x": intr.fx,
+            "fl_y": intr.fy,
+            "cx": intr.cx,
+            "cy": intr.cy,
+            "w": intr.width,
+            "h": intr.height,
+        }
+        if scene.masks is not None:
+            frame["mask_path"] = f"masks/{Path(scene.names[i]).stem}.png"
+            Image.fromarray(scene.masks[i].astype(np.uint8) * 255).save(path / frame["mask_path"])
+        frames.append(frame)
     reference = {"camera_model": "PINHOLE", "reference_source": "synthetic", "frames": frames}
     (path / "reference.json").write_text(json.dumps(reference, indent=2))
     return path
@@ -520,7 +644,9 @@ def write_scene_folder(scene: SyntheticScene, path: Path | str, subset: Optional
 def main(argv: Optional[list[str]] = None) -> None:
     """`python -m benchmark.synthetic OUT ...`: render a synthetic scene into a folder."""
     parser = argparse.ArgumentParser(description="Render a synthetic scene with exact poses into a folder.")
-    parser.add_argument("out", type=Path, help="new or empty folder to write images/ and reference.json into")
+    parser.add_argument(
+        "out", type=Path, help="new or empty folder to write images/, reference.json (and a turntable's masks/) into"
+    )
     parser.add_argument("--num-images", type=int, default=30, help="number of views")
     parser.add_argument("--width", type=int, default=320, help="image width in pixels")
     parser.add_argument("--height", type=int, default=240, help="image height in pixels")
@@ -529,7 +655,7 @@ def main(argv: Optional[list[str]] = None) -> None:
     parser.add_argument(
         "--focal", type=float, default=None, help="focal length in pixels (default: 70%% of the diagonal)"
     )
-    parser.add_argument("--arc-deg", type=float, default=360.0, help="orbit arc in degrees")
+    parser.add_argument("--arc-deg", type=float, default=360.0, help="orbit or turntable arc in degrees")
     parser.add_argument("--shuffle", action="store_true", help="name the images in random order")
     args = parser.parse_args(argv)
     _require_empty_folder(args.out)

@@ -8,6 +8,7 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Protocol
 
+import cv2
 import numpy as np
 import torch
 
@@ -24,6 +25,9 @@ class ImageSource(Protocol):
 
     def load(self, index: int) -> tuple[np.ndarray, Intrinsics]:
         """(image (H, W, 3) uint8 RGB at the network's resolution, its intrinsics)."""
+
+    def load_mask(self, index: int) -> np.ndarray | None:
+        """(H, W) bool at the network's resolution, True = pixels to use; None: every pixel (optional)."""
 
 
 class FeatureCache:
@@ -106,6 +110,7 @@ class EncodedImages:
         self._texture = texture if texture is not None else {}
         self._descriptors = descriptors if descriptors is not None else {}
         self._shared = shared if shared is not None else {}  # the similarity matrix, shared by with_source copies
+        self._cell_masks: dict[int, np.ndarray] = self._shared.setdefault("cell masks", {})
 
     def with_source(self, source: ImageSource) -> "EncodedImages":
         """The same images with other intrinsics (e.g. a calibrated focal): shares the encoder and the
@@ -149,10 +154,13 @@ class EncodedImages:
         return self.cache.get(index)
 
     def descriptor(self, index: int) -> np.ndarray:
-        """Unit-norm global descriptor (C,) of image `index`: the mean of its features, cached
-        (retrieval asks for every image's several times; the features may have gone to disk)."""
+        """Unit-norm global descriptor (C,) of image `index`: the mean of its features (of the cells
+        inside its mask, where it has one), cached (retrieval asks for every image's several times;
+        the features may have gone to disk)."""
         if index not in self._descriptors:
-            d = self.features(index).float().mean(dim=(1, 2))
+            feats = self.features(index).float().flatten(1)  # (C, h * w)
+            inside = torch.from_numpy(self.cell_mask(index))
+            d = (feats[:, inside] if inside.any() else feats).mean(dim=1)
             self._descriptors[index] = torch.nn.functional.normalize(d, dim=0).numpy()
         return self._descriptors[index]
 
@@ -166,6 +174,30 @@ class EncodedImages:
             sims.setflags(write=False)
             self._shared["similarity"] = sims
         return self._shared["similarity"]
+
+    @property
+    def masked(self) -> bool:
+        """Whether the images come with masks (pixels outside them take part in nothing)."""
+        return getattr(self.source, "masks", None) is not None
+
+    def mask(self, index: int) -> np.ndarray | None:
+        """(H', W') bool mask of image `index` cropped like `image` (True = use), or None without masks."""
+        load = getattr(self.source, "load_mask", None)
+        mask = load(index) if load is not None else None
+        return None if mask is None else crop_to_stride(mask, self.encoder.stride)
+
+    def cell_mask(self, index: int) -> np.ndarray:
+        """(h * w,) bool, row-major: the feature cells of image `index` at least half inside its mask
+        (all True without masks), cached."""
+        if index not in self._cell_masks:
+            mask = self.mask(index)
+            if mask is None:
+                self._cell_masks[index] = np.ones(len(self.texture(index)), bool)
+            else:
+                h, w = (side // self.encoder.stride for side in mask.shape)
+                share = cv2.resize(mask.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA)
+                self._cell_masks[index] = share.ravel() >= 0.5
+        return self._cell_masks[index]
 
     def texture(self, index: int) -> np.ndarray:
         """Mean intensity gradient of each feature cell of image `index` (h * w,), row-major, cached."""

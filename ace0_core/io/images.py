@@ -129,6 +129,8 @@ class ImageCollection:
     """Files left out because they could not be decoded (with `skip_corrupt`)."""
     cameras: tuple[Intrinsics | None, ...] | None = None
     """Known intrinsics per image (e.g. from a pose file), overriding the centred default."""
+    masks: tuple[Path, ...] | None = None
+    """Each image's mask file (white = keep, black = ignore), checked by `read_mask`; None: no masks."""
 
     @property
     def names(self) -> list[str]:
@@ -153,6 +155,24 @@ class ImageCollection:
         new_width, new_height = (max(1, int(v * scale + 0.5)) for v in (width, height))
         return self.intrinsics(i).resized(new_width, new_height)
 
+    def subset(self, indices: Sequence[int]) -> "ImageCollection":
+        """The images `indices` of this collection (already scanned: nothing is decoded again)."""
+        pick = lambda values: None if values is None else tuple(values[i] for i in indices)
+        return dataclasses.replace(
+            self, paths=pick(self.paths), sizes=pick(self.sizes), cameras=pick(self.cameras), masks=pick(self.masks)
+        )
+
+    def load_mask(self, i: int) -> np.ndarray | None:
+        """Image `i`'s mask at the size `load` returns, (H, W) bool (True = keep), or None without masks."""
+        if self.masks is None:
+            return None
+        mask = read_mask(self.masks[i], self.sizes[i]).astype(np.float32)
+        k = self.resized_intrinsics(i)
+        if (k.width, k.height) != self.sizes[i]:
+            interpolation = cv2.INTER_AREA if k.height < self.sizes[i][1] else cv2.INTER_LINEAR
+            mask = cv2.resize(mask, (k.width, k.height), interpolation=interpolation)
+        return mask >= 0.5
+
     def load(self, i: int) -> tuple[np.ndarray, Intrinsics]:
         """Image `i` resized so its shorter side is `short_side`, keeping its aspect ratio.
 
@@ -169,6 +189,65 @@ class ImageCollection:
             interpolation = cv2.INTER_AREA if intrinsics.height < height else cv2.INTER_LINEAR
             image = cv2.resize(image, (intrinsics.width, intrinsics.height), interpolation=interpolation)
         return image, intrinsics
+
+
+_EXIF_IFD, _FOCAL_LENGTH, _FOCAL_LENGTH_35MM = 0x8769, 0x920A, 0xA405
+
+
+def exif_focal(path: Path | str) -> float | None:
+    """The focal length in pixels that the image's EXIF says, by COLMAP's rules (pycolmap: the 35 mm
+    equivalent, else the focal length in mm with the sensor width from COLMAP's camera database or
+    the focal plane resolution), or None where it says none."""
+    try:
+        with Image.open(path) as img:
+            tags = img.getexif().get_ifd(_EXIF_IFD)
+    except _DECODE_ERRORS:
+        return None
+    if not (tags.get(_FOCAL_LENGTH) or tags.get(_FOCAL_LENGTH_35MM)):
+        return None  # decoding the image for pycolmap is the slow part: only where a tag is present
+    import pycolmap
+
+    bitmap = pycolmap.Bitmap.read(str(path), False)
+    focal = bitmap.exif_focal_length() if bitmap is not None else None
+    return float(focal) if focal is not None and np.isfinite(focal) and focal > 0 else None
+
+
+MASK_HINT = "masks are one-channel PNGs of their image's size, <image stem>.png, white = keep, black = ignore"
+
+
+def mask_files(folder: Path | str, images: Sequence[Path]) -> tuple[Path, ...]:
+    """Each image's mask in `folder`: `<image stem>.png`, or COLMAP's `<image name>.png`."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise Ace0Error(f"mask folder {folder} does not exist: pass --masks with a folder of masks ({MASK_HINT})")
+    found = []
+    for image in images:
+        candidates = (folder / f"{image.stem}.png", folder / f"{image.name}.png")
+        match = next((c for c in candidates if c.is_file()), None)
+        if match is None:
+            raise Ace0Error(f"no mask for image {image.name}: add {candidates[0]} ({MASK_HINT}), or leave out --masks")
+        found.append(match)
+    return tuple(found)
+
+
+def read_mask(path: Path, size: tuple[int, int]) -> np.ndarray:
+    """The mask of an image of `size` (width, height) -> (H, W) bool, True where white (keep)."""
+    try:
+        with Image.open(path) as img:
+            img.load()
+            img = ImageOps.exif_transpose(img)
+    except _DECODE_ERRORS as err:
+        reason = (str(err).splitlines() or [type(err).__name__])[0]
+        raise Ace0Error(f"cannot decode mask {path} ({reason}): replace it ({MASK_HINT})") from err
+    if len(img.getbands()) != 1:
+        raise Ace0Error(f"mask {path} has {len(img.getbands())} channels ({img.mode}): {MASK_HINT}")
+    if img.size != tuple(size):
+        raise Ace0Error(f"mask {path} is {img.size[0]}x{img.size[1]} but its image is {size[0]}x{size[1]}: {MASK_HINT}")
+    if img.mode == "P":  # palette indices: their grey levels say what is white
+        img = img.convert("L")
+    values = np.asarray(img)
+    white = 1 if img.mode == "1" else (65535 if img.mode.startswith("I") else 255)
+    return values >= white / 2
 
 
 def with_cameras(collection: ImageCollection, cameras: dict[str, Intrinsics]) -> ImageCollection:
@@ -191,13 +270,15 @@ def load_image_collection(
     focal: float | None = None,
     skip_corrupt: bool = False,
     min_images: int = 2,
+    masks: Path | str | None = None,
 ) -> ImageCollection:
     """Find and validate the images of `source` (a folder or a list of files).
 
     Every image is decoded once to check it. An undecodable one stops with an `Ace0Error`,
     or with `skip_corrupt` is left out with a logged warning. `focal` is in pixels of the
     original images and is used for every image; by default each image gets 70% of its own
-    diagonal, so images of different sizes get different focal lengths.
+    diagonal, so images of different sizes get different focal lengths. `masks`: a folder with
+    one mask per image (`mask_files`), each checked here (`read_mask`).
     """
     if short_side < 1:
         raise Ace0Error(f"the image size {short_side} is not positive: pass a size of at least 1 pixel")
@@ -224,4 +305,9 @@ def load_image_collection(
         raise Ace0Error(
             f"only {len(kept_paths)} readable image(s) left after skipping {len(skipped)} unreadable: at least {min_images} are needed"
         )
-    return ImageCollection(tuple(kept_paths), tuple(sizes), int(short_side), focal, tuple(skipped))
+    mask_paths = None
+    if masks is not None:
+        mask_paths = mask_files(masks, kept_paths)
+        for path, size in zip(mask_paths, sizes):
+            read_mask(path, size)
+    return ImageCollection(tuple(kept_paths), tuple(sizes), int(short_side), focal, tuple(skipped), masks=mask_paths)

@@ -156,6 +156,10 @@ def write_reconstruction(rec: Reconstruction, folder: Path) -> None:
         "radial": rec.radial,
         "run": rec.run,
         "separate_parts": rec.parts,
+        "focal_source": rec.focal_source,
+        "checks": rec.checks,
+        "failures": rec.failures,
+        "stage_posed": rec.stage_posed,
         "rounds": rec.rounds,
     }
     atomic_write_text(folder / STATS_FILE, json.dumps(stats, indent=2) + "\n")

@@ -56,6 +56,18 @@ class Reconstruction:
     parts: list[list[str]] = field(default_factory=list)
     """Groups of unregistered images with verified matches among themselves and none to the
     reconstruction (parts of the collection with no shared views), largest first."""
+    focal_source: str = ""
+    """Where the initial focal came from: "--focal", "EXIF ...", "image pairs", "multi-view sweep",
+    "image pairs, disagreeing", "default guess", or a second pass's "the first pass's polish"."""
+    checks: list[str] = field(default_factory=list)
+    """What the whole-reconstruction checks found wrong, one plain sentence each with what to do
+    (e.g. cameras that barely move while the images change); empty when nothing was found."""
+    failures: dict[str, str] = field(default_factory=dict)
+    """For every image not reliably posed, by name: why, in one line (e.g. "no overlap with any posed
+    image (best 12 matches)", "too little texture (85 keypoints)", "registration below the threshold
+    (310 inliers)")."""
+    stage_posed: dict[str, int] = field(default_factory=dict)
+    """How many images each stage posed: "loop" (ACE0's rounds), "polish", "extension"."""
 
     def __len__(self) -> int:
         return len(self.names)

@@ -2,7 +2,7 @@
 
 Each pass over the mapping images warps every image with a random similarity (scale 2/3 to
 3/2, in-plane rotation up to 15 degrees) and a brightness/contrast jitter, encodes it, and
-keeps `samples_per_image` random cells. An entry stores its fp16 feature, the index of its
+keeps `samples_per_image` random cells (of those inside the image's mask, where it has one). An entry stores its fp16 feature, the index of its
 mapping image, and its pixel position mapped back through the inverse augmentation into the
 un-augmented image: that is where the scene coordinate must project under the image's pose,
 so storing the mapped pixel is the inverse transform applied once instead of every batch.
@@ -92,6 +92,7 @@ def _sample_image(
     image, _ = images.image(index)
     height, width = image.shape[:2]
     margin = images.encoder.stride / 2
+    mask = images.mask(index)  # (H, W) bool or None: masked-out pixels give no entries
     for _ in range(passes):
         affine, size = _augmentation(rng, width, height, config)
         augmented = _jitter(_warp(image, affine, size), rng, config.photometric)
@@ -105,6 +106,9 @@ def _sample_image(
             & (original[:, 1] >= margin)
             & (original[:, 1] <= height - margin)
         )
+        if mask is not None:
+            px = np.clip(original[inside].astype(int), 0, [width - 1, height - 1])
+            inside = inside[mask[px[:, 1], px[:, 0]]]
         pick = rng.choice(inside, size=min(per_image, len(inside)), replace=False)
         feats.append(fmap.flatten(1).T[torch.from_numpy(pick)].to("cpu", torch.float16))
         pixels.append(original[pick].astype(np.float32))

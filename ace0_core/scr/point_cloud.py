@@ -23,7 +23,7 @@ def scene_point_cloud(
     min_texture: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Predicted scene coordinates of images that reproject within `max_error_px` under their pose,
-    leaving out cells flatter than `min_texture` (see `RegistrationConfig.min_cell_texture`).
+    leaving out cells flatter than `min_texture` (see `RegistrationConfig.min_cell_texture`) or outside the images' masks.
 
     Returns (points (P, 3), colours (P, 3) uint8), sub-sampled to at most `max_points`.
     """
@@ -39,7 +39,7 @@ def scene_point_cloud(
         z = np.maximum(cam[:, 2], 1e-9)
         proj = np.stack([k.fx * cam[:, 0] / z + k.cx, k.fy * cam[:, 1] / z + k.cy], 1)
         good = (cam[:, 2] > 0) & (np.linalg.norm(proj - pixels, axis=1) < max_error_px)
-        good &= images.texture(int(index)) >= min_texture
+        good &= (images.texture(int(index)) >= min_texture) & images.cell_mask(int(index))
         image, _ = images.image(int(index))
         px = pixels[good].astype(int)
         points.append(xyz[good])

@@ -79,7 +79,7 @@ class RegistrationResult:
     inliers: np.ndarray
     """(Q,) inlier counts (the confidence)."""
     num_cells: np.ndarray
-    """(Q,) correspondences per image (the thresholds scale with it)."""
+    """(Q,) feature cells per image inside its mask (the thresholds scale with it)."""
     registered: np.ndarray
     """(Q,) bool: inliers above the registration threshold."""
     reliable: np.ndarray
@@ -161,9 +161,10 @@ def register_images(
                 points = head.predict_map(feats).float().cpu().numpy()  # (h*w, 3)
             pixels = cell_centers(feats.shape[1], feats.shape[2], images.encoder.stride)
             k = images.intrinsics(int(index)).with_focal_scale(focal_scale)
-            textured = images.texture(int(index)) >= config.min_cell_texture
-            poses[q], inliers[q] = solve_pose(pixels[textured], points[textured], k, config)
-            cells[q] = len(pixels)
+            inside = images.cell_mask(int(index))  # the thresholds scale with the cells the mask keeps
+            used = inside & (images.texture(int(index)) >= config.min_cell_texture)
+            poses[q], inliers[q] = solve_pose(pixels[used], points[used], k, config)
+            cells[q] = int(inside.sum())
             spent += time.perf_counter() - start
             bar.advance(task)
             bar.update(task, info=f"{inliers[q]} inliers")

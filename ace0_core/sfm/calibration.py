@@ -117,13 +117,12 @@ class FocalEstimate:
     multiview: tuple[float, ...] | None = None
     """Per-cluster focal estimates (share of the diagonal) of the multi-view sweep, if it ran."""
 
-    def describe(self, diagonal: float, fallback: float) -> str:
-        """One line for the console, focal lengths in pixels of an image with this diagonal."""
+    def describe(self, start: FocalStart, diagonal: float) -> str:
+        """One line for the console: the evidence and the `start` chosen from it, focal lengths in
+        pixels of an image with this diagonal."""
+        focal = f"focal: {start.per_diagonal * diagonal:.1f} px from {start.source}"
         if self.multiview is None and self.focal_per_diagonal is not None:
-            return (
-                f"focal: {self.focal_per_diagonal * diagonal:.1f} px from {self.num_pairs} image pairs "
-                f"(spread {self.spread:.0%}; the default guess was {fallback:.1f} px)"
-            )
+            return f"{focal} ({self.num_pairs} pairs, spread {self.spread:.0%})"
         if self.median_per_diagonal is None:
             pairs = f"only {self.num_pairs} image pairs gave an estimate"
         else:
@@ -131,17 +130,54 @@ class FocalEstimate:
                 f"{self.num_pairs} image pairs disagree (median {self.median_per_diagonal * diagonal:.1f} px, "
                 f"spread {self.spread:.0%})"
             )
-        if self.multiview is None:
-            return f"focal: {pairs}; starting from {fallback:.1f} px"
-        clusters = ", ".join(f"{r * diagonal:.0f}" if np.isfinite(r) else "none" for r in self.multiview)
-        if self.focal_per_diagonal is not None:
-            return (
-                f"focal: {pairs}; {self.focal_per_diagonal * diagonal:.1f} px from the multi-view sweep "
-                f"(clusters: {clusters} px; the default guess was {fallback:.1f} px)"
-            )
-        return (
-            f"focal: {pairs}; the multi-view sweep's clusters disagree ({clusters} px); starting from {fallback:.1f} px"
+        if self.multiview is not None:
+            clusters = ", ".join(f"{r * diagonal:.0f}" if np.isfinite(r) else "none" for r in self.multiview)
+            pairs += f", the multi-view sweep's clusters {'agree' if start.from_sweep else 'disagree'} ({clusters} px)"
+        return f"{focal} ({pairs})" + (
+            "; uncertain: a second start follows if the tracks reject it" if start.uncertain else ""
         )
+
+
+PLAUSIBLE_PER_LONG_SIDE = (0.4, 3.0)
+"""Focal lengths over the longer image side of the cameras SfM collections come from (a 103 to 19 deg field
+of view; the narrowest shared scene is 2.4):
+a median of disagreeing pairs outside is no evidence."""
+
+DEFAULT_PER_LONG_SIDE = 1.2
+"""The start where nothing is known: COLMAP's default guess, 1.2 times the longer side (the paper's 70%
+of the diagonal is 0.88 of the longer side at 4:3, too short for the narrow fields of view of a
+museum object or a statue from afar)."""
+
+
+@dataclass(frozen=True)
+class FocalStart:
+    """The loop's initial focal and where it came from."""
+
+    per_diagonal: float | None
+    """Initial focal over the image diagonal (None: the collection's own, i.e. --focal)."""
+    source: str
+    """"--focal", "EXIF", "image pairs", "multi-view sweep", "image pairs, disagreeing", "default guess"
+    or "the first pass's polish"."""
+    from_sweep: bool = False
+    """Only the multi-view sweep fixed it: mapping keeps it (`reconstruct._mapping_settings`)."""
+    uncertain: bool = False
+    """No two pieces of evidence agree on it (disagreeing pairs, or the default guess): mapping keeps it too,
+    and a second pass follows where the tracks would move it beyond x1.2 (`reconstruct._second_start`)."""
+
+
+def choose_start(estimate: "FocalEstimate", width: int, height: int) -> FocalStart:
+    """The initial focal from self-calibration: the pairs where they agree, else the sweep, else the
+    median of the disagreeing pairs where it is plausible (`PLAUSIBLE_PER_LONG_SIDE`), else COLMAP's
+    default guess (`DEFAULT_PER_LONG_SIDE`); the last two are uncertain."""
+    diagonal, long_side = float(np.hypot(width, height)), float(max(width, height))
+    if estimate.focal_per_diagonal is not None:
+        sweep = estimate.multiview is not None
+        return FocalStart(estimate.focal_per_diagonal, "multi-view sweep" if sweep else "image pairs", sweep)
+    median = estimate.median_per_diagonal
+    low, high = PLAUSIBLE_PER_LONG_SIDE
+    if median is not None and low <= median * diagonal / long_side <= high:
+        return FocalStart(median, "image pairs, disagreeing", uncertain=True)
+    return FocalStart(DEFAULT_PER_LONG_SIDE * long_side / diagonal, "default guess", uncertain=True)
 
 
 def pair_focal(x1: np.ndarray, x2: np.ndarray, principal: np.ndarray, config: CalibrationConfig) -> float | None:

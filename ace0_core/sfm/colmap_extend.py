@@ -87,6 +87,13 @@ class ExtendResult:
     colors: np.ndarray
     """(P, 3) uint8, their colours."""
     message: str
+    unconfirmed: np.ndarray | None = None
+    """(N,) bool, posed images whose pairs' two-view geometry disagreed with their pose (or none could
+    be checked): outside the agreeing groups; None: all confirmed."""
+
+    def __post_init__(self):
+        if self.unconfirmed is None:
+            self.unconfirmed = np.zeros(len(self.poses), bool)
 
 
 def extend_reconstruction(
@@ -99,6 +106,7 @@ def extend_reconstruction(
     keep_posed: bool = False,
     config: ExtendConfig = ExtendConfig(),
     radial: float = 0.0,
+    masks=None,
 ) -> ExtendResult:
     """Register the images that are not `posed` by continuing the reconstruction with COLMAP.
 
@@ -107,6 +115,7 @@ def extend_reconstruction(
     (COLMAP's SIMPLE_RADIAL camera; refined with the focal); pairs: the image index pairs to match (None:
     every pair); keep_posed: the posed
     images stay where they are (anchors of `--init-from`), else COLMAP's adjustment refines them too.
+    masks: (N,) mask files (white = keep) that COLMAP's feature extraction applies, or None.
     """
     c2w = np.asarray(c2w, dtype=np.float64)
     posed = np.asarray(posed, bool)
@@ -131,8 +140,9 @@ def extend_reconstruction(
         used = ~posed  # the images COLMAP sees: every one, or those of the pairs and the unposed
         used[np.ravel(pairs).astype(np.int64) if pairs is not None else slice(None)] = True
         folder, names = _linked_images(tmp / "images", paths, used)
+        mask_folder = _linked_masks(tmp / "masks", masks, names, used) if masks is not None else None
         database = tmp / "database.db"
-        _features_and_matches(database, folder, names, used, camera, radial, pairs, config)
+        _features_and_matches(database, folder, names, used, camera, radial, pairs, config, mask_folder)
         matched = posed & used  # the posed images COLMAP sees
         anchors = matched if keep_posed else _agreeing_groups(database, names, c2w, matched, config)
         grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
@@ -178,7 +188,7 @@ def extend_reconstruction(
     points = grown.points3D.values()
     xyz = sim.apply_to_points(np.array([p.xyz for p in points]).reshape(-1, 3))
     rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
-    return ExtendResult(poses, registered, joined, reposed, factor, radial, xyz, rgb, message)
+    return ExtendResult(poses, registered, joined, reposed, factor, radial, xyz, rgb, message, unconfirmed)
 
 
 def _linked_images(folder: Path, paths, used: np.ndarray) -> tuple[Path, list[str]]:
@@ -194,6 +204,14 @@ def _linked_images(folder: Path, paths, used: np.ndarray) -> tuple[Path, list[st
     return folder, names
 
 
+def _linked_masks(folder: Path, masks, names: list[str], used: np.ndarray) -> Path:
+    """A folder of links to the `used` images' masks under COLMAP's names (`<image name>.png`)."""
+    folder.mkdir()
+    for i in np.flatnonzero(used):
+        os.symlink(Path(masks[i]).resolve(), folder / f"{names[i]}.png")
+    return folder
+
+
 def _features_and_matches(
     database: Path,
     folder: Path,
@@ -203,10 +221,14 @@ def _features_and_matches(
     radial: float,
     pairs,
     config: ExtendConfig,
+    mask_folder: Path | None = None,
 ) -> None:
-    """COLMAP's SIFT of the `used` images into `database` with ACE0's camera, then its matching and
-    verification of every pair or of `pairs` (indices into `names`)."""
+    """COLMAP's SIFT of the `used` images into `database` with ACE0's camera (no features where
+    `mask_folder`'s masks are black), then its matching and verification of every pair or of `pairs`
+    (indices into `names`)."""
     reader = pycolmap.ImageReaderOptions()
+    if mask_folder is not None:
+        reader.mask_path = str(mask_folder)
     simple = abs(camera.fx - camera.fy) <= 1e-9 * camera.fx
     # SIMPLE_RADIAL (f, cx, cy, k) or OPENCV (fx, fy, cx, cy, k1, k2, p1, p2): one radial term either way.
     reader.camera_model = "SIMPLE_RADIAL" if simple else "OPENCV"

@@ -60,6 +60,11 @@ class KeypointMatcher:
         descriptor the cache spilled to disk is not read back."""
         if index not in self._points:
             points, descriptors = self._detect(images, index)
+            mask = images.mask(index)
+            if mask is not None:  # keypoints on masked-out pixels take part in no match
+                px = np.clip(np.round(points.numpy()).astype(int), 0, [mask.shape[1] - 1, mask.shape[0] - 1])
+                keep = torch.from_numpy(mask[px[:, 1], px[:, 0]])
+                points, descriptors = points[keep], descriptors[keep]
             self._descriptors.put(index, descriptors)
             self._points[index] = points
         return self._points[index]

@@ -125,6 +125,10 @@ class PolishResult:
     message: str
     radial: float = 0.0
     """Radial distortion term k of the shared camera (`triangulation.radial_distort`), as refined."""
+    tracks_focal_scale: float = 1.0
+    """The factor on the given focal that refining it on the tracks found at a lower error than the
+    given focal's, also where the focal was kept (`PolishConfig.focal_min_stiffness`); 1 where it was
+    not refined or did not lower the error."""
 
 
 def _pairs(c2w: np.ndarray, indices: np.ndarray, config: PolishConfig) -> list[tuple[int, int]]:
@@ -192,7 +196,7 @@ def polish_poses(
     resected = np.zeros(n, bool)
     held = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
     stray, stray_poses = np.zeros(0, np.int64), np.zeros((0, 4, 4))
-    focal_note = ""
+    focal_note, tracks_scale = "", 1.0
     candidates = unposed
     result, poses, scale = None, c2w, focal_scale
     joiners = np.zeros(n, bool)  # set by each resection; read from the second pass on
@@ -232,9 +236,13 @@ def polish_poses(
                     return attempt
                 break  # the last joiners spoilt the adjustment: the previous one stands (without them)
             moved = abs(np.log(attempt.focal_scale / scale))
+            if pass_ == 0 and refine_focal:
+                tracks_scale = attempt.focal_scale / scale
             if pass_ == 0 and refine_focal and moved > np.log1p(config.focal_check_change):
                 given = adjust(poses, posed[image], scale, False, quiet=True)
                 gain = np.log(given.error_after_px / attempt.error_after_px)
+                if given.polished.any() and not gain > 0:
+                    tracks_scale = 1.0  # the tracks do not prefer the moved focal
                 if given.polished.any() and not gain >= config.focal_min_stiffness * moved:
                     focal_note = (
                         f"; the focal kept: refined, it moved x{attempt.focal_scale / scale:.3f} for a median error of "
@@ -286,7 +294,13 @@ def polish_poses(
     if len(stray):
         message += f"; {int(reposed.sum())} of {len(stray)} posed images the tracks contradicted posed anew on them"
     return dataclasses.replace(
-        result, poses=out, polished=result.polished & ~resected, resected=resected, reposed=reposed, message=message
+        result,
+        poses=out,
+        polished=result.polished & ~resected,
+        resected=resected,
+        reposed=reposed,
+        message=message,
+        tracks_focal_scale=tracks_scale,
     )
 
 

@@ -10,8 +10,16 @@ import pytest
 from PIL import Image
 
 from ace0_core.common.errors import Ace0Error
-from ace0_core.common.geometry import camera_centers, nerfstudio_to_c2w, project
-from benchmark.synthetic import main, make_scene, make_world, write_scene_folder
+from ace0_core.common.geometry import camera_centers, default_focal, invert_pose, nerfstudio_to_c2w, project
+from benchmark.synthetic import (
+    TURNTABLE_CAMERA,
+    TURNTABLE_CENTRE,
+    _boxes,
+    main,
+    make_scene,
+    make_world,
+    write_scene_folder,
+)
 
 SMALL = {
     "walk": dict(num_images=10, width=160, height=120, seed=1),
@@ -66,6 +74,20 @@ def _transfer(scene, a: int, b: int):
     w, h = scene.intrinsics.width, scene.intrinsics.height
     inside = (z > 0) & (uv[:, 0] >= 0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= 0.5) & (uv[:, 1] <= h - 0.5)
     return xs, ys, uv, z, inside
+
+
+def _seen_again(scene, a: int, b: int) -> np.ndarray:
+    """(H * W,) bool: view a's pixel shows a point that view b sees too (in its frame, not hidden)."""
+    _, _, uv, z, inside = _transfer(scene, a, b)
+    cols, rows = np.floor(uv[inside]).astype(int).T
+    seen = np.zeros_like(inside)
+    seen[inside] = np.abs(scene.depths[b][rows, cols] - z[inside]) < 0.01 * z[inside]
+    return seen
+
+
+def _gradient(image: np.ndarray) -> np.ndarray:
+    """(H, W) magnitude of the grey level's gradient."""
+    return np.hypot(*np.gradient(image.astype(np.float64).mean(axis=2)))
 
 
 def _consecutive(scene):
@@ -260,3 +282,152 @@ def test_command_line_writes_a_scene(tmp_path, capsys):
 def test_unknown_trajectory_is_a_user_error():
     with pytest.raises(Ace0Error):
         make_scene(2, 16, 12, trajectory="spiral")
+
+
+# --- the turntable -------------------------------------------------------------------------
+
+TURNTABLE_STEPS = 24  # a full turn: 15 degrees a frame
+
+
+@pytest.fixture(scope="module")
+def turntable():
+    return make_scene(TURNTABLE_STEPS, 160, 120, trajectory="turntable", seed=0)
+
+
+def _turn(c2w: np.ndarray) -> np.ndarray:
+    """The object's pose in the room (4, 4) in the frame where the camera has pose `c2w` in the object's."""
+    return TURNTABLE_CAMERA @ invert_pose(c2w)
+
+
+def test_turntable_masks_are_the_objects_pixels(turntable):
+    scene = turntable
+    room = make_world(0)
+    background, background_depth = room.render(TURNTABLE_CAMERA, scene.intrinsics)
+    xs, ys = _all_pixels(scene)
+    for i in range(0, len(scene), 5):
+        mask = scene.masks[i]
+        alone_image, alone_depth = scene.world.render(scene.c2w[i], scene.intrinsics)
+        # Nothing of the room stands between the camera and the object.
+        np.testing.assert_array_equal(mask, np.isfinite(alone_depth))
+        np.testing.assert_array_equal(scene.depths[i][mask], alone_depth[mask])
+        np.testing.assert_array_equal(scene.images[i][mask], alone_image[mask])
+        np.testing.assert_array_equal(scene.depths[i][~mask], background_depth[~mask])
+        np.testing.assert_array_equal(scene.images[i][~mask], background[~mask])
+        # The object's pixels lie on its boxes in its frame; the others on the room's faces
+        # once carried into the room by the object's pose of this frame.
+        points = scene.point_at(i, xs, ys)
+        on_object = mask.ravel()
+        assert _on_surface(points[on_object], scene.world.boxes, tol=2e-5).mean() > 0.999
+        assert np.all((points[on_object] > scene.bounds[0] - 1e-4) & (points[on_object] < scene.bounds[1] + 1e-4))
+        turn = _turn(scene.c2w[i])
+        in_room = points[~on_object] @ turn[:3, :3].T + turn[:3, 3]
+        objects = np.concatenate([room.room[None], room.boxes])
+        assert _on_surface(in_room, objects, tol=2e-5).mean() > 0.999
+
+
+def test_turntable_object_fills_a_good_part_of_each_view_with_texture(turntable):
+    scene = turntable
+    for i, (image, mask) in enumerate(zip(scene.images, scene.masks)):
+        assert 0.3 < mask.mean() < 0.5
+        assert not (mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+        gradient = _gradient(image)
+        assert gradient[mask].mean() > 0.7 * gradient[~mask].mean() > 5.0
+    for a, b in _consecutive(scene):
+        # Carried by the object's motion, its pixels land on the object in the next frame.
+        seen = _seen_again(scene, a, b) & scene.masks[a].ravel()
+        assert seen.sum() > 0.65 * scene.masks[a].sum()
+
+
+def test_turntable_poses_orbit_the_object_by_the_given_angle(turntable):
+    scene = turntable
+    step = 360.0 / TURNTABLE_STEPS
+    centres = camera_centers(scene.c2w)
+    np.testing.assert_allclose(np.hypot(centres[:, 0], centres[:, 1]), np.hypot(*centres[0, :2]), rtol=1e-12)
+    np.testing.assert_allclose(centres[:, 2], centres[0, 2], atol=1e-12)
+    azimuth = np.degrees(np.arctan2(centres[:, 1], centres[:, 0]))
+    # The object turns counter-clockwise seen from above, so in its frame the camera goes the other way.
+    np.testing.assert_allclose((np.diff(azimuth) + 180.0) % 360.0 - 180.0, -step, atol=1e-9)
+    angle = np.radians(step)
+    about_z = np.array([[np.cos(angle), np.sin(angle), 0.0], [-np.sin(angle), np.cos(angle), 0.0], [0.0, 0.0, 1.0]])
+    for a, b in _consecutive(scene):
+        np.testing.assert_allclose(scene.c2w[b, :3, :3] @ scene.c2w[a, :3, :3].T, about_z, atol=1e-12)
+        # In the room, the object's pose turns about the vertical axis through its centre.
+        turn = _turn(scene.c2w[b])
+        np.testing.assert_allclose(turn[:3, 3], TURNTABLE_CENTRE, atol=1e-12)
+        np.testing.assert_allclose(turn[2, :3], [0.0, 0.0, 1.0], atol=1e-12)
+    uv, z = project(np.zeros((1, 3)), scene.c2w[0], scene.intrinsics)
+    assert z[0] > 0 and np.all(np.abs(uv[0] - [80.0, 60.0]) < [20.0, 30.0])
+
+
+def test_turntable_room_stands_still_while_the_object_turns(turntable):
+    scene = turntable
+    for a, b in [(0, 1), (0, 7), (5, 17)]:
+        background = ~scene.masks[a] & ~scene.masks[b]
+        np.testing.assert_array_equal(scene.images[a][background], scene.images[b][background])
+        either = scene.masks[a] | scene.masks[b]
+        changed = np.any(scene.images[a] != scene.images[b], axis=2)
+        assert changed[either].mean() > 0.5
+
+
+def test_turntable_object_clears_the_room_boxes_and_the_camera(turntable):
+    """The cylinder the object sweeps stays clear of every seed's boxes and of the camera."""
+    radius = np.hypot(*np.abs(turntable.world.boxes[:, :, :2]).max(axis=(0, 1)))
+    eye = TURNTABLE_CAMERA[:3, 3]
+    assert np.linalg.norm(eye[:2] - TURNTABLE_CENTRE[:2]) > radius + 0.5
+    for seed in range(100):
+        boxes = _boxes(np.random.default_rng([seed, 0]))
+        nearest = np.clip(TURNTABLE_CENTRE[:2], boxes[:, 0, :2], boxes[:, 1, :2])
+        assert np.linalg.norm(nearest - TURNTABLE_CENTRE[:2], axis=1).min() > radius + 0.1, seed
+        assert not np.any(np.all((eye > boxes[:, 0] - 0.2) & (eye < boxes[:, 1] + 0.2), axis=1)), seed
+
+
+def test_turntable_masks_follow_shuffled_names():
+    plain = make_scene(5, 48, 36, trajectory="turntable", seed=0, arc_deg=60)
+    shuffled = make_scene(5, 48, 36, trajectory="turntable", seed=0, arc_deg=60, shuffle=True)
+    for j, step in enumerate(shuffled.trajectory_index):
+        np.testing.assert_array_equal(shuffled.masks[j], plain.masks[step])
+        np.testing.assert_array_equal(shuffled.images[j], plain.images[step])
+    centres = camera_centers(plain.c2w)
+    azimuth = np.degrees(np.arctan2(centres[:, 1], centres[:, 0]))
+    np.testing.assert_allclose((np.diff(azimuth) + 180.0) % 360.0 - 180.0, -15.0, atol=1e-9)  # 60 over 4 steps
+
+
+def test_turntable_folder_has_one_channel_masks(turntable, tmp_path):
+    scene = turntable
+    out = write_scene_folder(scene, tmp_path / "turntable", subset=range(0, len(scene), 6))
+    reference = json.loads((out / "reference.json").read_text())
+    assert len(reference["frames"]) == 4 == len(list((out / "masks").iterdir()))
+    for i, frame in zip(range(0, len(scene), 6), reference["frames"]):
+        stem = scene.names[i].rsplit(".", 1)[0]
+        assert frame["mask_path"] == f"masks/{stem}.png"
+        mask = Image.open(out / frame["mask_path"])
+        assert mask.mode == "L" and mask.size == Image.open(out / frame["file_path"]).size
+        np.testing.assert_array_equal(np.asarray(mask), np.where(scene.masks[i], 255, 0))
+        np.testing.assert_allclose(nerfstudio_to_c2w(frame["transform_matrix"]), scene.c2w[i], atol=1e-12)
+
+
+def test_command_line_writes_a_turntable(tmp_path):
+    main([str(tmp_path / "cli"), "--num-images", "3", "--width", "40", "--height", "30", "--trajectory", "turntable"])
+    assert len(list((tmp_path / "cli" / "masks").glob("frame_*.png"))) == 3
+    main([str(tmp_path / "plain"), "--num-images", "2", "--width", "40", "--height", "30"])
+    assert not (tmp_path / "plain" / "masks").exists()
+
+
+# --- a narrow field of view ----------------------------------------------------------------
+
+
+def test_narrow_field_of_view_orbit_overlaps_and_is_textured():
+    """The docstring's recommended narrow view: 3x the default focal on a quarter of the orbit."""
+    focal = 3 * default_focal(160, 120)
+    scene = make_scene(24, 160, 120, trajectory="orbit", seed=0, focal=focal, arc_deg=90)
+    assert scene.intrinsics.fx == scene.intrinsics.fy == focal
+    assert 21.0 < np.degrees(2 * np.arctan(80 / focal)) < 22.0
+    xs, ys = _all_pixels(scene)
+    objects = np.concatenate([scene.bounds[None], scene.world.boxes])
+    for i in (0, 23):
+        # Pixels back-projected with the asked focal land on faces: the render used that focal.
+        assert _on_surface(scene.point_at(i, xs, ys), objects, tol=2e-5).mean() > 0.999
+    for a, b in _consecutive(scene):
+        assert _seen_again(scene, a, b).mean() > 0.8
+    for image in scene.images:
+        assert image.std() > 25.0 and _gradient(image).mean() > 8.0

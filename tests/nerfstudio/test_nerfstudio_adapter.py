@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+import torch
 from PIL import Image
 
 from ace0_core.common.geometry import c2w_to_nerfstudio
@@ -92,6 +93,38 @@ def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> Path:
     return path
 
 
+def write_masks(scene, folder: Path) -> list[np.ndarray]:
+    """A disc mask per image of `scene` in `folder`, as users write them -> the masks, (H, W) bool.
+
+    Image 0's mask is named COLMAP's way (<name>.png), image 1's is a 1-bit PNG, the rest 8-bit.
+    """
+    folder.mkdir()
+    rng = np.random.default_rng(1)
+    ys, xs = np.mgrid[0:HEIGHT, 0:WIDTH]
+    masks = []
+    for i, name in enumerate(scene.names):
+        x, y = rng.uniform(20, WIDTH - 20), rng.uniform(15, HEIGHT - 15)
+        mask = (xs - x) ** 2 + (ys - y) ** 2 < 18**2
+        image = Image.fromarray(mask.astype(np.uint8) * 255)
+        (image.convert("1") if i == 1 else image).save(folder / (f"{name}.png" if i == 0 else f"{Path(name).stem}.png"))
+        masks.append(mask)
+    return masks
+
+
+def assert_downscaled(small: np.ndarray, mask: np.ndarray) -> None:
+    """`small` (h, w) bool is `mask` (H, W) bool downscaled: exact wherever all the pixels it
+    covers agree, and mostly agreeing with the pixel under its centre elsewhere."""
+    (h, w), (H, W) = small.shape, mask.shape
+    rows, cols = np.arange(h), np.arange(w)
+    centre = mask[((rows + 0.5) * H / h).astype(int)][:, ((cols + 0.5) * W / w).astype(int)]
+    for y in rows:
+        for x in cols:
+            block = mask[int(y * H / h) : int(np.ceil((y + 1) * H / h)), int(x * W / w) : int(np.ceil((x + 1) * W / w))]
+            if block.all() or not block.any():
+                assert small[y, x] == block[0, 0], (y, x)
+    assert np.mean(small != centre) < 0.1
+
+
 def parse(data: Path, downscale_factor: int = 1):
     """nerfstudio's own reading of a dataset, with every normalisation off and every frame kept."""
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
@@ -161,6 +194,53 @@ def test_keep_unreliable_keeps_every_registered_frame(scene, images_dir, tmp_pat
     assert_matches(outputs, reconstruction, range(1, len(scene)))
     assert "ply_file_path" not in json.loads((out / "transforms.json").read_text())
     assert not (out / "images_4").exists()
+
+
+def test_masks_are_written_beside_each_downscale_and_load_in_nerfstudio(scene, images_dir, tmp_path):
+    from nerfstudio.data.utils.data_utils import get_image_mask_tensor_from_path
+
+    masks = write_masks(scene, tmp_path / "user_masks")
+    reconstruction = ground_truth(scene, images_dir)
+    out = tmp_path / "dataset"
+    transforms = write_nerfstudio_dataset(reconstruction, out, masks=tmp_path / "user_masks")
+
+    reliable = [i for i in range(len(scene)) if i not in UNRELIABLE]
+    stems = [Path(scene.names[i]).stem for i in reliable]
+    meta = json.loads(transforms.read_text())
+    assert [frame["mask_path"] for frame in meta["frames"]] == [f"masks/{stem}.png" for stem in stems]
+    for folder in ("masks", "masks_2", "masks_4", "masks_8"):
+        assert sorted(p.name for p in (out / folder).iterdir()) == sorted(f"{stem}.png" for stem in stems)
+    for i, stem in zip(reliable, stems):
+        for factor in (1, 2, 4, 8):
+            with Image.open(out / ("masks" if factor == 1 else f"masks_{factor}") / f"{stem}.png") as written:
+                assert written.mode == "L" and written.size == (WIDTH // factor, HEIGHT // factor)
+                values = np.asarray(written)
+            assert set(np.unique(values)) <= {0, 255}
+            if factor == 1:
+                np.testing.assert_array_equal(values == 255, masks[i])
+            else:
+                assert_downscaled(values == 255, masks[i])
+
+    full, halved = parse(out), parse(out, downscale_factor=2)
+    assert [Path(p).name for p in full.mask_filenames] == [Path(p).name for p in full.image_filenames]
+    assert [Path(p).stem for p in halved.mask_filenames] == [Path(p).stem for p in halved.image_filenames]
+    assert all(Path(p).parent.name == "masks_2" for p in halved.mask_filenames)
+    loaded = get_image_mask_tensor_from_path(halved.mask_filenames[0])
+    assert tuple(loaded.shape) == (HEIGHT // 2, WIDTH // 2, 1) and loaded.dtype == torch.bool
+
+
+def test_masks_of_images_sharing_a_stem_keep_apart(scene, tmp_path):
+    folder, masks = tmp_path / "photos", tmp_path / "user_masks"
+    folder.mkdir()
+    masks.mkdir()
+    names = ["a.jpg", "a.png"]
+    for name, image in zip(names, scene.images):
+        Image.fromarray(image).save(folder / name)
+        Image.fromarray(np.full((HEIGHT, WIDTH), 255, np.uint8)).save(masks / f"{name}.png")
+    out = tmp_path / "dataset"
+    write_nerfstudio_dataset(ground_truth(scene, folder, names=names), out, num_downscales=0, masks=masks)
+    meta = json.loads((out / "transforms.json").read_text())
+    assert [frame["mask_path"] for frame in meta["frames"]] == ["masks/a.jpg.png", "masks/a.png.png"]
 
 
 def test_exif_rotated_image_is_written_as_displayed(scene, tmp_path):
@@ -236,6 +316,36 @@ def test_ace0_command_writes_dataset_and_colmap_export(scene, images_dir, tmp_pa
     np.testing.assert_allclose(outputs.dataparser_transform.numpy(), np.eye(4)[:3], atol=1e-7)
 
 
+def test_summary_reports_reliability_checks_failures_and_stages(scene, images_dir, tmp_path, monkeypatch, capsys):
+    failures = {f"missing_{k:02d}.png": f"no overlap with any posed image (best {k} matches)" for k in range(25)}
+
+    def run_reconstruction(images, output, config, **_):
+        reconstruction = ground_truth(scene, Path(images))
+        reconstruction.checks = ["the cameras barely move while the images change [x]: pass --focal"]
+        reconstruction.failures = failures
+        reconstruction.stage_posed = {"loop": 5, "polish": 1, "extension": 0}
+        output.mkdir(parents=True)
+        return reconstruction
+
+    monkeypatch.setattr(process_data, "run_reconstruction", run_reconstruction)
+    masks = tmp_path / "user_masks"
+    write_masks(scene, masks)
+    out = tmp_path / "out"
+    engine = ReconstructionConfig(device="cpu", masks=masks)
+    ProcessAce0(data=images_dir, output_dir=out, engine=engine, num_downscales=1).main()
+
+    assert all("mask_path" in frame for frame in json.loads((out / "transforms.json").read_text())["frames"])
+    lines = capsys.readouterr().err.splitlines()
+    reliable = len(scene) - len(UNRELIABLE)
+    assert any(line.startswith(f"reliably posed {reliable} of {len(scene)} images") for line in lines), lines
+    assert "ACE0's loop posed 5, the polish 1, COLMAP's extension 0" in lines
+    assert "warning: the cameras barely move while the images change [x]: pass --focal" in lines
+    listed = [line for line in lines if line.startswith("  missing_")]
+    assert len(listed) == 20 and listed[0].split() == ["missing_00.png", *failures["missing_00.png"].split()]
+    assert f"  ... and 5 more, see {out / 'ace0' / 'stats.json'} (failures)" in lines
+    assert any(line.startswith("dataset:") and "masks/, masks_2" in line for line in lines), lines
+
+
 def test_video_frames_are_extracted_at_fps(scene, tmp_path):
     video = tmp_path / "walk.mp4"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (80, 60))
@@ -264,7 +374,9 @@ def run_command(*args: str) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.parametrize("case", ["missing data", "no images", "output not empty", "init-from junk"])
+@pytest.mark.parametrize(
+    "case", ["missing data", "no images", "output not empty", "init-from junk", "no mask folder", "a mask missing"]
+)
 def test_bad_input_is_one_line_error(case, images_dir, tmp_path):
     out = tmp_path / "out"
     args = ["--data", str(images_dir), "--output-dir", str(out)]
@@ -276,6 +388,13 @@ def test_bad_input_is_one_line_error(case, images_dir, tmp_path):
     elif case == "output not empty":
         out.mkdir()
         (out / "mine.txt").write_text("a user's file")
+    elif case == "no mask folder":
+        args += ["--masks", str(tmp_path / "nowhere")]
+    elif case == "a mask missing":
+        masks = tmp_path / "user_masks"
+        masks.mkdir()
+        Image.fromarray(np.full((HEIGHT, WIDTH), 255, np.uint8)).save(masks / "frame_000.png")
+        args += ["--masks", str(masks), "--device", "cpu"]
     else:
         junk = tmp_path / "model"
         junk.mkdir()
@@ -291,6 +410,8 @@ def test_bad_input_is_one_line_error(case, images_dir, tmp_path):
         "no images": "no images",
         "output not empty": "not empty",
         "init-from junk": "COLMAP",
+        "no mask folder": "nowhere",
+        "a mask missing": "frame_001.png",
     }[case]
     assert expected in lines[0]
     if case == "output not empty":

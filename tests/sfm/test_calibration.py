@@ -9,7 +9,15 @@ from ace0_core.common.encoder import make_encoder
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import Intrinsics, default_focal, project
 from ace0_core.io.images import load_image_collection
-from ace0_core.sfm.calibration import CalibrationConfig, MultiViewConfig, cluster_focal, pair_focal, self_calibrate
+from ace0_core.sfm.calibration import (
+    CalibrationConfig,
+    FocalEstimate,
+    MultiViewConfig,
+    choose_start,
+    cluster_focal,
+    pair_focal,
+    self_calibrate,
+)
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from benchmark.synthetic import look_at, make_scene, write_scene_folder
 
@@ -47,7 +55,7 @@ def test_self_calibration_finds_a_focal_far_from_the_default_guess(tmp_path):
     collection = load_image_collection(folder / "images", short_side=240)
     images = EncodedImages(collection, make_encoder("xfeat", "cpu"), "cpu")
     estimate = self_calibrate(images, KeypointMatcher())
-    print(estimate.describe(400.0, default_focal(320, 240)))
+    print(estimate.describe(choose_start(estimate, 320, 240), 400.0))
     assert estimate.num_pairs >= 10
     assert estimate.focal_per_diagonal is not None
     assert estimate.focal_per_diagonal * 400.0 == pytest.approx(true_focal, rel=0.05)
@@ -72,17 +80,17 @@ def test_pairs_that_disagree_give_no_estimate_without_the_sweep(orbit_images, mo
     _disagreeing_pairs(monkeypatch)
     estimate = self_calibrate(orbit_images, KeypointMatcher(), CalibrationConfig(multiview=False))
     assert estimate.focal_per_diagonal is None and estimate.spread > 0.25 and estimate.multiview is None
-    assert "disagree" in estimate.describe(400.0, 280.0)
+    assert "disagree" in estimate.describe(choose_start(estimate, 320, 240), 400.0)
 
 
 def test_multiview_sweep_finds_the_focal_where_the_pairs_disagree(orbit_images, monkeypatch):
     _disagreeing_pairs(monkeypatch)
     estimate = self_calibrate(orbit_images, KeypointMatcher())
-    print(estimate.describe(400.0, 280.0))
+    print(estimate.describe(choose_start(estimate, 320, 240), 400.0))
     assert estimate.multiview is not None and len(estimate.multiview) == 3
     assert estimate.focal_per_diagonal is not None
     assert estimate.focal_per_diagonal * 400.0 == pytest.approx(560.0, rel=0.1)
-    assert "multi-view sweep" in estimate.describe(400.0, 280.0)
+    assert "multi-view sweep" in estimate.describe(choose_start(estimate, 320, 240), 400.0)
 
 
 def test_the_sweep_scores_the_true_focal_best(orbit_images):
@@ -107,3 +115,38 @@ def test_the_sweep_interpolates_a_clear_minimum_and_rejects_a_flat_score(orbit_i
         assert estimate is None
     else:
         assert estimate * 400.0 == pytest.approx(expected, rel=0.02)
+
+
+def _estimate(**fields) -> FocalEstimate:
+    base = dict(focal_per_diagonal=None, median_per_diagonal=None, spread=float("inf"), num_pairs=0)
+    return FocalEstimate(**{**base, **fields})
+
+
+def test_the_start_takes_agreeing_pairs_then_the_sweep():
+    pairs = choose_start(
+        _estimate(focal_per_diagonal=0.9, median_per_diagonal=0.9, spread=0.05, num_pairs=12), 400, 300
+    )
+    assert (pairs.per_diagonal, pairs.source, pairs.from_sweep, pairs.uncertain) == (0.9, "image pairs", False, False)
+    sweep = choose_start(
+        _estimate(focal_per_diagonal=1.1, median_per_diagonal=2.0, spread=0.8, num_pairs=12, multiview=(1.1, 1.1, 1.2)),
+        400,
+        300,
+    )
+    assert (sweep.per_diagonal, sweep.source, sweep.from_sweep, sweep.uncertain) == (
+        1.1,
+        "multi-view sweep",
+        True,
+        False,
+    )
+
+
+def test_disagreeing_pairs_give_their_median_where_a_camera_could_have_it():
+    """A narrow view (focal 2.1x the longer side, as a museum object's) is kept from the median, flagged uncertain."""
+    narrow = choose_start(_estimate(median_per_diagonal=2.1 * 400 / 500, spread=0.27, num_pairs=15), 400, 300)
+    assert narrow.per_diagonal == pytest.approx(2.1 * 400 / 500) and narrow.uncertain
+    assert narrow.source == "image pairs, disagreeing"
+    # A median no lens gives (0.3x the longer side, 112 deg across) is no evidence: COLMAP's guess, 1.2x.
+    for median in (0.3 * 400 / 500, None):
+        guess = choose_start(_estimate(median_per_diagonal=median, spread=0.6, num_pairs=15), 400, 300)
+        assert guess.source == "default guess" and guess.uncertain
+        assert guess.per_diagonal * 500 == pytest.approx(1.2 * 400)

@@ -1,0 +1,72 @@
+"""`--help` of `ace0 reconstruct` and `ns-process-data ace0`: the everyday options first, the tuning knobs
+in one group after them, one default per option and no None among the choices; the flags keep their names."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import pytest
+import tyro
+
+from ace0_core.cli import Commands
+from ace0_core.config import OPTION_GROUPS, ReconstructionConfig, StartOptions
+
+REPO = Path(__file__).resolve().parents[1]
+
+EVERYDAY = ("--device", "--precision", "--preset {cpu,paper}", "--masks DIR", "--focal PX", "--max-images")
+EVERYDAY += ("--init-from PATH", "--refine-only", "--resume", "--overwrite")
+ADVANCED = ("--schedule-scale", "--refit-scale", "--num-seeds", "--refine-poses, --no-refine-poses", "--no-polish")
+
+
+def _help(module: str, command: str) -> str:
+    # Wide enough for one line per option, so that a default stated twice shows on one line.
+    env = dict(os.environ, COLUMNS="400")
+    result = subprocess.run(
+        [sys.executable, "-m", module, command, "--help"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert result.returncode == 0, result.stderr
+    return result.stdout
+
+
+@pytest.mark.parametrize(
+    "module, command, own",
+    [("ace0_core.cli", "reconstruct", "--images"), ("ace0_nerfstudio.process_data", "ace0", "--colmap-export")],
+)
+def test_help_shows_everyday_options_then_one_advanced_group(module, command, own):
+    text = _help(module, command)
+    assert "{None" not in text
+    assert not [line for line in text.splitlines() if line.count("(default:") > 1]
+    assert text.count("advanced options") == 1
+    heading = text.index("advanced options")
+    for flag in (own, *EVERYDAY):
+        assert -1 < text.find(flag) < heading, f"{flag} is not among the everyday options"
+    for flag in ADVANCED:
+        assert text.find(flag) > heading, f"{flag} is not among the advanced options"
+    for f in fields(ReconstructionConfig):
+        assert f"--{f.name.replace('_', '-')} " in text, f"ReconstructionConfig.{f.name} has no flag"
+
+
+def test_the_groups_keep_the_flag_names_and_the_defaults():
+    def parse(*args: str):
+        return tyro.cli(
+            Commands, args=["reconstruct", "--images", "in", "--output", "out", *args], registry=OPTION_GROUPS
+        )
+
+    plain = parse()
+    assert plain.engine == ReconstructionConfig() and plain.start == StartOptions()
+    given = parse(
+        *("--preset", "paper", "--schedule-scale", "0.5", "--no-polish", "--max-images", "5", "--refine-poses"),
+        *("--focal", "300", "--masks", "m", "--device", "cpu", "--init-from", "x", "--resume"),
+    )
+    expected = dict(preset="paper", schedule_scale=0.5, polish=False, max_images=5, refine_poses=True, focal=300.0)
+    assert given.engine == ReconstructionConfig(**expected, masks=Path("m"), device="cpu")
+    assert given.start == StartOptions(init_from=Path("x"), resume=True)
