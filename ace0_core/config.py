@@ -50,7 +50,9 @@ class ReconstructionOptions(ComputeOptions):
     """paper: the published schedules (for a GPU); cpu: 128-wide head, 25x shorter schedules."""
     masks: Annotated[Optional[Path], _default("none, every pixel is used", "DIR")] = None
     """Folder of one mask per image, <image stem>.png, white = keep, black = ignore (e.g. the backdrop of a turntable): masked pixels take part in nothing."""
-    focal: Annotated[Optional[float], _default("self-calibrated from image pairs", "PX")] = None
+    focal: Annotated[
+        Optional[float], _default("from the images' EXIF, else self-calibrated from image pairs", "PX")
+    ] = None
     """Initial focal length in pixels of the original images."""
     fixed_focal: bool = False
     """Keep the focal length fixed instead of refining it."""
@@ -70,7 +72,7 @@ class AdvancedOptions:
     seed: int = 0
     """Random seed; the same seed on the same machine gives the same result."""
     self_calibrate: bool = True
-    """Without --focal, estimate the initial focal from image pairs, or a multi-view sweep where they disagree (--no-self-calibrate: 70% of the image diagonal)."""
+    """Without --focal or an EXIF focal, estimate the initial focal from image pairs, or a multi-view sweep where they disagree (--no-self-calibrate: 70% of the image diagonal)."""
     depth_prior: Literal["two-view", "constant"] = "two-view"
     """Seed depth: triangulated with the best-matching partner image, or a constant depth."""
     seed_choice: Literal["random", "connected"] = "random"

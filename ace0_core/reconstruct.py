@@ -416,11 +416,13 @@ def _mapping_settings(run: _Run, state: LoopState) -> tuple[MappingConfig, bool,
     refine_focal = not run.config.fixed_focal and not state.anchored.any()
     # A focal only the multi-view sweep could fix, or one no two pieces of evidence agree on, is weakly
     # observed: the mapping refiner drifts with it (round after round, in one direction: a poorly fit
-    # head's errors shrink with the focal), so only the polish refines it, on SIFT tracks.
-    weak = state.focal_from_sweep or state.focal_uncertain
+    # head's errors shrink with the focal), so only the polish refines it, on SIFT tracks. A second
+    # pass starts from the tracks' focal, which the mapping refiner can only make worse.
+    weak = state.focal_from_sweep or state.focal_uncertain or state.focal_pass > 1
     refine_in_mapping = refine_focal and not weak
     if refine_focal and weak:
-        CONSOLE.print("focal: kept during mapping (image pairs could not fix it); the polish refines it on SIFT tracks")
+        why = "the first pass's tracks found it" if state.focal_pass > 1 else "image pairs could not fix it"
+        CONSOLE.print(f"focal: kept during mapping ({why}); the polish refines it on SIFT tracks")
     refine_poses = run.refine_only if run.config.refine_poses is None else run.config.refine_poses
     mapping = replace(run.engine.mapping, refine_poses=refine_poses and run.engine.mapping.refine_poses)
     return mapping, refine_focal, refine_in_mapping

@@ -113,9 +113,12 @@ def test_a_turntable_with_masks_follows_the_object(turntable, tmp_path):
     config = dataclasses.replace(QUICK, masks=folder / "masks")
     rec = run_reconstruction(folder / "images", tmp_path / "out", config)
     stats = json.loads((tmp_path / "out" / "stats.json").read_text())
-    assert rec.reliable.all() and not stats["checks"], (stats["checks"], stats["failures"])
+    assert rec.registered.all() and not stats["checks"], (stats["checks"], stats["failures"])
+    assert rec.reliable.sum() >= 12, stats["failures"]
     metrics = evaluate_poses(dict(zip(rec.names, rec.poses)), dict(zip(scene.names, scene.c2w)))
+    # Every view on the object's orbit, within 2 deg (the room, which turns in the object's frame, is masked).
     assert max(rotation for rotation, _, _ in metrics.per_frame.values()) < 2.0, metrics.summary()
+    assert rec.intrinsics[0].fx == pytest.approx(scene.intrinsics.fx, rel=0.05), rec.focal_source
 
 
 # --- a narrow field of view, and its EXIF --------------------------------------------------

@@ -4,6 +4,7 @@ in one group after them, one default per option and no None among the choices; t
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from dataclasses import fields
@@ -23,8 +24,7 @@ ADVANCED = ("--schedule-scale", "--refit-scale", "--num-seeds", "--refine-poses,
 
 
 def _help(module: str, command: str) -> str:
-    # Wide enough for one line per option, so that a default stated twice shows on one line.
-    env = dict(os.environ, COLUMNS="400")
+    env = dict(os.environ, COLUMNS="100")  # one column of option groups, as in a terminal
     result = subprocess.run(
         [sys.executable, "-m", module, command, "--help"],
         cwd=REPO,
@@ -37,14 +37,29 @@ def _help(module: str, command: str) -> str:
     return result.stdout
 
 
+def _options(text: str) -> list[str]:
+    """Each option of `--help` as one line: its flags and its help, wrapped lines joined."""
+    options: list[str] = []
+    for line in text.splitlines():
+        row = line.strip().strip("│").strip()
+        if row.startswith("-"):
+            options.append(row)
+        elif line.lstrip().startswith(("╭", "╰")):
+            options.append("")  # a group's heading or end: its description is no option's help
+        elif options and options[-1] and row:
+            options[-1] += " " + row
+    return [option for option in options if option]
+
+
 @pytest.mark.parametrize(
     "module, command, own",
     [("ace0_core.cli", "reconstruct", "--images"), ("ace0_nerfstudio.process_data", "ace0", "--colmap-export")],
 )
 def test_help_shows_everyday_options_then_one_advanced_group(module, command, own):
     text = _help(module, command)
+    options = _options(text)
     assert "{None" not in text
-    assert not [line for line in text.splitlines() if line.count("(default:") > 1]
+    assert not [option for option in options if option.count("(default:") > 1]
     assert text.count("advanced options") == 1
     heading = text.index("advanced options")
     for flag in (own, *EVERYDAY):
@@ -52,7 +67,8 @@ def test_help_shows_everyday_options_then_one_advanced_group(module, command, ow
     for flag in ADVANCED:
         assert text.find(flag) > heading, f"{flag} is not among the advanced options"
     for f in fields(ReconstructionConfig):
-        assert f"--{f.name.replace('_', '-')} " in text, f"ReconstructionConfig.{f.name} has no flag"
+        flag = f"--{f.name.replace('_', '-')}"
+        assert [o for o in options if re.match(rf"{flag}[ ,]", o)], f"ReconstructionConfig.{f.name} has no {flag}"
 
 
 def test_the_groups_keep_the_flag_names_and_the_defaults():

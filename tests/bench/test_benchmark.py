@@ -23,7 +23,7 @@ from ace0_core.common.errors import Ace0Error
 from ace0_core.common.evaluation import Similarity
 from ace0_core.common.geometry import c2w_to_nerfstudio, make_pose, quaternion_to_rotation
 from ace0_core.io.poses import PosedFrame, write_transforms
-from benchmark import cli, registry
+from benchmark import cli, registry, report
 from benchmark.accuracy import pose_accuracy
 from benchmark.methods import MethodResult, ReferenceMethod, run_method
 from benchmark.nerf import PRESETS, nerf_frames, normalisation, resized_images, run_view_synthesis
@@ -278,6 +278,29 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", short_side=240)
     # Its cache is its own; the default's settings (and so its earlier caches) are unchanged.
     assert small.settings()["short_side"] == 240 and "short_side" not in registry.METHODS["ace0"]("cpu").settings()
+    loop, _ = run_method(registry.METHODS["ace0-loop"]("cpu"), scene, tmp_path / "loop")
+    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", polish=False, extend=False)
+    assert loop.method == "ace0-loop"
+    (scene.folder / "masks").mkdir(exist_ok=True)
+    run_method(registry.METHODS["ace0-masks"]("cpu"), scene, tmp_path / "masks")
+    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", masks=scene.folder / "masks")
+    assert set(registry.METHODS["ace0"]("cpu").settings()).isdisjoint({"masks", "extend"})
+    # What each stage posed, where the focal came from and the seconds per stage reach the report.
+    assert result.details["stage_posed"] == {} and result.details["focal_source"] == ""
+    entry = {
+        "status": "ok",
+        "num_reliable": 3,
+        "details": {
+            **result.details,
+            "stage_posed": {"loop": 5, "polish": 2, "extension": 1},
+            "focal_source": "EXIF (8 of 8 images)",
+            "stage_seconds": {"seed": 12.0, "grow": 30.4},
+            "checks": ["the cameras barely move"],
+        },
+    }
+    lines = report.stages_markdown({"scenes": {"s": {"methods": {"ace0": entry}}}})
+    assert "| s | ace0 | 5 | 2 | 1 | 3 | EXIF (8 of 8 images) | seed 12, grow 30 |" in lines
+    assert "- s / ace0: the cameras barely move" in lines
 
 
 def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, tmp_path, monkeypatch):
