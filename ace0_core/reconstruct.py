@@ -195,9 +195,11 @@ class _Pass:
     unconfirmed: np.ndarray | None
     first_pass: dict | None = None
     """The first pass, where this is the second (`summary`)."""
+    cloud: tuple[np.ndarray, np.ndarray] | None = None
+    """Its point cloud, once `_cloud` computed it."""
 
     def tracks_reject(self) -> bool:
-        return max(self.tracks_focal_scale, 1 / self.tracks_focal_scale) > FOCAL_REJECTED
+        return focal_rejected(self.tracks_focal_scale) is not None
 
     def summary(self) -> dict:
         k = self.collection.intrinsics(0).with_focal_scale(self.focal_scale)
@@ -267,7 +269,7 @@ def _second_start(run: _Run, done: _Pass) -> FocalStart | None:
     return FocalStart(focal / _working_diagonal(run), f"the first pass's polish (x{done.tracks_focal_scale:.2f})")
 
 
-SECOND_PASS_CHANGE = 1.5
+SECOND_PASS_CHANGE = FOCAL_REJECTED
 """A second pass follows where the first pass's tracks would move its focal by more than this factor ..."""
 SECOND_PASS_CHANGE_UNSURE = 1.2
 """... or by more than this where no two pieces of evidence agreed on the first pass's start."""
@@ -688,7 +690,10 @@ def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
     """Check the reconstruction, write its folder; the point cloud comes from the head at ACE0's own poses."""
     config, engine, collection, n = run.config, run.engine, run.collection, len(run.collection)
     state, reliable = final.state, final.reliable.copy()
-    parts = _report_parts(run, state) if (~state.registered).sum() >= 2 and not run.init_frames else []
+    # One graph of the pairs of every image not reliable (a superset of the unregistered): for the
+    # separate parts and for the failures' overlap.
+    graph = run.view_graph(involving=~reliable) if not reliable.all() else None
+    parts = _report_parts(run, state, graph) if (~state.registered).sum() >= 2 and not run.init_frames else []
     export_start = time.perf_counter()
     points, colors = _cloud(run, final)
     checks, flagged = _check(run, final, reliable, points, parts)
@@ -707,7 +712,7 @@ def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
         radial=run.radial,
         focal_source=state.focal_source,
         checks=checks,
-        failures=_failures(run, state, reliable, flagged, parts),
+        failures=_failures(run, state, reliable, flagged, parts, graph),
         stage_posed=_stage_posed(state),
     )
     k = run.encoded.intrinsics(0).with_focal_scale(final.head_focal_scale)
@@ -737,7 +742,9 @@ def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
 
 def _cloud(run: _Run, done: _Pass) -> tuple[np.ndarray, np.ndarray]:
     """The point cloud (P, 3) and colours (P, 3) uint8 of a pass: its head's scene coordinates at ACE0's
-    own poses, and the points only the extension's images see."""
+    own poses, and the points only the extension's images see (computed once per pass)."""
+    if done.cloud is not None:
+        return done.cloud
     points, colors = scene_point_cloud(
         done.head,
         done.encoded,
@@ -748,7 +755,8 @@ def _cloud(run: _Run, done: _Pass) -> tuple[np.ndarray, np.ndarray]:
     )
     if done.extra_points is not None:
         points, colors = np.concatenate([points, done.extra_points[0]]), np.concatenate([colors, done.extra_points[1]])
-    return points, colors
+    done.cloud = (points, colors)
+    return done.cloud
 
 
 def _loop_motion(done: _Pass, points: np.ndarray):
@@ -789,14 +797,15 @@ def _check(run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, pa
     return checks, flagged
 
 
-def _failures(run: _Run, state: LoopState, reliable: np.ndarray, flagged: dict, parts) -> dict[str, str]:
-    """One line for every image not reliably posed: why (`diagnosis.failure_reason`)."""
+def _failures(run: _Run, state: LoopState, reliable: np.ndarray, flagged: dict, parts, graph) -> dict[str, str]:
+    """One line for every image not reliably posed: why (`diagnosis.failure_reason`); `graph`: the view
+    graph of at least the pairs of the images not reliable before the checks (None: all were)."""
     failed = np.flatnonzero(~reliable)
     if not len(failed):
         return {}
     part_size = {int(i): len(part) for part in parts for i in part}
     keypoints = np.array([len(run.matcher.points(run.encoded, i)) for i in range(len(run.collection))])
-    graph = run.view_graph(involving=~reliable)
+    graph = graph or run.view_graph(involving=~reliable)  # the checks took every mark
     overlaps = np.zeros(len(reliable), bool)
     for i, j in graph.edges:
         overlaps[i] |= bool(reliable[j])
@@ -855,9 +864,10 @@ def require_reliable(rec: Reconstruction, allow_partial: bool) -> None:
     )
 
 
-def _report_parts(run: _Run, state: LoopState) -> list[np.ndarray]:
-    """Say which unregistered images form parts of their own (no shared views with the reconstruction)."""
-    parts = run.view_graph(involving=~state.registered).separate_parts(state.registered)
+def _report_parts(run: _Run, state: LoopState, graph: ViewGraph) -> list[np.ndarray]:
+    """Say which unregistered images form parts of their own (no shared views with the reconstruction);
+    `graph` holds at least every pair of an unregistered image."""
+    parts = graph.separate_parts(state.registered)
     if parts:
         names = run.collection.names
         listed = "; ".join(
