@@ -21,7 +21,7 @@ from ace0_core.scr.mapping import scaled_schedule
 from ace0_core.scr.precision import Precision, PrecisionChoice, resolve_precision
 
 
-def _default(words: str, metavar: Optional[str] = None) -> Any:
+def help_default(words: str, metavar: Optional[str] = None) -> Any:
     """`--help`'s "(default: ...)" in words, where the value would not say it (None) or depends on the machine."""
     return tyro.conf.arg(help_behavior_hint=f"(default: {words})", metavar=metavar)
 
@@ -30,7 +30,7 @@ def _default(words: str, metavar: Optional[str] = None) -> Any:
 class ComputeOptions:
     """Where the head runs and in which precision (every `ace0` command and `ns-process-data ace0`)."""
 
-    device: Annotated[str, _default("cuda if available, else cpu")] = field(default_factory=default_device)
+    device: Annotated[str, help_default("cuda if available, else cpu")] = field(default_factory=default_device)
     """Torch device, e.g. cuda, cuda:1 or cpu."""
     precision: PrecisionChoice = "auto"
     """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
@@ -46,17 +46,17 @@ class ComputeOptions:
 class ReconstructionOptions(ComputeOptions):
     """The options a user decides: device, preset, masks, camera, which images."""
 
-    preset: Annotated[Optional[Literal["cpu", "paper"]], _default("paper with a cuda --device, else cpu")] = None
+    preset: Annotated[Optional[Literal["cpu", "paper"]], help_default("paper with a cuda --device, else cpu")] = None
     """paper: the published schedules (for a GPU); cpu: 128-wide head, 25x shorter schedules."""
-    masks: Annotated[Optional[Path], _default("none, every pixel is used", "DIR")] = None
+    masks: Annotated[Optional[Path], help_default("none, every pixel is used", "DIR")] = None
     """Folder of one mask per image, <image stem>.png, white = keep, black = ignore (e.g. the backdrop of a turntable): masked pixels take part in nothing."""
     focal: Annotated[
-        Optional[float], _default("from the images' EXIF, else self-calibrated from image pairs", "PX")
+        Optional[float], help_default("from the images' EXIF, else self-calibrated from image pairs", "PX")
     ] = None
     """Initial focal length in pixels of the original images."""
     fixed_focal: bool = False
     """Keep the focal length fixed instead of refining it."""
-    max_images: Annotated[Optional[int], _default("all")] = None
+    max_images: Annotated[Optional[int], help_default("all")] = None
     """Use at most this many images, spread evenly over the sorted names."""
     skip_corrupt: bool = False
     """Leave out unreadable images with a warning instead of stopping."""
@@ -77,7 +77,7 @@ class AdvancedOptions:
     """Seed depth: triangulated with the best-matching partner image, or a constant depth."""
     seed_choice: Literal["random", "connected"] = "random"
     """Seed images to try: random (the paper), or the best-connected images of the largest part of the keypoint-match view graph (not in the paper)."""
-    num_seeds: Annotated[Optional[int], _default("the preset's, 3 for cpu, 5 for paper")] = None
+    num_seeds: Annotated[Optional[int], help_default("the preset's, 3 for cpu, 5 for paper")] = None
     """Seed images to try."""
     short_side: int = 480
     """Images are resized so their shorter side has this many pixels for the network."""
@@ -85,15 +85,17 @@ class AdvancedOptions:
     """Safety cap on mapping/registration rounds."""
     min_new_share: float = 0.0
     """Also end the loop after a round that registers fewer new images than this share of all images, e.g. 0.05: fewer rounds, the polish poses the rest, less accurate poses (not in the paper; 0: only the paper's rule, under 1% growth)."""
+    short_rounds: bool = True
+    """A round that maps few images the last round did not runs a shorter schedule from the warm head: 4x its share of new images, at least half (not in the paper; --no-short-rounds: every round in full)."""
     schedule_scale: float = 1.0
     """Multiply every mapping iteration count (below 1: a quicker, rougher result)."""
-    refit_scale: Annotated[Optional[float], _default("the preset's, 0.5 for cpu, 1 for paper")] = None
+    refit_scale: Annotated[Optional[float], help_default("the preset's, 0.5 for cpu, 1 for paper")] = None
     """The final refit's iterations relative to a round's."""
-    refit_from_scratch: Annotated[Optional[bool], _default("the preset's, no for cpu, yes for paper")] = None
+    refit_from_scratch: Annotated[Optional[bool], help_default("the preset's, no for cpu, yes for paper")] = None
     """Final refit with a new head, or with the last round's head trained further."""
-    buffer_passes: Annotated[Optional[int], _default("the preset's, 10")] = None
+    buffer_passes: Annotated[Optional[int], help_default("the preset's, 10")] = None
     """Augmented passes per image in the training buffer."""
-    refine_poses: Annotated[Optional[bool], _default("only with --refine-only")] = None
+    refine_poses: Annotated[Optional[bool], help_default("only with --refine-only")] = None
     """Train ACE0's pose refiner with the head (it bends two-view-checked poses)."""
     two_view_check: bool = True
     """Turn a new registration to the two-view rotation to its nearest mapped image if they disagree (not in the paper)."""
@@ -162,7 +164,7 @@ def _everyday_and_advanced(info: StructTypeInfo) -> Optional[StructConstructorSp
 class StartOptions:
     """How a run starts: from scratch, from given poses, or where a killed run stopped."""
 
-    init_from: Annotated[Optional[Path], _default("none, start from the images alone")] = None
+    init_from: Annotated[Optional[Path], help_default("none, start from the images alone")] = None
     """Register onto given poses (COLMAP sparse model folder or transforms.json), kept as given with their cameras."""
     refine_only: bool = False
     """With --init-from: refine the given poses and focal instead of keeping them; add no other images."""

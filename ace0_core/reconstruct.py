@@ -443,8 +443,18 @@ def _grow(
         round_ = state.round + 1
         before = int(state.registered.sum())
         cfg = replace(given if round_ == 1 else mapping, refine_focal=refine_in_mapping, seed=config.seed + round_)
+        factor = round_schedule_factor(state, round_) if config.short_rounds else 1.0
+        if factor < 1.0:
+            cfg = scaled_schedule(cfg, factor)
         result = _map(
-            state, run.encoded, buffers, config, cfg, state.head, focal, f"round {round_}: mapping {before} images"
+            state,
+            run.encoded,
+            buffers,
+            config,
+            cfg,
+            state.head,
+            focal,
+            f"round {round_}: mapping {before} images" + (f" ({factor:.0%} schedule)" if factor < 1.0 else ""),
         )
         state.head = result.head
         reg_start = time.perf_counter()
@@ -485,6 +495,24 @@ def _grow(
             + (f" ({matched} from keypoint matches)" if run.match else "")
         )
     run.timed("grow", start)
+
+
+SHORT_ROUND_GAIN = 4.0
+"""A round's schedule is this many times its share of new images ..."""
+SHORT_ROUND_FLOOR = 0.5
+"""... and at least this share of the preset's (`round_schedule_factor`)."""
+
+
+def round_schedule_factor(state: LoopState, round_: int) -> float:
+    """The share of the preset's schedule a round runs (--short-rounds): the head comes warm from the
+    last round, so a round whose mapping set is mostly what the last round mapped needs less of it.
+    The round after the seed (its head fit two images) and rounds where a quarter or more are new run
+    in full."""
+    if round_ <= 1:
+        return 1.0
+    mapping = state.registered
+    new = int((mapping & (state.joined_round == state.round)).sum())
+    return float(min(1.0, max(SHORT_ROUND_FLOOR, SHORT_ROUND_GAIN * new / max(1, int(mapping.sum())))))
 
 
 def loop_ends(before: int, after: int, n: int, min_new_share: float = 0.0) -> bool:

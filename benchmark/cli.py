@@ -11,10 +11,10 @@ and a rerun skips everything that is done.
 from __future__ import annotations
 
 import traceback
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import numpy as np
 import torch
@@ -24,6 +24,7 @@ from rich.table import Table
 from ace0_core.common.console import CONSOLE, log, progress_bar
 from ace0_core.common.device import default_device
 from ace0_core.common.errors import Ace0Error, exit_on_user_error
+from ace0_core.config import help_default
 from ace0_core.io.files import atomic_write_text
 from benchmark.accuracy import method_agreement, pose_accuracy
 from benchmark.methods import Method, MethodFailed, NotRun, OverBudget, exit_on_sigterm, run_method
@@ -33,6 +34,7 @@ from benchmark.report import PLOTS, RESULTS_MD, machine_description, plot_trajec
 from benchmark.scenes import Scene, load_scene, subset_scene
 
 
+@tyro.conf.configure(tyro.conf.DisallowNone)
 @dataclass
 class BenchmarkConfig:
     """Compare pose estimators on scene folders: pose accuracy against each scene's reference.json
@@ -47,25 +49,25 @@ class BenchmarkConfig:
     """Methods to compare: ace0 (default config: two-view seed depth), ace0-constant-depth (ACE0 with a constant seed depth), ace0-no-polish (ACE0's own poses, without the bundle-adjustment polish), ace0-match-register (ACE0 --match-register), ace0-short-side-240 (ACE0 at a 240-px working resolution: small images are not enlarged to the default 480), ace0-masks (ACE0 --masks with the scene's masks/ folder), ace0-loop (ACE0's own loop alone, the paper's method: no polish, no extension), colmap (pycolmap defaults), colmap-fast (COLMAP's low-quality settings), colmap-sequential (sequential matching of the next 10 images by name, for video), colmap-global (exhaustive matching, COLMAP's global mapper), colmap-sequential-global (sequential matching, global mapper), sparse-colmap-ace0 (COLMAP on every 3rd image, then ACE0 --init-from that model with all images), reference (the scene's reference poses, an upper bound)."""
     nerf_preset: Literal["none", "cpu-quick", "paper"] = "none"
     """View synthesis: none (pose accuracy only); cpu-quick (reduced Nerfacto, 3000 iterations, 320 px, CPU, sized for about 30 min per scene and method on 2 free cores); paper (Nerfacto, 30k iterations, 640 px, GPU)."""
-    device: str = default_device()
-    """Torch device of ACE0 (cuda if available, else cpu)."""
-    nerf_scenes: Optional[tuple[str, ...]] = None
-    """Train Nerfacto only on these scenes (folder names; default: every scene). The others get pose accuracy only."""
-    nerf_device: Optional[str] = None
-    """Run Nerfacto on this device (cuda or cpu) instead of the preset's."""
-    nerf_iterations: Optional[int] = None
-    """Train Nerfacto for this many iterations instead of the preset's."""
-    nerf_threads: Optional[int] = None
-    """torch CPU threads for Nerfacto instead of the preset's (cpu-quick: 1, the others: torch's default)."""
+    device: Annotated[str, help_default("cuda if available, else cpu")] = field(default_factory=default_device)
+    """Torch device of ACE0."""
+    nerf_scenes: Annotated[Optional[tuple[str, ...]], help_default("every scene", "NAME [NAME ...]")] = None
+    """Train Nerfacto only on these scenes (folder names). The others get pose accuracy only."""
+    nerf_device: Annotated[Optional[str], help_default("the preset's", "STR")] = None
+    """Nerfacto's device: cuda or cpu."""
+    nerf_iterations: Annotated[Optional[int], help_default("the preset's", "INT")] = None
+    """Nerfacto's training iterations."""
+    nerf_threads: Annotated[Optional[int], help_default("the preset's: 1 for cpu-quick, else torch's", "INT")] = None
+    """torch CPU threads for Nerfacto."""
     test_interval: int = 8
     """Without a split.json, every this-many-th image (by sorted name, starting with the first) is a test image."""
     max_test_views: int = 2000
     """Larger test sets are sub-sampled evenly to this many views."""
-    sizes: Optional[tuple[int, ...]] = None
+    sizes: Annotated[Optional[tuple[int, ...]], help_default("off, every scene whole", "INT [INT ...]")] = None
     """Scaling run: benchmark each scene at these image counts instead (evenly spaced subsets by sorted name, reported as <scene>@<count>), each method in its own process with its peak memory measured; the report adds time and memory against the image count (table, log-log plot, fitted slopes)."""
     report_only: bool = False
     """Run nothing: write the report from what earlier runs into --output cached (poses, NeRF metrics, over-budget records); the rest is reported as not run. Assembles the report of runs made by several processes."""
-    time_budget: Optional[float] = None
+    time_budget: Annotated[Optional[float], help_default("none", "SECONDS")] = None
     """Stop a method still running after this many seconds and report it as over budget with the time it ran (a rerun with the same budget does not retry it). Runs each method in its own process, as --sizes does."""
 
     def nerf(self) -> NerfPreset | None:

@@ -3,6 +3,8 @@ checks, the reasons of failed images, the focal's start (EXIF, narrow views) and
 
 import dataclasses
 import json
+import re
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -20,10 +22,12 @@ from ace0_core.diagnosis import (
     still_cameras,
 )
 from ace0_core.io.images import exif_focal, load_image_collection
-from ace0_core.reconstruct import _exif_start, require_reliable, run_reconstruction
+from ace0_core.reconstruct import _calibrate, _exif_start, require_reliable, run_reconstruction
 from benchmark.synthetic import look_at
 
 QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6)
+# The turntables' loops add an image a round; the polish's PnP poses the rest, a round sooner.
+TURNTABLE = dataclasses.replace(QUICK, min_new_share=0.1)
 
 
 # --- the checks, on their own --------------------------------------------------------------
@@ -96,7 +100,7 @@ def turntable(synthetic_scene):
 
 def test_a_turntable_without_masks_is_not_called_reliable(turntable, tmp_path):
     _, folder = turntable
-    rec = run_reconstruction(folder / "images", tmp_path / "out", QUICK)
+    rec = run_reconstruction(folder / "images", tmp_path / "out", TURNTABLE)
     stats = json.loads((tmp_path / "out" / "stats.json").read_text())
     assert rec.registered.sum() >= 8  # the still room registers ...
     assert not rec.reliable.any()  # ... and is not called reliable
@@ -110,7 +114,7 @@ def test_a_turntable_without_masks_is_not_called_reliable(turntable, tmp_path):
 
 def test_a_turntable_with_masks_follows_the_object(turntable, tmp_path):
     scene, folder = turntable
-    config = dataclasses.replace(QUICK, masks=folder / "masks")
+    config = dataclasses.replace(TURNTABLE, masks=folder / "masks")
     rec = run_reconstruction(folder / "images", tmp_path / "out", config)
     stats = json.loads((tmp_path / "out" / "stats.json").read_text())
     assert rec.registered.all() and not stats["checks"], (stats["checks"], stats["failures"])
@@ -155,18 +159,28 @@ def _with_exif(folder, out, focal_px: float) -> float:
     return f35 / FULL_FRAME_DIAGONAL_MM * diagonal
 
 
-def test_an_exif_focal_is_used_and_said(narrow, tmp_path):
+def test_an_exif_focal_is_used_and_said(narrow, tmp_path, capsys):
     scene, folder = narrow
     images = tmp_path / "exif"
     expected = _with_exif(folder, images, scene.intrinsics.fx)
     assert expected == pytest.approx(scene.intrinsics.fx, rel=0.01)  # the 35 mm value is a whole number
     assert exif_focal(next(images.iterdir())) == pytest.approx(expected, rel=1e-3)
-    start = _exif_start(load_image_collection(images, short_side=240))
+    collection = load_image_collection(images, short_side=240)
+    # The loop's start: no matcher, so self-calibration (which needs one) would fail if it ran.
+    run = SimpleNamespace(
+        config=ReconstructionConfig(short_side=240),
+        collection=collection,
+        encoded=SimpleNamespace(intrinsics=collection.intrinsics),
+        matcher=None,
+        sift=None,
+    )
+    start = _calibrate(run)
     assert start.source == "EXIF (20 of 20 images)" and not start.uncertain
     assert start.per_diagonal * 400 == pytest.approx(expected, rel=1e-3)
-    quick = ReconstructionConfig(short_side=240, buffer_passes=2, num_seeds=1, max_rounds=1, polish=False, extend=False)
-    rec = run_reconstruction(images, tmp_path / "out", quick)
-    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
-    assert stats["focal_source"].startswith("EXIF") and rec.focal_source == stats["focal_source"]
-    assert not any(r.get("round") == "calibrate" for r in stats["rounds"])
-    assert "calibrate" not in stats["run"]["seconds"]  # no self-calibration ran
+    said = re.search(r"focal: ([0-9.]+) px .* from EXIF \(20 of 20 images\)", capsys.readouterr().err)
+    assert said and float(said.group(1)) == pytest.approx(expected, rel=1e-3)
+    # Where fewer than half carry it, self-calibration decides.
+    (images / "frame_000.jpg").unlink()
+    for path in sorted(images.iterdir())[:10]:
+        Image.open(path).save(path, quality=95)  # saved without EXIF
+    assert _exif_start(load_image_collection(images, short_side=240)) is None

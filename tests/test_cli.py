@@ -1,4 +1,4 @@
-"""`--help` of `ace0 reconstruct` and `ns-process-data ace0`: the everyday options first, the tuning knobs
+"""`--help` of `ace0 reconstruct`, `ns-process-data ace0` and `ace0-benchmark`: the everyday options first, the tuning knobs
 in one group after them, one default per option and no None among the choices; the flags keep their names."""
 
 from __future__ import annotations
@@ -86,3 +86,21 @@ def test_the_groups_keep_the_flag_names_and_the_defaults():
     expected = dict(preset="paper", schedule_scale=0.5, polish=False, max_images=5, refine_poses=True, focal=300.0)
     assert given.engine == ReconstructionConfig(**expected, masks=Path("m"), device="cpu")
     assert given.start == StartOptions(init_from=Path("x"), resume=True)
+
+
+def test_benchmark_help_has_one_default_per_option_and_no_none():
+    env = dict(os.environ, COLUMNS="100")
+    result = subprocess.run(
+        [sys.executable, "-m", "benchmark.cli", "--help"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert result.returncode == 0, result.stderr
+    options = _options(result.stdout)
+    assert "{None" not in result.stdout
+    assert not [option for option in options if option.count("(default:") > 1]
+    for flag in ("--device STR", "--nerf-scenes NAME", "--nerf-threads INT", "--sizes INT", "--time-budget SECONDS"):
+        assert [o for o in options if o.startswith(flag)], f"{flag} is not in the benchmark's --help"

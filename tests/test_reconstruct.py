@@ -17,7 +17,7 @@ from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.common.geometry import parse_pose_line
 from ace0_core.config import ReconstructionConfig
 from ace0_core.io.poses import read_transforms
-from ace0_core.reconstruct import loop_ends, run_reconstruction
+from ace0_core.reconstruct import loop_ends, round_schedule_factor, run_reconstruction
 
 # Small and short: CI runs this on two CPU cores.
 QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6)
@@ -122,6 +122,24 @@ def test_the_loop_ends_by_the_papers_rule_or_the_given_share():
     assert loop_ends(10, 24, 24) and loop_ends(100, 100, 200) and loop_ends(200, 201, 300)
     assert not loop_ends(100, 102, 300)
     assert loop_ends(100, 102, 300, min_new_share=0.05) and not loop_ends(100, 115, 300, min_new_share=0.05)
+
+
+def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
+    def state(joined: list[int], round_: int) -> LoopState:
+        joined_round = np.array(joined)
+        return LoopState(
+            round_, None, np.zeros((len(joined), 4, 4)), np.zeros(len(joined)), joined_round >= 0, joined_round
+        )
+
+    seeded = state([0, 0, 1, 1, 1, -1, -1, -1], round_=1)  # round 1 registered 3 beside the 2 seed images
+    assert round_schedule_factor(seeded, 1) == 1.0  # the round after the seed: always in full
+    assert round_schedule_factor(seeded, 2) == 1.0  # 3 new of 5: in full
+    tail = state([0] * 2 + [1] * 20 + [2] + [-1] * 5, round_=2)  # 1 new of 23
+    assert round_schedule_factor(tail, 3) == 0.5  # the floor
+    some = state([0] * 2 + [1] * 16 + [2] * 2 + [-1] * 5, round_=2)  # 2 new of 20: 4 x 10%
+    assert round_schedule_factor(some, 3) == 0.5  # 4 x 10% is under the floor
+    more = state([0] * 2 + [1] * 14 + [2] * 4 + [-1] * 5, round_=2)  # 4 new of 20: 4 x 20%
+    assert round_schedule_factor(more, 3) == pytest.approx(0.8)
 
 
 def test_the_rounds_end_by_the_loop_rule_and_an_idle_warm_refit_is_skipped(reconstruction):
