@@ -2,14 +2,24 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+import torch
 
 from ace0_core.common.encoder import make_encoder
 from ace0_core.common.features import EncodedImages
 from ace0_core.io.images import load_image_collection, with_cameras
 from benchmark.synthetic import SyntheticScene, make_scene, write_scene_folder
+
+
+def pytest_configure(config):
+    """Under pytest-xdist, each worker's torch uses its share of the cores: two workers each with every
+    core's thread would contend for them (torch's threads spin while they wait)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1:
+        torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) // workers))
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -54,6 +54,7 @@ def reconstruction(scene, tmp_path_factory, mapping_calls):
         return run_reconstruction(folder / "images", out, QUICK), out
 
 
+@pytest.mark.xdist_group("reconstruction")
 def test_seed_trials_use_their_batch_and_share_the_buffer(reconstruction, mapping_calls):
     engine = QUICK.engine
     seeds = [b for d, b in mapping_calls["batches"] if d.startswith("seed")]
@@ -65,6 +66,7 @@ def test_seed_trials_use_their_batch_and_share_the_buffer(reconstruction, mappin
     assert sampled and len(sampled) == len(set(sampled))
 
 
+@pytest.mark.xdist_group("reconstruction")
 def test_most_frames_register_with_accurate_poses(scene, reconstruction):
     # The issue's bar, which needs the bundle-adjustment polish (ACE0's own poses fall short).
     truth, _ = scene
@@ -77,6 +79,7 @@ def test_most_frames_register_with_accurate_poses(scene, reconstruction):
     assert metrics.median_centre_error < 0.02
 
 
+@pytest.mark.xdist_group("reconstruction")
 def test_outputs_are_written_and_consistent(reconstruction):
     rec, out = reconstruction
     for name in (
@@ -142,6 +145,7 @@ def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
     assert round_schedule_factor(more, 3) == pytest.approx(0.8)
 
 
+@pytest.mark.xdist_group("reconstruction")
 def test_the_rounds_end_by_the_loop_rule_and_an_idle_warm_refit_is_skipped(reconstruction):
     rec, _ = reconstruction
     rounds = [r for r in rec.rounds if isinstance(r["round"], int) and r["round"] > 0]
@@ -417,6 +421,7 @@ def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene,
         run_reconstruction(folder / "images", tmp_path / "without", dataclasses.replace(QUICK, extend=False))
 
 
+@pytest.mark.xdist_group("reconstruction")
 def test_resume_with_other_images_is_refused_in_one_line(scene, reconstruction, tmp_path):
     """A saved run resumes only with the images it was started with; others get a message, not a
     traceback from deep inside the loop."""
