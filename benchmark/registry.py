@@ -16,6 +16,7 @@ METHODS: dict[str, Callable[[str], Method]] = {
     "ace0-short-side-240": lambda device: Ace0Method(device, "ace0-short-side-240", short_side=240),
     "ace0-masks": lambda device: Ace0Method(device, "ace0-masks", masks=True),
     "ace0-loop": lambda device: Ace0Method(device, "ace0-loop", polish=False, extend=False),
+    "ace0-short-rounds": lambda device: Ace0Method(device, "ace0-short-rounds", short_rounds=True),
     "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
     "colmap": lambda device: ColmapMethod("colmap", fast=False),
     "colmap-fast": lambda device: ColmapMethod("colmap-fast", fast=True),

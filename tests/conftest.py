@@ -22,6 +22,12 @@ def pytest_configure(config):
         torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) // workers))
 
 
+def pytest_collection_modifyitems(config, items):
+    """The slow end-to-end tests first: xdist hands tests out in this order, so the long ones start
+    at once and the short ones fill the gaps, instead of one long test running alone at the end."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def precision_cache(tmp_path_factory):
     """The precision measurement is cached in a temporary folder, not in the user's ~/.cache."""

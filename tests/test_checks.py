@@ -98,6 +98,7 @@ def turntable(synthetic_scene):
     return synthetic_scene(16, 320, 240, name="turntable", trajectory="turntable", seed=0, arc_deg=120)
 
 
+@pytest.mark.slow
 def test_a_turntable_without_masks_is_not_called_reliable(turntable, tmp_path):
     _, folder = turntable
     rec = run_reconstruction(folder / "images", tmp_path / "out", TURNTABLE)
@@ -112,6 +113,7 @@ def test_a_turntable_without_masks_is_not_called_reliable(turntable, tmp_path):
         require_reliable(rec, allow_partial=False)
 
 
+@pytest.mark.slow
 def test_a_turntable_with_masks_follows_the_object(turntable, tmp_path):
     scene, folder = turntable
     config = dataclasses.replace(TURNTABLE, masks=folder / "masks")
@@ -135,6 +137,7 @@ def narrow(synthetic_scene):
     return synthetic_scene(20, 320, 240, name="narrow", trajectory="orbit", seed=0, arc_deg=90, focal=focal)
 
 
+@pytest.mark.slow
 def test_a_narrow_field_of_view_is_found_without_focal(narrow, tmp_path):
     scene, folder = narrow
     rec = run_reconstruction(folder / "images", tmp_path / "out", QUICK)

@@ -20,7 +20,8 @@ from ace0_core.io.poses import read_transforms
 from ace0_core.reconstruct import loop_ends, round_schedule_factor, run_reconstruction
 
 # Small and short: CI runs this on two CPU cores.
-QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6)
+# --short-rounds here, so the accuracy tests of the shared reconstruction check it end to end.
+QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6, short_rounds=True)
 
 
 @pytest.fixture(scope="module")
@@ -55,6 +56,7 @@ def reconstruction(scene, tmp_path_factory, mapping_calls):
 
 
 @pytest.mark.xdist_group("reconstruction")
+@pytest.mark.slow
 def test_seed_trials_use_their_batch_and_share_the_buffer(reconstruction, mapping_calls):
     engine = QUICK.engine
     seeds = [b for d, b in mapping_calls["batches"] if d.startswith("seed")]
@@ -67,6 +69,7 @@ def test_seed_trials_use_their_batch_and_share_the_buffer(reconstruction, mappin
 
 
 @pytest.mark.xdist_group("reconstruction")
+@pytest.mark.slow
 def test_most_frames_register_with_accurate_poses(scene, reconstruction):
     # The issue's bar, which needs the bundle-adjustment polish (ACE0's own poses fall short).
     truth, _ = scene
@@ -80,6 +83,7 @@ def test_most_frames_register_with_accurate_poses(scene, reconstruction):
 
 
 @pytest.mark.xdist_group("reconstruction")
+@pytest.mark.slow
 def test_outputs_are_written_and_consistent(reconstruction):
     rec, out = reconstruction
     for name in (
@@ -146,6 +150,7 @@ def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
 
 
 @pytest.mark.xdist_group("reconstruction")
+@pytest.mark.slow
 def test_the_rounds_end_by_the_loop_rule_and_an_idle_warm_refit_is_skipped(reconstruction):
     rec, _ = reconstruction
     rounds = [r for r in rec.rounds if isinstance(r["round"], int) and r["round"] > 0]
@@ -161,6 +166,7 @@ def test_the_rounds_end_by_the_loop_rule_and_an_idle_warm_refit_is_skipped(recon
     assert (refit["iterations"] > 0) == (last["registered"] > last["mapped"])
 
 
+@pytest.mark.slow
 def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, monkeypatch):
     _, folder = scene
     config = ReconstructionConfig(short_side=240, schedule_scale=0.4, buffer_passes=2, num_seeds=1, max_rounds=2)
@@ -196,6 +202,7 @@ def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, mo
 
 
 @pytest.mark.parametrize("from_sweep", [False, True])
+@pytest.mark.slow
 def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_path, monkeypatch, from_sweep):
     """Pairs' focal: refined while mapping; the sweep's (weakly observed): kept, the polish refines it."""
     from ace0_core.sfm.calibration import FocalEstimate
@@ -231,6 +238,7 @@ def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_
     assert LoopState.latest(tmp_path / "out").focal_from_sweep is from_sweep
 
 
+@pytest.mark.slow
 def test_a_run_killed_in_the_final_refit_resumes_with_the_refit(scene, tmp_path, monkeypatch):
     _, folder = scene
     config = ReconstructionConfig(short_side=240, schedule_scale=0.25, buffer_passes=2, num_seeds=1, max_rounds=8)
@@ -270,6 +278,7 @@ def test_bad_input_gives_one_line_errors(scene, tmp_path):
         run_reconstruction(folder / "images", blocker / "out", QUICK)
 
 
+@pytest.mark.slow
 def test_no_overlap_is_a_clear_error(tmp_path):
     rng = np.random.default_rng(0)
     from PIL import Image
@@ -322,6 +331,7 @@ def test_images_the_init_model_lacks_get_its_camera(scene):
     assert k.fx == pytest.approx(123.0)  # --focal still wins for the new frames
 
 
+@pytest.mark.slow
 def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, tmp_path):
     # "Sparse COLMAP + ACE0": a model with the exact poses of every other frame along the path;
     # the frames it lacks are registered onto it and the loop continues.
@@ -364,6 +374,7 @@ def _camera_refined_by_the_extension(monkeypatch) -> list[bool]:
     return calls
 
 
+@pytest.mark.slow
 def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_larger(
     synthetic_scene, tmp_path, monkeypatch
 ):
@@ -396,6 +407,7 @@ def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_large
     assert parts and all(name.startswith("b_") for name in reported) and len(reported) >= 4
 
 
+@pytest.mark.slow
 def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene, tmp_path, monkeypatch):
     """12 views around the whole room, neighbours about 30 deg apart, names shuffled: no seed model
     registers another view, so the loop keeps a two-view seed and COLMAP's incremental registration
@@ -422,6 +434,7 @@ def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene,
 
 
 @pytest.mark.xdist_group("reconstruction")
+@pytest.mark.slow
 def test_resume_with_other_images_is_refused_in_one_line(scene, reconstruction, tmp_path):
     """A saved run resumes only with the images it was started with; others get a message, not a
     traceback from deep inside the loop."""

@@ -100,6 +100,7 @@ def test_isolated_run_measures_memory_and_stops_at_its_budget(walk_folder, tmp_p
     assert "Traceback" in failed.value.traceback_text
 
 
+@pytest.mark.slow
 def test_scaling_run_reports_time_memory_and_slopes(walk_folder, tmp_path):
     config = cli.BenchmarkConfig(
         scenes=(walk_folder,),

@@ -29,11 +29,12 @@ SMALL = {
 
 @pytest.fixture(scope="module")
 def timed_orbit():
-    """The default scene, 30 orbit views of 320 x 240, built cold, with its build time."""
+    """The default scene, 30 orbit views of 320 x 240, built cold, with its build time in CPU seconds
+    of this process (the tests run in parallel workers: wall time would count the others' work)."""
     make_world.cache_clear()
-    start = time.perf_counter()
+    start = time.process_time()
     scene = make_scene(30, 320, 240, trajectory="orbit", seed=0)
-    return scene, time.perf_counter() - start
+    return scene, time.process_time() - start
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +107,7 @@ def _on_surface(points: np.ndarray, boxes: np.ndarray, tol: float) -> np.ndarray
 
 def test_thirty_images_render_in_under_five_seconds(timed_orbit):
     scene, seconds = timed_orbit
-    print(f"\n30 images of 320x240 (world included) in {seconds:.2f} s")
+    print(f"\n30 images of 320x240 (world included) in {seconds:.2f} CPU s")
     assert len(scene) == 30 and scene.images[0].shape == (240, 320, 3) and scene.depths[0].dtype == np.float32
     assert seconds < 8.0  # the target is 5 s; the margin is for a busy machine
 

@@ -37,6 +37,7 @@ def trained(scene_dir):
 
 
 @pytest.mark.xdist_group("relocalizer")
+@pytest.mark.slow
 def test_supervised_relocalization_of_held_out_frames(trained):
     scene, train, query, model, result, poses = trained
     reg = relocalize(model, query)
@@ -51,6 +52,7 @@ def test_supervised_relocalization_of_held_out_frames(trained):
 
 
 @pytest.mark.xdist_group("relocalizer")
+@pytest.mark.slow
 def test_noise_image_gets_low_confidence(trained, tmp_path):
     from PIL import Image
 
@@ -66,6 +68,7 @@ def test_noise_image_gets_low_confidence(trained, tmp_path):
 
 
 @pytest.mark.xdist_group("relocalizer")
+@pytest.mark.slow
 def test_save_load_gives_identical_predictions(trained, tmp_path):
     _, train, _, model, *_ = trained
     model.save(tmp_path)
@@ -140,6 +143,7 @@ def test_cell_texture_is_zero_on_flat_cells_and_large_on_edges():
 
 
 @pytest.mark.xdist_group("relocalizer")
+@pytest.mark.slow
 def test_flat_cells_stay_out_of_ransac(trained, tmp_path, monkeypatch):
     """A view whose left half is flat black registers on its textured half; RANSAC never sees the rest."""
     from PIL import Image
