@@ -19,7 +19,9 @@ def pytest_configure(config):
     core's thread would contend for them (torch's threads spin while they wait)."""
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
     if workers > 1:
-        torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) // workers))
+        threads = max(1, len(os.sched_getaffinity(0)) // workers)
+        torch.set_num_threads(threads)
+        os.environ.setdefault("OMP_NUM_THREADS", str(threads))  # the commands the tests start, too
 
 
 def pytest_collection_modifyitems(config, items):
