@@ -833,7 +833,8 @@ def _failures(run: _Run, state: LoopState, reliable: np.ndarray, flagged: dict, 
         return {}
     part_size = {int(i): len(part) for part in parts for i in part}
     keypoints = np.array([len(run.matcher.points(run.encoded, i)) for i in range(len(run.collection))])
-    graph = graph or run.view_graph(involving=~reliable)  # the checks took every mark
+    if graph is None:  # every image was reliable before the checks took marks
+        graph = run.view_graph(involving=~reliable)
     overlaps = np.zeros(len(reliable), bool)
     for i, j in graph.edges:
         overlaps[i] |= bool(reliable[j])

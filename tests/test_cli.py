@@ -23,10 +23,10 @@ EVERYDAY += ("--init-from PATH", "--refine-only", "--resume", "--overwrite")
 ADVANCED = ("--schedule-scale", "--refit-scale", "--num-seeds", "--refine-poses, --no-refine-poses", "--no-polish")
 
 
-def _help(module: str, command: str) -> str:
+def _help(module: str, *command: str) -> str:
     env = dict(os.environ, COLUMNS="100")  # one column of option groups, as in a terminal
     result = subprocess.run(
-        [sys.executable, "-m", module, command, "--help"],
+        [sys.executable, "-m", module, *command, "--help"],
         cwd=REPO,
         capture_output=True,
         text=True,
@@ -89,18 +89,9 @@ def test_the_groups_keep_the_flag_names_and_the_defaults():
 
 
 def test_benchmark_help_has_one_default_per_option_and_no_none():
-    env = dict(os.environ, COLUMNS="100")
-    result = subprocess.run(
-        [sys.executable, "-m", "benchmark.cli", "--help"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=env,
-    )
-    assert result.returncode == 0, result.stderr
-    options = _options(result.stdout)
-    assert "{None" not in result.stdout
+    text = _help("benchmark.cli")
+    options = _options(text)
+    assert "{None" not in text
     assert not [option for option in options if option.count("(default:") > 1]
     for flag in ("--device STR", "--nerf-scenes NAME", "--nerf-threads INT", "--sizes INT", "--time-budget SECONDS"):
         assert [o for o in options if o.startswith(flag)], f"{flag} is not in the benchmark's --help"
