@@ -26,6 +26,7 @@ registered none of the 17 images the loop left out; on COLMAP's own matches it r
 
 from __future__ import annotations
 
+import itertools
 import os
 import tempfile
 from contextlib import contextmanager
@@ -37,7 +38,7 @@ import numpy as np
 import pycolmap
 
 from ace0_core.common.console import CONSOLE
-from ace0_core.common.geometry import Intrinsics, fit_similarity, invert_pose
+from ace0_core.common.geometry import Intrinsics, fit_similarity, invert_pose, rotation_angle_deg
 
 SEED = 0
 """COLMAP's random seed (its RANSACs), so that a rerun gives the same model."""
@@ -61,11 +62,14 @@ class ExtendConfig:
     """A pair of posed images with this many verified matches checks their relative rotation."""
     check_max_deg: float = 5.0
     """Posed images whose relative rotation is further than this from their pair's two-view geometry
-    disagree. Posed images that agree with each other form groups; every group that no checked pair
-    contradicts with a larger anchoring group anchors COLMAP's loop."""
+    disagree. Posed images that agree with each other form groups; a group anchors COLMAP's loop unless
+    the evidence against the larger anchoring groups outweighs the evidence for them (`_agreeing_groups`)."""
     check_max_translation_deg: float = 30.0
     """... or whose direction from one camera to the other is further than this from it (where the pair
     has a baseline: COLMAP's geometry is an essential or fundamental matrix, not a homography)."""
+    bridge_max_deg: float = 10.0
+    """An image without a pose that two groups both see checks them against each other: the rotations
+    their pairs carry it to disagree beyond this (two pairs' margins) or agree."""
 
 
 @dataclass
@@ -267,10 +271,15 @@ def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, 
     matches (rotation and direction of motion): the anchors of COLMAP's loop.
 
     Posed images linked by agreeing pairs form groups; the groups are taken largest first, each unless
-    a checked pair contradicts it with a group taken before (the matches are only around the images
-    without a pose, so groups in different parts of the scene may share no checked pair: ACE0's poses
-    place them, and they all anchor). A posed image outside every group taken (it disagrees, or no pair
-    of it can be checked) is posed again by the loop where its matches allow, else keeps its pose.
+    the checked pairs contradict it with the groups taken before more often than they agree with them.
+    Two groups are checked against each other by the pairs across them (which disagree: an agreeing one
+    would have joined them) and through the images without a pose that they both see: such an image's
+    rotation, carried from one group's image by their pair, must match the one carried from the other's
+    (`ExtendConfig.bridge_max_deg`; where a group was posed from the wrong side of an object, the images
+    between it and the rest are the only ones to say so). The matches are only around the images without
+    a pose, so groups in different parts of the scene may share no evidence: ACE0's poses place them, and
+    they all anchor. A posed image outside every group taken (it disagrees, or no pair of it can be
+    checked) is posed again by the loop where its matches allow, else keeps its pose.
     No pair to check: all anchor."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -284,15 +293,22 @@ def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, 
         db.close()
     w2c = invert_pose(c2w)
     agree, disagree = [], []
+    carried: dict[int, list[tuple[int, np.ndarray]]] = {}  # image without a pose -> (posed image, its rotation)
     for pair_id, geometry in zip(pair_ids, geometries):
         first, second = (ids[int(i)] for i in pycolmap.pair_id_to_image_pair(pair_id))
-        if not (posed[first] and posed[second]) or len(geometry.inlier_matches) < config.check_min_inliers:
+        if not (posed[first] or posed[second]) or len(geometry.inlier_matches) < config.check_min_inliers:
             continue
         if int(geometry.config) not in _WITH_ROTATION or geometry.cam2_from_cam1 is None:
             continue
-        ours = w2c[second, :3, :3] @ w2c[first, :3, :3].T
         theirs = geometry.cam2_from_cam1.rotation.matrix()
-        angle = np.degrees(np.arccos(np.clip((np.trace(ours.T @ theirs) - 1) / 2, -1.0, 1.0)))
+        if not posed[second]:
+            carried.setdefault(second, []).append((first, theirs @ w2c[first, :3, :3]))
+            continue
+        if not posed[first]:
+            carried.setdefault(first, []).append((second, theirs.T @ w2c[second, :3, :3]))
+            continue
+        ours = w2c[second, :3, :3] @ w2c[first, :3, :3].T
+        angle = rotation_angle_deg(ours, theirs)
         rel = (
             w2c[second, :3, 3] - ours @ w2c[first, :3, 3]
         )  # our second camera's centre direction, in the first's frame
@@ -310,12 +326,22 @@ def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, 
     linked = np.zeros(n, bool)
     linked[edges.ravel()] = True
     sizes = np.bincount(component[linked], minlength=component.max() + 1)
-    # the groups of each disagreeing pair's images (a pair across two groups disagrees: an agreeing
-    # one would have joined them)
-    group_a, group_b = component[np.array(disagree, np.int64).reshape(-1, 2)].T
+    bridges = []  # (group, group, agrees) through an image without a pose
+    for partners in carried.values():
+        for (a, rotation_a), (b, rotation_b) in itertools.combinations(partners, 2):
+            if component[a] != component[b]:
+                agrees = rotation_angle_deg(rotation_a, rotation_b) <= config.bridge_max_deg
+                bridges.append((component[a], component[b], agrees))
+    evidence = np.array([(component[a], component[b], False) for a, b in disagree] + bridges, dtype=np.int64).reshape(
+        -1, 3
+    )
     taken = np.zeros(len(sizes), bool)
     for group in np.argsort(-sizes, kind="stable")[: np.count_nonzero(sizes)]:
-        taken[group] = not np.any(((group_a == group) & taken[group_b]) | ((group_b == group) & taken[group_a]))
+        with_taken = ((evidence[:, 0] == group) & taken[evidence[:, 1]]) | (
+            (evidence[:, 1] == group) & taken[evidence[:, 0]]
+        )
+        agreeing = int(evidence[with_taken, 2].sum())
+        taken[group] = not with_taken.sum() - agreeing > agreeing
     return posed & linked & taken[component]
 
 
