@@ -61,7 +61,7 @@ from ace0_core.sfm.calibration import FocalStart, choose_start, self_calibrate
 from ace0_core.sfm.colmap_extend import ExtendConfig, extend_reconstruction
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from ace0_core.sfm.polish import PolishConfig, polish_poses
-from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph
+from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph, contradicted_poses
 from ace0_core.stats import (
     ExtendStats,
     PolishStats,
@@ -117,17 +117,13 @@ class _Run:
     def timed(self, stage: str, start: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
 
-    def view_graph(self, involving: np.ndarray | None = None) -> ViewGraph:
-        """The keypoint-match view graph of the collection, built once when first needed;
-        `involving` (N,) bool: only the edges of those images (see `build_view_graph`), not kept."""
-        if self.graph is not None:
-            return self.graph
-        start = time.perf_counter()
-        graph = build_view_graph(self.encoded, self.matcher, involving=involving)
-        self.timed("view graph", start)
-        if involving is None:
-            self.graph = graph
-        return graph
+    def view_graph(self) -> ViewGraph:
+        """The keypoint-match view graph of the collection, built once when first needed."""
+        if self.graph is None:
+            start = time.perf_counter()
+            self.graph = build_view_graph(self.encoded, self.matcher)
+            self.timed("view graph", start)
+        return self.graph
 
 
 def run_reconstruction(
@@ -718,13 +714,12 @@ def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
     """Check the reconstruction, write its folder; the point cloud comes from the head at ACE0's own poses."""
     config, engine, collection, n = run.config, run.engine, run.collection, len(run.collection)
     state, reliable = final.state, final.reliable.copy()
-    # One graph of the pairs of every image not reliable (a superset of the unregistered): for the
-    # separate parts and for the failures' overlap.
-    graph = run.view_graph(involving=~reliable) if not reliable.all() else None
+    # The whole view graph: the separate parts, the check of the poses and the failures' overlap.
+    graph = run.view_graph()
     parts = _report_parts(run, state, graph) if (~state.registered).sum() >= 2 and not run.init_frames else []
     export_start = time.perf_counter()
     points, colors = _cloud(run, final)
-    checks, flagged = _check(run, final, reliable, points, parts)
+    checks, flagged = _check(run, final, reliable, points, parts, graph)
     rec = Reconstruction(
         names=collection.names,
         paths=list(collection.paths),
@@ -793,7 +788,9 @@ def _loop_motion(done: _Pass, points: np.ndarray):
     return camera_motion(done.head_poses[done.cloud_images], points)
 
 
-def _check(run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, parts) -> tuple[list[str], dict]:
+def _check(
+    run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, parts, graph: ViewGraph
+) -> tuple[list[str], dict]:
     """The whole-reconstruction checks (`diagnosis`): what they found, and the reason of every image
     they take the reliable mark from (by index). `reliable` is updated in place."""
     state, checks, flagged = final.state, [], {}
@@ -813,6 +810,15 @@ def _check(run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, pa
         flagged.update(
             {int(i): "its pose contradicts its pairs' two-view geometry" for i in np.flatnonzero(contradicted)}
         )
+    against = contradicted_poses(graph, run.encoded, run.matcher, state.poses, reliable, final.focal_scale) & free
+    if against.any():
+        checks.append(
+            f"{int(against.sum())} posed images contradict the keypoint matches they share with the rest (a group "
+            "posed from the wrong side of the object, or turned): they are not marked reliable"
+        )
+        flagged.update(
+            {int(i): "its pose contradicts its keypoint matches with the rest" for i in np.flatnonzero(against)}
+        )
     if parts:
         checks.append(
             f"the collection falls apart: {sum(map(len, parts))} images in {len(parts)} other part(s) share no "
@@ -826,15 +832,12 @@ def _check(run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, pa
 
 
 def _failures(run: _Run, state: LoopState, reliable: np.ndarray, flagged: dict, parts, graph) -> dict[str, str]:
-    """One line for every image not reliably posed: why (`diagnosis.failure_reason`); `graph`: the view
-    graph of at least the pairs of the images not reliable before the checks (None: all were)."""
+    """One line for every image not reliably posed: why (`diagnosis.failure_reason`)."""
     failed = np.flatnonzero(~reliable)
     if not len(failed):
         return {}
     part_size = {int(i): len(part) for part in parts for i in part}
     keypoints = np.array([len(run.matcher.points(run.encoded, i)) for i in range(len(run.collection))])
-    if graph is None:  # every image was reliable before the checks took marks
-        graph = run.view_graph(involving=~reliable)
     overlaps = np.zeros(len(reliable), bool)
     for i, j in graph.edges:
         overlaps[i] |= bool(reliable[j])

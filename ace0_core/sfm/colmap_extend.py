@@ -26,7 +26,6 @@ registered none of the 17 images the loop left out; on COLMAP's own matches it r
 
 from __future__ import annotations
 
-import itertools
 import os
 import tempfile
 from contextlib import contextmanager
@@ -38,7 +37,8 @@ import numpy as np
 import pycolmap
 
 from ace0_core.common.console import CONSOLE
-from ace0_core.common.geometry import Intrinsics, fit_similarity, invert_pose, rotation_angle_deg
+from ace0_core.common.geometry import Intrinsics, fit_similarity, invert_pose
+from ace0_core.sfm.viewgraph import groups_taken
 
 SEED = 0
 """COLMAP's random seed (its RANSACs), so that a rerun gives the same model."""
@@ -62,14 +62,11 @@ class ExtendConfig:
     """A pair of posed images with this many verified matches checks their relative rotation."""
     check_max_deg: float = 5.0
     """Posed images whose relative rotation is further than this from their pair's two-view geometry
-    disagree. Posed images that agree with each other form groups; a group anchors COLMAP's loop unless
-    the evidence against the larger anchoring groups outweighs the evidence for them (`_agreeing_groups`)."""
+    disagree. Posed images that agree with each other form groups; every group that no checked pair
+    contradicts with a larger anchoring group anchors COLMAP's loop."""
     check_max_translation_deg: float = 30.0
     """... or whose direction from one camera to the other is further than this from it (where the pair
     has a baseline: COLMAP's geometry is an essential or fundamental matrix, not a homography)."""
-    bridge_max_deg: float = 10.0
-    """An image without a pose that two groups both see checks them against each other: the rotations
-    their pairs carry it to disagree beyond this (two pairs' margins) or agree."""
 
 
 @dataclass
@@ -150,22 +147,24 @@ def extend_reconstruction(
         matched = posed & used  # the posed images COLMAP sees
         anchors = matched if keep_posed else _agreeing_groups(database, names, c2w, matched, config)
         grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
+        recheck = 0
+        if grown is not None and not keep_posed:
+            # The images the loop posed can link groups that no checked pair linked before (a group
+            # posed from the wrong side of an object has only images without a pose between it and the
+            # rest): checked again on the grown model, the anchors it contradicts are posed anew.
+            new, registered = _model_poses(grown, names)
+            dropped = anchors & registered & ~_agreeing_groups(database, names, new, registered, config)
+            if dropped.any():
+                recheck, anchors = int(dropped.sum()), anchors & ~dropped
+                grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
         if grown is not None:
             grown.extract_colors_for_all_images(str(folder))
     if grown is None:
         return unchanged("extension skipped: the posed images triangulate no point from COLMAP's matches")
-    index = {name: i for i, name in enumerate(names)}
-    out_w2c = {}
-    for image in grown.images.values():
-        if image.has_pose:
-            out_w2c[index[image.name]] = np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]])
-    kept = np.array([i for i in np.flatnonzero(anchors) if i in out_w2c])
+    new, registered = _model_poses(grown, names)
+    kept = np.flatnonzero(anchors & registered)
     if len(kept) < 2:
         return unchanged(f"extension: COLMAP's model kept {len(kept)} of the posed images, too few to map it back")
-    new = np.tile(np.eye(4), (n, 1, 1))
-    registered = np.zeros(n, bool)
-    for i, w2c in out_w2c.items():
-        new[i], registered[i] = invert_pose(w2c), True
     sim = fit_similarity(new[kept], c2w[kept])
     if sim is None:
         return unchanged("extension: the grown model's cameras collapsed")
@@ -188,11 +187,29 @@ def extend_reconstruction(
             if unconfirmed.any()
             else ""
         )
+        + (
+            f"; {recheck} of them contradicted only by the images that joined (checked again on the grown model)"
+            if recheck
+            else ""
+        )
     )
     points = grown.points3D.values()
     xyz = sim.apply_to_points(np.array([p.xyz for p in points]).reshape(-1, 3))
     rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
     return ExtendResult(poses, registered, joined, reposed, factor, radial, xyz, rgb, message, unconfirmed)
+
+
+def _model_poses(rec, names) -> tuple[np.ndarray, np.ndarray]:
+    """The camera-to-world poses (N, 4, 4) of COLMAP's model `rec`, in its frame, and which images
+    it posed (N,) bool; `names`: the images' names in it, by index."""
+    index = {name: i for i, name in enumerate(names)}
+    c2w, registered = np.tile(np.eye(4), (len(names), 1, 1)), np.zeros(len(names), bool)
+    for image in rec.images.values():
+        if image.has_pose:
+            i = index[image.name]
+            c2w[i] = invert_pose(np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]]))
+            registered[i] = True
+    return c2w, registered
 
 
 def _linked_images(folder: Path, paths, used: np.ndarray) -> tuple[Path, list[str]]:
@@ -271,19 +288,11 @@ def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, 
     matches (rotation and direction of motion): the anchors of COLMAP's loop.
 
     Posed images linked by agreeing pairs form groups; the groups are taken largest first, each unless
-    the checked pairs contradict it with the groups taken before more often than they agree with them.
-    Two groups are checked against each other by the pairs across them (which disagree: an agreeing one
-    would have joined them) and through the images without a pose that they both see: such an image's
-    rotation, carried from one group's image by their pair, must match the one carried from the other's
-    (`ExtendConfig.bridge_max_deg`; where a group was posed from the wrong side of an object, the images
-    between it and the rest are the only ones to say so). The matches are only around the images without
-    a pose, so groups in different parts of the scene may share no evidence: ACE0's poses place them, and
-    they all anchor. A posed image outside every group taken (it disagrees, or no pair of it can be
-    checked) is posed again by the loop where its matches allow, else keeps its pose.
+    a checked pair contradicts it with a group taken before (the matches are only around the images
+    without a pose, so groups in different parts of the scene may share no checked pair: ACE0's poses
+    place them, and they all anchor; `extend_reconstruction` checks them again on the grown model). A posed image outside every group taken (it disagrees, or no pair
+    of it can be checked) is posed again by the loop where its matches allow, else keeps its pose.
     No pair to check: all anchor."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     index = {name: i for i, name in enumerate(names)}
     db = pycolmap.Database.open(database)
     try:
@@ -293,22 +302,15 @@ def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, 
         db.close()
     w2c = invert_pose(c2w)
     agree, disagree = [], []
-    carried: dict[int, list[tuple[int, np.ndarray]]] = {}  # image without a pose -> (posed image, its rotation)
     for pair_id, geometry in zip(pair_ids, geometries):
         first, second = (ids[int(i)] for i in pycolmap.pair_id_to_image_pair(pair_id))
-        if not (posed[first] or posed[second]) or len(geometry.inlier_matches) < config.check_min_inliers:
+        if not (posed[first] and posed[second]) or len(geometry.inlier_matches) < config.check_min_inliers:
             continue
         if int(geometry.config) not in _WITH_ROTATION or geometry.cam2_from_cam1 is None:
             continue
-        theirs = geometry.cam2_from_cam1.rotation.matrix()
-        if not posed[second]:
-            carried.setdefault(second, []).append((first, theirs @ w2c[first, :3, :3]))
-            continue
-        if not posed[first]:
-            carried.setdefault(first, []).append((second, theirs.T @ w2c[second, :3, :3]))
-            continue
         ours = w2c[second, :3, :3] @ w2c[first, :3, :3].T
-        angle = rotation_angle_deg(ours, theirs)
+        theirs = geometry.cam2_from_cam1.rotation.matrix()
+        angle = np.degrees(np.arccos(np.clip((np.trace(ours.T @ theirs) - 1) / 2, -1.0, 1.0)))
         rel = (
             w2c[second, :3, 3] - ours @ w2c[first, :3, 3]
         )  # our second camera's centre direction, in the first's frame
@@ -317,32 +319,9 @@ def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, 
         moved = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
         moved_too_far = int(geometry.config) in _WITH_TRANSLATION and moved > config.check_max_translation_deg
         (agree if angle <= config.check_max_deg and not moved_too_far else disagree).append((first, second))
-    n = len(c2w)
     if not agree:
         return posed.copy()  # nothing to check against: the poses stand as given
-    edges = np.array(agree)
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    _, component = connected_components(graph, directed=False)
-    linked = np.zeros(n, bool)
-    linked[edges.ravel()] = True
-    sizes = np.bincount(component[linked], minlength=component.max() + 1)
-    bridges = []  # (group, group, agrees) through an image without a pose
-    for partners in carried.values():
-        for (a, rotation_a), (b, rotation_b) in itertools.combinations(partners, 2):
-            if component[a] != component[b]:
-                agrees = rotation_angle_deg(rotation_a, rotation_b) <= config.bridge_max_deg
-                bridges.append((component[a], component[b], agrees))
-    evidence = np.array([(component[a], component[b], False) for a, b in disagree] + bridges, dtype=np.int64).reshape(
-        -1, 3
-    )
-    taken = np.zeros(len(sizes), bool)
-    for group in np.argsort(-sizes, kind="stable")[: np.count_nonzero(sizes)]:
-        with_taken = ((evidence[:, 0] == group) & taken[evidence[:, 1]]) | (
-            (evidence[:, 1] == group) & taken[evidence[:, 0]]
-        )
-        agreeing = int(evidence[with_taken, 2].sum())
-        taken[group] = not with_taken.sum() - agreeing > agreeing
-    return posed & linked & taken[component]
+    return posed & groups_taken(len(c2w), agree, disagree)
 
 
 _WITH_ROTATION = {

@@ -2,18 +2,21 @@
 
 Each image is matched with its few most similar others (global descriptors), and a pair is an
 edge where a fundamental matrix (no focal needed) explains enough of its mutual-nearest-neighbour
-matches. The cost grows linearly with the images. The graph gives the loop a connected seed and
-tells a collection that falls apart into parts with no shared views from one that does not.
+matches. The cost grows linearly with the images. The graph gives the loop a connected seed, tells
+a collection that falls apart into parts with no shared views from one that does not, and checks
+the final poses: a group of images posed from the wrong side of an object agrees with itself, but
+not with the matches its images share with the rest (`contradicted_poses`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import poselib
 
 from ace0_core.common.features import EncodedImages
+from ace0_core.common.geometry import invert_pose
 from ace0_core.sfm.matching import RANSAC_ITERATIONS, KeypointMatcher, likely_neighbours, ransac_options
 
 
@@ -32,6 +35,22 @@ class ViewGraphConfig:
     """RANSAC iterations per pair (an edge's inlier ratio is high; unrelated pairs need not run long)."""
 
 
+@dataclass(frozen=True)
+class PoseCheckConfig:
+    """When the poses of an edge's images agree with its matches (`contradicted_poses`)."""
+
+    explained_px: float = 3.0
+    """A match is explained by two poses within this distance (network pixels): Sampson distance to the
+    epipolar line of their relative pose, or the transfer by their relative rotation alone (the images
+    turn on the spot)."""
+    agree_share: float = 0.5
+    """Poses that explain at least this share of the edge's matches agree ..."""
+    contradict_share: float = 0.25
+    """... and below this share contradict (between the two: no evidence). Measured on
+    britishmuseum_mold_cape's final poses: pairs of correct poses explain a median 95% (10th percentile
+    83%), pairs across a group posed from the other side 4-10%."""
+
+
 @dataclass
 class ViewGraph:
     """Verified image pairs and their inlier counts."""
@@ -39,6 +58,8 @@ class ViewGraph:
     num_images: int
     edges: dict[tuple[int, int], int]
     """(i, j) with i < j -> verified matches."""
+    matches: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)
+    """(i, j) -> keypoint indices (M, 2) of the verified matches in i and j."""
 
     def degree(self) -> np.ndarray:
         """(N,) verified matches summed over each image's edges."""
@@ -91,15 +112,10 @@ def build_view_graph(
     images: EncodedImages,
     matcher: KeypointMatcher,
     config: ViewGraphConfig = ViewGraphConfig(),
-    involving: np.ndarray | None = None,
 ) -> ViewGraph:
-    """The view graph of `images` (see the module docstring). involving: (N,) bool; only the
-    candidate pairs with at least one such image are verified (enough for `separate_parts` of the
-    images outside a reconstruction, at a cost that grows with their number, not with N)."""
-    edges = {}
+    """The view graph of `images` (see the module docstring)."""
+    edges, matches = {}, {}
     for i, j in likely_neighbours(images, config.neighbours):
-        if involving is not None and not (involving[i] or involving[j]):
-            continue
         i1, i2 = matcher.match_indices(images, i, j)
         if len(i1) < config.min_inliers:
             continue
@@ -109,7 +125,81 @@ def build_view_graph(
             ransac_options(config.ransac_iterations, max_epipolar_error=config.epipolar_px),
             {},
         )
-        inliers = int(np.sum(info["inliers"]))
-        if inliers >= config.min_inliers:
-            edges[(i, j)] = inliers
-    return ViewGraph(len(images), edges)
+        inliers = np.asarray(info["inliers"], bool)
+        if inliers.sum() >= config.min_inliers:
+            edges[(i, j)] = int(inliers.sum())
+            matches[(i, j)] = np.stack([i1[inliers], i2[inliers]], axis=1)
+    return ViewGraph(len(images), edges, matches)
+
+
+def contradicted_poses(
+    graph: ViewGraph,
+    images: EncodedImages,
+    matcher: KeypointMatcher,
+    c2w: np.ndarray,
+    posed: np.ndarray,
+    focal_scale: float,
+    config: PoseCheckConfig = PoseCheckConfig(),
+) -> np.ndarray:
+    """(N,) bool: posed images whose poses the view graph's matches contradict.
+
+    Each edge of two posed images agrees or contradicts by the share of its matches their poses
+    explain (`PoseCheckConfig`); posed images linked by agreeing edges form groups (`groups_taken`),
+    and the images of a group that contradicts a larger one are returned. An image without edges to
+    check is not.
+    """
+    w2c = invert_pose(np.asarray(c2w, np.float64))
+    agree, contradict = [], []
+    for (i, j), found in graph.matches.items():
+        if not (posed[i] and posed[j]):
+            continue
+        k_i, k_j = (images.intrinsics(v).with_focal_scale(focal_scale).matrix for v in (i, j))
+        x_i = np.c_[matcher.pixels(images, i, found[:, 0]), np.ones(len(found))] @ np.linalg.inv(k_i).T
+        x_j = matcher.pixels(images, j, found[:, 1])
+        relative = w2c[j] @ np.linalg.inv(w2c[i])
+        share = float(np.mean(_explained(x_i, x_j, relative, k_j, config.explained_px)))
+        if share >= config.agree_share:
+            agree.append((i, j))
+        elif share < config.contradict_share:
+            contradict.append((i, j))
+    return posed & ~groups_taken(len(w2c), agree, contradict) & _touched(len(w2c), agree + contradict)
+
+
+def _explained(rays_i: np.ndarray, x_j: np.ndarray, relative: np.ndarray, k_j: np.ndarray, px: float) -> np.ndarray:
+    """(M,) bool: matches (rays (M, 3) of image i, pixels (M, 2) of image j) that j's pose relative to
+    i's explains within `px`: by the epipolar line, or by the rotation alone."""
+    rotation, t = relative[:3, :3], relative[:3, 3]
+    rotated = rays_i @ rotation.T
+    transfer = rotated @ k_j.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        by_rotation = np.linalg.norm(transfer[:, :2] / transfer[:, 2:] - x_j, axis=1) < px
+        # The epipolar line of each ray in j's pixels: F x = K_j^-T [t]x R ray.
+        lines = np.cross(t, rotated) @ np.linalg.inv(k_j)
+        h_j = np.c_[x_j, np.ones(len(x_j))]
+        distance = np.abs(np.sum(lines * h_j, axis=1)) / np.linalg.norm(lines[:, :2], axis=1)
+    return by_rotation | (distance < px)
+
+
+def _touched(n: int, pairs) -> np.ndarray:
+    touched = np.zeros(n, bool)
+    touched[np.asarray(pairs, np.int64).reshape(-1)] = True
+    return touched
+
+
+def groups_taken(n: int, agree, disagree) -> np.ndarray:
+    """(N,) bool: the images of the groups that stand. Images linked by `agree` pairs form groups,
+    taken largest first unless a `disagree` pair links one to a group taken before (a pair across two
+    groups disagrees: an agreeing one would have joined them). Images in no agreeing pair stand in no group."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges = np.asarray(agree, np.int64).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, component = connected_components(graph, directed=False)
+    linked = _touched(n, edges)
+    sizes = np.bincount(component[linked], minlength=component.max() + 1)
+    group_a, group_b = component[np.asarray(disagree, np.int64).reshape(-1, 2)].T
+    taken = np.zeros(len(sizes), bool)
+    for group in np.argsort(-sizes, kind="stable")[: np.count_nonzero(sizes)]:
+        taken[group] = not np.any(((group_a == group) & taken[group_b]) | ((group_b == group) & taken[group_a]))
+    return linked & taken[component]

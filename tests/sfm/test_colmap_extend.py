@@ -141,11 +141,11 @@ def test_posed_groups_that_share_no_checked_pair_all_anchor(orbit):
     assert max(metrics.per_frame[name][0] for name in np.array(scene.names)[unposed]) < 1.0, metrics.summary()
 
 
-def test_a_group_posed_from_the_wrong_side_is_caught_through_the_images_between(orbit):
-    """Three neighbouring views posed as a group turned 40 deg (consistent with each other), and no pair
+def test_a_group_posed_from_the_wrong_side_is_caught_once_the_images_between_join(orbit):
+    """Three neighbouring views posed as a group turned 150 deg (consistent with each other), and no pair
     of posed images across it and the rest: only the image without a pose between them, which both
-    see, can tell. The rotations its pairs carry it to from either side disagree, so the smaller group
-    does not anchor COLMAP's loop, which poses it again from the other through that image."""
+    see, can tell. Once COLMAP's loop has posed it, its pairs contradict the smaller group, which the
+    loop then poses again from the rest through that image."""
     from scipy.spatial.transform import Rotation
 
     from ace0_core.common.geometry import Similarity
@@ -156,7 +156,7 @@ def test_a_group_posed_from_the_wrong_side_is_caught_through_the_images_between(
     wrong = np.isin(step, [6, 7, 8])
     unposed = np.isin(step, [5])
     centre = camera_centers(scene.c2w[wrong]).mean(0)
-    turn = Similarity(1.0, Rotation.from_euler("y", 40, degrees=True).as_matrix(), np.zeros(3))
+    turn = Similarity(1.0, Rotation.from_euler("y", 150, degrees=True).as_matrix(), np.zeros(3))
     moved = turn.apply_to_poses(scene.c2w[wrong])
     moved[:, :3, 3] += centre - turn.apply_to_points(centre)
     start = scene.c2w.copy()
@@ -165,8 +165,8 @@ def test_a_group_posed_from_the_wrong_side_is_caught_through_the_images_between(
     pairs = sorted({tuple(sorted((index[a], index[b]))) for a, b in chain})
     paths = [folder / "images" / name for name in scene.names]
     result = extend_reconstruction(paths, start, ~unposed, scene.intrinsics, pairs=pairs)
+    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
     assert result.reposed[wrong].all() and not result.reposed[~wrong].any(), result.message
     assert result.joined[unposed].all()
-    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
     worst = max(metrics.per_frame[name][0] for name in np.array(scene.names)[wrong | unposed])
     assert worst < 1.0, metrics.summary()

@@ -31,14 +31,11 @@ def test_two_worlds_are_two_parts_and_each_is_connected(two_scenes):
     assert parts[0] == ["a"] * 8  # one world's orbit is one connected part
     assert all(set(part) == {"b"} for part in parts[1:]) and sum(map(len, parts[1:])) == 5
     assert len(graph.edges) >= 7 + 2  # a chain through each world at least
-    # With world b and one image of world a outside a reconstruction, only their edges are verified,
-    # and they give the same separate parts as the whole graph.
+    # With world b outside a reconstruction of world a, world b is a separate part.
     outside = np.array([n[0] == "b" for n in names])
-    outside[0] = True
-    partial = build_view_graph(two_scenes, KeypointMatcher(), involving=outside)
-    assert partial.edges == {e: w for e, w in graph.edges.items() if outside[e[0]] or outside[e[1]]}
-    parts = [p.tolist() for p in graph.separate_parts(~outside)]
-    assert [p.tolist() for p in partial.separate_parts(~outside)] == parts and parts
+    separate = graph.separate_parts(~outside)
+    assert separate and all(outside[part].all() for part in separate)
+    assert all(len(graph.matches[e]) == w for e, w in graph.edges.items())
 
 
 def test_components_among_a_subset_and_links():
@@ -53,3 +50,31 @@ def test_components_among_a_subset_and_links():
     registered = np.array([True, True, True, False, False, False])
     assert [p.tolist() for p in graph.separate_parts(registered)] == [[3, 4]]
     assert graph.separate_parts(registered, min_size=3) == []
+
+
+def test_a_group_posed_turned_contradicts_its_matches_with_the_rest(synthetic_scene, encode):
+    """True poses explain every edge's matches; three neighbouring views turned 40 deg as a group agree
+    with each other but not with the rest, and only they are found."""
+    from scipy.spatial.transform import Rotation
+
+    from ace0_core.common.geometry import Similarity, camera_centers
+    from ace0_core.sfm.viewgraph import contradicted_poses
+
+    scene, folder = synthetic_scene(10, 320, 240, name="pose_check", trajectory="orbit", seed=1, arc_deg=120)
+    images = encode(folder, scene=scene)
+    matcher = KeypointMatcher()
+    graph = build_view_graph(images, matcher)
+    order = {name: i for i, name in enumerate(images.names)}
+    c2w = np.stack([scene.c2w[scene.names.index(name)] for name in images.names])
+    step = np.array([scene.trajectory_index[scene.names.index(name)] for name in order])
+    posed = np.ones(len(c2w), bool)
+    assert not contradicted_poses(graph, images, matcher, c2w, posed, 1.0).any()
+    wrong = np.isin(step, [6, 7, 8])
+    centre = camera_centers(c2w[wrong]).mean(0)
+    turn = Similarity(1.0, Rotation.from_euler("y", 40, degrees=True).as_matrix(), np.zeros(3))
+    turned = c2w.copy()
+    turned[wrong] = turn.apply_to_poses(c2w[wrong])
+    turned[wrong, :3, 3] += centre - turn.apply_to_points(centre)
+    np.testing.assert_array_equal(contradicted_poses(graph, images, matcher, turned, posed, 1.0), wrong)
+    # A focal 10% off still explains the true poses' matches (a polished focal is closer than that).
+    assert not contradicted_poses(graph, images, matcher, c2w, posed, 1.1).any()
