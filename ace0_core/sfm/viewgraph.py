@@ -45,10 +45,12 @@ class PoseCheckConfig:
     turn on the spot)."""
     agree_share: float = 0.5
     """Poses that explain at least this share of the edge's matches agree ..."""
-    contradict_share: float = 0.25
-    """... and below this share contradict (between the two: no evidence). Measured on
-    britishmuseum_mold_cape's final poses: pairs of correct poses explain a median 95% (10th percentile
-    83%), pairs across a group posed from the other side 4-10%."""
+    contradict_share: float = 0.15
+    """... and below this share contradict; between the two they neither agree nor contradict (a group's
+    contradicting edges must outnumber those, `groups_taken`). Measured on final poses: correct pairs
+    explain a median 95-100% on britishmuseum_mold_cape, fox, templering, kitti and fern, 30-95% on
+    opensfm_lund (its focal 12% off; edges on repeated facades down to 3%); pairs across a group posed
+    from the other side of an object 4-10%."""
 
 
 @dataclass
@@ -149,7 +151,7 @@ def contradicted_poses(
     check is not.
     """
     w2c = invert_pose(np.asarray(c2w, np.float64))
-    agree, contradict = [], []
+    agree, contradict, between = [], [], []
     for (i, j), found in graph.matches.items():
         if not (posed[i] and posed[j]):
             continue
@@ -158,11 +160,10 @@ def contradicted_poses(
         x_j = matcher.pixels(images, j, found[:, 1])
         relative = w2c[j] @ np.linalg.inv(w2c[i])
         share = float(np.mean(_explained(x_i, x_j, relative, k_j, config.explained_px)))
-        if share >= config.agree_share:
-            agree.append((i, j))
-        elif share < config.contradict_share:
-            contradict.append((i, j))
-    return posed & ~groups_taken(len(w2c), agree, contradict) & _touched(len(w2c), agree + contradict)
+        (agree if share >= config.agree_share else contradict if share < config.contradict_share else between).append(
+            (i, j)
+        )
+    return posed & ~groups_taken(len(w2c), agree, contradict, between) & _touched(len(w2c), agree + contradict)
 
 
 def _explained(rays_i: np.ndarray, x_j: np.ndarray, relative: np.ndarray, k_j: np.ndarray, px: float) -> np.ndarray:
@@ -186,10 +187,12 @@ def _touched(n: int, pairs) -> np.ndarray:
     return touched
 
 
-def groups_taken(n: int, agree, disagree) -> np.ndarray:
+def groups_taken(n: int, agree, disagree, between=()) -> np.ndarray:
     """(N,) bool: the images of the groups that stand. Images linked by `agree` pairs form groups,
-    taken largest first unless a `disagree` pair links one to a group taken before (a pair across two
-    groups disagrees: an agreeing one would have joined them). Images in no agreeing pair stand in no group."""
+    taken largest first unless the `disagree` pairs that link one to the groups taken before outnumber
+    its `between` pairs with them (pairs that neither agree nor disagree; none given: one disagreeing
+    pair refuses it). A pair across two groups does not agree: it would have joined them. Images in no
+    agreeing pair stand in no group."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -198,8 +201,15 @@ def groups_taken(n: int, agree, disagree) -> np.ndarray:
     _, component = connected_components(graph, directed=False)
     linked = _touched(n, edges)
     sizes = np.bincount(component[linked], minlength=component.max() + 1)
-    group_a, group_b = component[np.asarray(disagree, np.int64).reshape(-1, 2)].T
+    against = component[np.asarray(disagree, np.int64).reshape(-1, 2)].T
+    neutral = component[np.asarray(between, np.int64).reshape(-1, 2)].T
     taken = np.zeros(len(sizes), bool)
+
+    def with_taken(pairs, group):
+        a, b = pairs
+        return int(np.sum(((a == group) & taken[b]) | ((b == group) & taken[a])))
+
     for group in np.argsort(-sizes, kind="stable")[: np.count_nonzero(sizes)]:
-        taken[group] = not np.any(((group_a == group) & taken[group_b]) | ((group_b == group) & taken[group_a]))
+        count = with_taken(against, group)
+        taken[group] = count == 0 or (len(between) > 0 and count <= with_taken(neutral, group))
     return linked & taken[component]

@@ -78,3 +78,17 @@ def test_a_group_posed_turned_contradicts_its_matches_with_the_rest(synthetic_sc
     np.testing.assert_array_equal(contradicted_poses(graph, images, matcher, turned, posed, 1.0), wrong)
     # A focal 10% off still explains the true poses' matches (a polished focal is closer than that).
     assert not contradicted_poses(graph, images, matcher, c2w, posed, 1.1).any()
+
+
+def test_a_group_is_refused_where_its_contradictions_outnumber_the_rest_of_its_evidence():
+    from ace0_core.sfm.viewgraph import groups_taken
+
+    agree = [(0, 1), (1, 2), (3, 4)]
+    both = np.ones(6, bool)
+    both[5] = False  # in no agreeing pair: in no group
+    assert groups_taken(6, agree, []).tolist() == both.tolist()
+    assert groups_taken(6, agree, [(2, 3)]).tolist() == [True, True, True, False, False, False]
+    # Pairs that neither agree nor contradict weigh against the contradictions ...
+    assert groups_taken(6, agree, [(2, 3)], [(1, 3)]).tolist() == both.tolist()
+    # ... until the contradictions outnumber them.
+    assert groups_taken(6, agree, [(2, 3), (0, 4)], [(1, 3)]).tolist() == [True, True, True, False, False, False]
