@@ -51,6 +51,10 @@ class PoseCheckConfig:
     explain a median 95-100% on britishmuseum_mold_cape, fox, templering, kitti and fern, 30-95% on
     opensfm_lund (its focal 12% off; edges on repeated facades down to 3%); pairs across a group posed
     from the other side of an object 4-10%."""
+    min_contradicting: int = 2
+    """A group is refused on at least this many contradicting edges: one edge can be a false match on
+    repeated or symmetric structure (on britishmuseum_mold_cape one correct image's only edge matched
+    the object's other side: 1% explained)."""
 
 
 @dataclass
@@ -163,7 +167,7 @@ def contradicted_poses(
         (agree if share >= config.agree_share else contradict if share < config.contradict_share else between).append(
             (i, j)
         )
-    return posed & ~groups_taken(len(w2c), agree, contradict, between) & _touched(len(w2c), agree + contradict)
+    return posed & ~groups_taken(len(w2c), agree, contradict, between, alone=True, min_against=config.min_contradicting)
 
 
 def _explained(rays_i: np.ndarray, x_j: np.ndarray, relative: np.ndarray, k_j: np.ndarray, px: float) -> np.ndarray:
@@ -181,25 +185,21 @@ def _explained(rays_i: np.ndarray, x_j: np.ndarray, relative: np.ndarray, k_j: n
     return by_rotation | (distance < px)
 
 
-def _touched(n: int, pairs) -> np.ndarray:
-    touched = np.zeros(n, bool)
-    touched[np.asarray(pairs, np.int64).reshape(-1)] = True
-    return touched
-
-
-def groups_taken(n: int, agree, disagree, between=()) -> np.ndarray:
+def groups_taken(n: int, agree, disagree, between=(), alone: bool = False, min_against: int = 1) -> np.ndarray:
     """(N,) bool: the images of the groups that stand. Images linked by `agree` pairs form groups,
-    taken largest first unless the `disagree` pairs that link one to the groups taken before outnumber
-    its `between` pairs with them (pairs that neither agree nor disagree; none given: one disagreeing
-    pair refuses it). A pair across two groups does not agree: it would have joined them. Images in no
-    agreeing pair stand in no group."""
+    taken largest first unless at least `min_against` `disagree` pairs link one to the groups taken
+    before and they outnumber its `between` pairs with them (pairs that neither agree nor disagree). A pair across two groups does not agree: it would have joined them. An image in no
+    agreeing pair stands in no group, or with `alone` is a group of its own (last)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
     edges = np.asarray(agree, np.int64).reshape(-1, 2)
     graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
     _, component = connected_components(graph, directed=False)
-    linked = _touched(n, edges)
+    linked = np.ones(n, bool)
+    if not alone:
+        linked[:] = False
+        linked[edges.reshape(-1)] = True
     sizes = np.bincount(component[linked], minlength=component.max() + 1)
     against = component[np.asarray(disagree, np.int64).reshape(-1, 2)].T
     neutral = component[np.asarray(between, np.int64).reshape(-1, 2)].T
@@ -211,5 +211,5 @@ def groups_taken(n: int, agree, disagree, between=()) -> np.ndarray:
 
     for group in np.argsort(-sizes, kind="stable")[: np.count_nonzero(sizes)]:
         count = with_taken(against, group)
-        taken[group] = count == 0 or (len(between) > 0 and count <= with_taken(neutral, group))
+        taken[group] = count < max(1, min_against) or count <= with_taken(neutral, group)
     return linked & taken[component]

@@ -92,3 +92,7 @@ def test_a_group_is_refused_where_its_contradictions_outnumber_the_rest_of_its_e
     assert groups_taken(6, agree, [(2, 3)], [(1, 3)]).tolist() == both.tolist()
     # ... until the contradictions outnumber them.
     assert groups_taken(6, agree, [(2, 3), (0, 4)], [(1, 3)]).tolist() == [True, True, True, False, False, False]
+    # One contradiction may be a false match: with two required, it refuses nothing.
+    assert groups_taken(6, agree, [(2, 3)], min_against=2).tolist() == both.tolist()
+    # Alone, an image in no agreeing pair is a group of its own, refused like the others.
+    assert groups_taken(6, agree, [(2, 5), (1, 5)], alone=True, min_against=2).tolist() == [True] * 5 + [False]
