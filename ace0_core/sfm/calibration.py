@@ -131,8 +131,14 @@ class FocalEstimate:
                 f"spread {self.spread:.0%})"
             )
         if self.multiview is not None:
-            clusters = ", ".join(f"{r * diagonal:.0f}" if np.isfinite(r) else "none" for r in self.multiview)
-            pairs += f", the multi-view sweep's clusters {'agree' if start.from_sweep else 'disagree'} ({clusters} px)"
+            found = [r for r in self.multiview if np.isfinite(r)]
+            if not found:
+                pairs += f", none of the multi-view sweep's {len(self.multiview)} clusters gave an estimate"
+            else:
+                clusters = ", ".join(f"{r * diagonal:.0f}" if np.isfinite(r) else "none" for r in self.multiview)
+                pairs += (
+                    f", the multi-view sweep's clusters {'agree' if start.from_sweep else 'disagree'} ({clusters} px)"
+                )
         return f"{focal} ({pairs})" + (
             "; uncertain: a second start follows if the tracks reject it" if start.uncertain else ""
         )

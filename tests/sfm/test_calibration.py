@@ -83,6 +83,14 @@ def test_pairs_that_disagree_give_no_estimate_without_the_sweep(orbit_images, mo
     assert "disagree" in estimate.describe(choose_start(estimate, 320, 240), 400.0)
 
 
+def test_a_sweep_that_found_nothing_says_so():
+    nothing = FocalEstimate(None, 2.0, 0.27, 52, (float("nan"),) * 3)
+    line = nothing.describe(choose_start(nothing, 1000, 750), 1250.0)
+    assert "none of the multi-view sweep's 3 clusters gave an estimate" in line and "none, none" not in line
+    some = FocalEstimate(None, 2.0, 0.27, 52, (1.6, float("nan"), 0.9))
+    assert "clusters disagree (2000, none, 1125 px)" in some.describe(choose_start(some, 1000, 750), 1250.0)
+
+
 def test_multiview_sweep_finds_the_focal_where_the_pairs_disagree(orbit_images, monkeypatch):
     _disagreeing_pairs(monkeypatch)
     estimate = self_calibrate(orbit_images, KeypointMatcher())
