@@ -19,6 +19,9 @@ class EnginePreset(ScrConfig):
     """ACE0's final refit with a new head (the paper) or with the last round's head trained further."""
     num_seeds: int = 5
     """Seed images ACE0 tries (the paper: 5)."""
+    seed_enough: float = 1.0
+    """A seed trial whose model registers at least this share of the other images ends the trials
+    (`seed_trials_end`; 1.0: only when every image registers)."""
     refit_scale: float = 1.0
     """The final refit's iteration counts relative to a mapping round's."""
     seed_batch_size: int | None = None
@@ -38,13 +41,14 @@ PRESETS = {
     # (scr.mapping), the refit warm and half a round long
     # (at this schedule a new head ends less converged than the last round's, and the polish
     # carries the final accuracy), 3 seeds whose trials map at half the batch (a seed maps one
-    # or two images); `ace0 map`, with no polish after it, trains 2.5 rounds' schedule.
+    # or two images) and end at the first that registers half the others; `ace0 map`, with no polish after it, trains 2.5 rounds' schedule.
     # Measurements behind these choices: docs/experiments.md.
     "cpu": EnginePreset(
         head=HEAD_PRESETS["cpu"],
         mapping=MAPPING_PRESETS["cpu"],
         refit_from_scratch=False,
         num_seeds=3,
+        seed_enough=0.5,
         refit_scale=0.5,
         seed_batch_size=1280,
         map_scale=2.5,

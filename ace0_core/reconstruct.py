@@ -1076,14 +1076,21 @@ def seed_reconstruction(
         state.stats.append(SeedTrialStats(images.names[seed], float(rate), result.iterations, result.seconds))
         if best is None or state.registered.sum() > best.registered.sum():
             best = state
-        if best.registered.sum() == n:
-            break  # every image registers: no other seed can do better (ties keep the first)
+        if seed_trials_end(float(rate), int(best.registered.sum()), n, engine.seed_enough):
+            break
     if best is None or best.registered.sum() < 2:
         raise Ace0Error(
             "no seed image could be initialised: the images share too little overlap "
             "(check they show one scene), or try --depth-prior constant or another --seed"
         )
     return best
+
+
+def seed_trials_end(rate: float, registered: int, n: int, enough: float) -> bool:
+    """Whether the seed trials stop after one whose model registered `rate` of the other images (the
+    best so far: `registered` of `n`): every image registers (no seed can do better), or at least
+    `enough` of the others do (the rounds grow the rest; a later seed rarely registers more)."""
+    return registered == n or rate >= enough
 
 
 def _state_from_poses(

@@ -17,7 +17,8 @@ from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.common.geometry import parse_pose_line
 from ace0_core.config import ReconstructionConfig
 from ace0_core.io.poses import read_transforms
-from ace0_core.reconstruct import loop_ends, round_schedule_factor, run_reconstruction
+from ace0_core.presets import PRESETS
+from ace0_core.reconstruct import loop_ends, round_schedule_factor, run_reconstruction, seed_trials_end
 
 # Small and short: CI runs this on two CPU cores.
 # --short-rounds here, so the accuracy tests of the shared reconstruction check it end to end.
@@ -129,6 +130,13 @@ def test_the_loop_ends_by_the_papers_rule_or_the_given_share():
     assert loop_ends(10, 24, 24) and loop_ends(100, 100, 200) and loop_ends(200, 201, 300)
     assert not loop_ends(100, 102, 300)
     assert loop_ends(100, 102, 300, min_new_share=0.05) and not loop_ends(100, 115, 300, min_new_share=0.05)
+
+
+def test_seed_trials_end_at_a_seed_that_registers_most_of_the_others():
+    cpu, paper = PRESETS["cpu"].seed_enough, PRESETS["paper"].seed_enough
+    assert seed_trials_end(0.89, 19, 20, cpu)  # kitti_seq00_f100's first trial: the later ones did worse
+    assert not seed_trials_end(0.43, 130, 300, cpu)  # tum_fr1_rpy at 300 frames: the next trial may do better
+    assert not seed_trials_end(0.89, 19, 20, paper) and seed_trials_end(1.0, 20, 20, paper)  # the paper tries all
 
 
 def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
