@@ -32,6 +32,7 @@ import numpy as np
 from ace0_core.common.errors import Ace0Error
 from ace0_core.common.geometry import Intrinsics
 from ace0_core.io.files import atomic_write_text
+from benchmark.report import code_commit
 from benchmark.scenes import Scene
 
 RESULT_FILE = "result.json"
@@ -213,6 +214,7 @@ def _run_timed(method: Method, scene: Scene, folder: Path) -> MethodResult:
     start = time.perf_counter()
     result = method.run(scene, folder)
     result.seconds = time.perf_counter() - start
+    result.details["commit"] = code_commit()  # the report names it where a later run reads this cache
     return result
 
 

@@ -55,8 +55,8 @@ def _percent(value: float | None) -> float | None:
     return None if value is None else 100.0 * value
 
 
-def machine_description(device: str) -> dict:
-    """Where a benchmark ran: CPU model or GPU, threads, torch version and the code's commit."""
+def code_commit() -> str:
+    """The short commit of the code that runs ("unknown" outside a git checkout)."""
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"],
@@ -67,6 +67,11 @@ def machine_description(device: str) -> dict:
         ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         commit = ""
+    return commit or "unknown"
+
+
+def machine_description(device: str) -> dict:
+    """Where a benchmark ran: CPU model or GPU, threads, torch version and the code's commit."""
     return {
         "device": device,
         "hardware": device_name(device),
@@ -74,7 +79,7 @@ def machine_description(device: str) -> dict:
         "cpu_kernels": cpu_kernels(),
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
-        "commit": commit or "unknown",
+        "commit": code_commit(),
     }
 
 
@@ -141,6 +146,21 @@ def _summary_cell(entry: dict, num_images: int) -> str:
     return " · ".join(parts)
 
 
+def _run_commits(results: dict, report_commit: str) -> str | None:
+    """A line naming the commits the methods' cached poses were computed at, where any differs
+    from the report's (a rerun or --report-only reads poses computed by earlier code)."""
+    counts: dict[str, int] = {}
+    for scene in results["scenes"].values():
+        for entry in scene["methods"].values():
+            if entry.get("status") == "ok":
+                commit = entry.get("details", {}).get("commit", "unknown")
+                counts[commit] = counts.get(commit, 0) + 1
+    if not counts or set(counts) == {report_commit}:
+        return None
+    named = ", ".join(f"{commit} ({n} run{'s' if n > 1 else ''})" for commit, n in sorted(counts.items()))
+    return f"The poses were computed at commit {named}; the report was written at {report_commit}."
+
+
 def results_markdown(results: dict) -> str:
     """The report: a summary like the paper's (scenes x methods), then pose accuracy, view synthesis and failures."""
     settings = results["benchmark"]
@@ -154,6 +174,8 @@ def results_markdown(results: dict) -> str:
             + ").",
             "",
         ]
+        if runs := _run_commits(results, machine["commit"]):
+            lines += [runs, ""]
 
     lines += [
         "## Summary",

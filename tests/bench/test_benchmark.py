@@ -388,6 +388,17 @@ def test_benchmark_writes_the_report_and_skips_finished_work(scene_folder, tmp_p
     again = rerun["scenes"]["synthetic"]["methods"]["perturbed"]
     assert again["cached"] and again["poses"] == entries["perturbed"]["poses"]
 
+    # Each run records its commit; a report that reads poses of other code says at which commit they were made.
+    commit = results["benchmark"]["machine"]["commit"]
+    assert again["details"]["commit"] == commit and "were computed at" not in markdown
+    cache = out / "synthetic" / "perturbed" / "result.json"
+    older = json.loads(cache.read_text())
+    older["details"]["commit"] = "0123abc"
+    cache.write_text(json.dumps(older))
+    cli.run_benchmark(config)
+    line = next(x for x in (out / "results.md").read_text().splitlines() if x.startswith("The poses were computed"))
+    assert "0123abc (1 run)" in line and f"{commit} (1 run)" in line and line.endswith(f"written at {commit}.")
+
 
 def test_scene_without_reference_is_posed_but_not_scored(scene_folder, tmp_path):
     folder = tmp_path / "unposed_scene"
