@@ -153,7 +153,7 @@ def _run_commits(results: dict, report_commit: str) -> str | None:
     for scene in results["scenes"].values():
         for entry in scene["methods"].values():
             if entry.get("status") == "ok":
-                commit = entry.get("details", {}).get("commit", "unknown")
+                commit = (entry.get("details") or {}).get("commit", "unknown")
                 counts[commit] = counts.get(commit, 0) + 1
     if not counts or set(counts) == {report_commit}:
         return None
