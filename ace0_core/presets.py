@@ -41,7 +41,8 @@ PRESETS = {
     # (scr.mapping), the refit warm and half a round long
     # (at this schedule a new head ends less converged than the last round's, and the polish
     # carries the final accuracy), 3 seeds whose trials map at half the batch (a seed maps one
-    # or two images) and end at the first that registers half the others; `ace0 map`, with no polish after it, trains 2.5 rounds' schedule.
+    # or two images) and end at the first that registers half the others; `ace0 map`, with no
+    # polish after it, trains 2.5 rounds' schedule.
     # Measurements behind these choices: docs/experiments.md.
     "cpu": EnginePreset(
         head=HEAD_PRESETS["cpu"],

@@ -14,6 +14,7 @@ import io
 import json
 import math
 import subprocess
+from collections import Counter
 from pathlib import Path
 
 import matplotlib
@@ -149,12 +150,12 @@ def _summary_cell(entry: dict, num_images: int) -> str:
 def _run_commits(results: dict, report_commit: str) -> str | None:
     """A line naming the commits the methods' cached poses were computed at, where any differs
     from the report's (a rerun or --report-only reads poses computed by earlier code)."""
-    counts: dict[str, int] = {}
-    for scene in results["scenes"].values():
-        for entry in scene["methods"].values():
-            if entry.get("status") == "ok":
-                commit = (entry.get("details") or {}).get("commit", "unknown")
-                counts[commit] = counts.get(commit, 0) + 1
+    counts = Counter(
+        (entry.get("details") or {}).get("commit", "unknown")
+        for scene in results["scenes"].values()
+        for entry in scene["methods"].values()
+        if entry.get("status") == "ok"
+    )
     if not counts or set(counts) == {report_commit}:
         return None
     named = ", ".join(f"{commit} ({n} run{'s' if n > 1 else ''})" for commit, n in sorted(counts.items()))

@@ -131,8 +131,7 @@ class FocalEstimate:
                 f"spread {self.spread:.0%})"
             )
         if self.multiview is not None:
-            found = [r for r in self.multiview if np.isfinite(r)]
-            if not found:
+            if not np.isfinite(self.multiview).any():
                 pairs += f", none of the multi-view sweep's {len(self.multiview)} clusters gave an estimate"
             else:
                 clusters = ", ".join(f"{r * diagonal:.0f}" if np.isfinite(r) else "none" for r in self.multiview)
