@@ -16,6 +16,7 @@ from tyro.constructors import ConstructorRegistry, StructConstructorSpec, Struct
 
 from ace0_core.common.device import check_device, default_device
 from ace0_core.common.errors import Ace0Error
+from ace0_core.io.images import MIN_IMAGES
 from ace0_core.presets import PRESETS, EnginePreset
 from ace0_core.scr.mapping import scaled_schedule
 from ace0_core.scr.precision import Precision, PrecisionChoice, resolve_precision
@@ -89,6 +90,8 @@ class AdvancedOptions:
     """A round that maps few images the last round did not runs a shorter schedule from the warm head: 4x its share of new images, at least half (not in the paper)."""
     schedule_scale: float = 1.0
     """Multiply every mapping iteration count (below 1: a quicker, rougher result)."""
+    batch_size: Annotated[Optional[int], help_default("the preset's, 2560 for cpu, 5120 for paper")] = None
+    """Training-buffer entries per mapping iteration (smaller: less GPU memory, rougher steps); the seed trials' batch keeps its ratio to it."""
     refit_scale: Annotated[Optional[float], help_default("the preset's, 0.5 for cpu, 1 for paper")] = None
     """The final refit's iterations relative to a round's."""
     refit_from_scratch: Annotated[Optional[bool], help_default("the preset's, no for cpu, yes for paper")] = None
@@ -119,13 +122,47 @@ class ReconstructionConfig(ReconstructionOptions, AdvancedOptions):
     def preset_name(self) -> str:
         return self.preset or ("paper" if self.device.startswith("cuda") else "cpu")
 
+    def check(self) -> "ReconstructionConfig":
+        """One-line errors for option values that cannot work (a zero would otherwise read as "the preset's")."""
+        at_least_one = {
+            "--num-seeds": self.num_seeds,
+            "--batch-size": self.batch_size,
+            "--buffer-passes": self.buffer_passes,
+            "--max-rounds": self.max_rounds,
+        }
+        for flag, value in at_least_one.items():
+            if value is not None and value < 1:
+                raise Ace0Error(f"{flag} {value} is below 1: pass a whole number of at least 1, or leave it out")
+        for flag, value in {"--schedule-scale": self.schedule_scale, "--refit-scale": self.refit_scale}.items():
+            if value is not None and not value > 0:
+                raise Ace0Error(f"{flag} {value} is not positive: pass a factor above 0, e.g. 0.5, or leave it out")
+        if self.max_images is not None and self.max_images < MIN_IMAGES:
+            raise Ace0Error(
+                f"--max-images {self.max_images} leaves too few images: a reconstruction needs at least {MIN_IMAGES}"
+            )
+        if self.focal is not None and not self.focal > 0:
+            raise Ace0Error(f"--focal {self.focal} is not positive: pass a focal length in pixels, or leave it out")
+        if not 0 <= self.min_new_share < 1:
+            raise Ace0Error(f"--min-new-share {self.min_new_share} is outside [0, 1): pass a share such as 0.05, or 0")
+        return self
+
     @property
     def engine(self) -> EnginePreset:
-        """The preset with this config's schedule, buffer and (once resolved) precision."""
+        """The preset with this config's schedule, batch, buffer, seeds, refit and (once resolved) precision."""
         preset = PRESETS[self.preset_name]
         mapping = scaled_schedule(preset.mapping, self.schedule_scale) if self.schedule_scale != 1.0 else preset.mapping
         buffer = replace(preset.buffer, max_passes=self.buffer_passes) if self.buffer_passes else preset.buffer
         engine = replace(preset, mapping=mapping, buffer=buffer)
+        given = {
+            "num_seeds": self.num_seeds,
+            "refit_scale": self.refit_scale,
+            "refit_from_scratch": self.refit_from_scratch,
+        }
+        engine = replace(engine, **{name: value for name, value in given.items() if value is not None})
+        if self.batch_size is not None:
+            ratio = self.batch_size / preset.mapping.batch_size
+            seed_batch = max(1, round(preset.seed_batch_size * ratio)) if preset.seed_batch_size else None
+            engine = replace(engine, mapping=replace(mapping, batch_size=self.batch_size), seed_batch_size=seed_batch)
         return engine if self.precision == "auto" else engine.with_precision(self.precision)
 
 

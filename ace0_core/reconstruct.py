@@ -281,6 +281,7 @@ def _better(first: _Pass, second: _Pass) -> _Pass:
 def _start(images, output, config: ReconstructionConfig, init_from, refine_only, overwrite, resume) -> _Run:
     """Check the inputs, choose the precision, load the collection and prepare the output folder."""
     check_device(config.device)
+    config.check()
     init_frames = read_poses(init_from) if init_from is not None else []
     collection = _collection(images, config, init_frames)
     output = prepare_output_folder(output, overwrite, resume)
@@ -335,7 +336,7 @@ def _seed(
     start = time.perf_counter()
     candidates = None
     if config.seed_choice == "connected":
-        candidates = run.view_graph().best_connected(config.num_seeds or run.engine.num_seeds)
+        candidates = run.view_graph().best_connected(run.engine.num_seeds)
         CONSOLE.print(
             f"view graph: {len(run.view_graph().edges)} verified pairs; seeds from the best-connected "
             f"of its largest part ({len(run.view_graph().components()[0])} images)"
@@ -536,16 +537,15 @@ def _refit(run: _Run, state: LoopState, buffers, focal: FocalRefiner, mapping: M
     """Map the registered images once more (pose refiner frozen at first), then register all -> (head, reliable)."""
     config, engine, n = run.config, run.engine, len(run.collection)
     start = time.perf_counter()
-    refit_scale = engine.refit_scale if config.refit_scale is None else config.refit_scale
-    refit_mapping = scaled_schedule(mapping, refit_scale)
+    refit_mapping = scaled_schedule(mapping, engine.refit_scale)
     refit_cfg = replace(
         refit_mapping,
         pose_frozen_iterations=refit_mapping.max_iterations // 5,
         refine_focal=refine_in_mapping,
         seed=config.seed + 1000,
     )
-    scratch = engine.refit_from_scratch if config.refit_from_scratch is None else config.refit_from_scratch
     last = state.stats[-1] if state.stats else None
+    scratch = engine.refit_from_scratch
     if not scratch and isinstance(last, RoundStats) and last.registered == last.mapped and not run.init_frames:
         # A warm refit would train the last round's head on the very images that round trained it on.
         CONSOLE.print("final refit skipped: the last round added no image, its head was trained on all of them")
@@ -752,6 +752,15 @@ def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
         str(config.precision),
         run.seconds,
         cpu_kernels(),
+        {
+            "preset": config.preset_name,
+            "head_width": engine.head.width,
+            "batch_size": engine.mapping.batch_size,
+            "seed_batch_size": engine.seed_batch_size or engine.mapping.batch_size,
+            "max_iterations": engine.mapping.max_iterations,
+            "num_seeds": engine.num_seeds,
+            "refit_from_scratch": engine.refit_from_scratch,
+        },
     )
     rec.run = dataclasses.asdict(info)
     if final.first_pass is not None:
@@ -1024,11 +1033,11 @@ def seed_reconstruction(
     """Try a few seed images (`candidates`, default: random ones); keep the one whose seed model
     registers the most other images (their registrations checked against the seed round's images by `check`)."""
     n = len(images)
-    num_seeds = config.num_seeds or config.engine.num_seeds
+    engine = config.engine
+    num_seeds = engine.num_seeds
     rng = np.random.default_rng(config.seed)
     random_seeds = rng.permutation(n)[: min(num_seeds, n)]  # drawn either way: the rng stays in step
     candidates = random_seeds if candidates is None else np.asarray(candidates)
-    engine = config.engine
     mapping_cfg = replace(
         engine.mapping,
         refine_poses=False,

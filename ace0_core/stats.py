@@ -117,6 +117,8 @@ class RunInfo:
     """Seconds per stage: calibrate, seed, grow, refit, polish, extend, export, total."""
     cpu_kernels: str = ""
     """The CPU kernels' instruction sets (`common.device.cpu_kernels`), e.g. "AVX512 avx512_bf16"."""
+    engine: dict = field(default_factory=dict)
+    """What the preset and the options made of the engine: preset, head width, batches, schedule, seeds, refit."""
 
 
 def stats_to_dict(stats: StageStats) -> dict:

@@ -120,16 +120,9 @@ class ProcessAce0:
         Returns whether --data is a video, and the image names --init-from poses (if given).
         """
         self.start.check()
+        self.engine.check()
         if self.num_downscales < 0:
             raise Ace0Error(f"--num-downscales {self.num_downscales} is negative: pass 0 for no downscaled copies")
-        if self.engine.max_images is not None and self.engine.max_images < 2:
-            raise Ace0Error(
-                f"--max-images {self.engine.max_images} is below 2: a reconstruction needs at least two images"
-            )
-        if self.engine.focal is not None and not self.engine.focal > 0:
-            raise Ace0Error(
-                f"--focal {self.engine.focal} is not positive: pass a focal length in pixels, or leave it out"
-            )
         if not self.fps > 0:
             raise Ace0Error(
                 f"--fps {self.fps} is not positive: pass the number of frames to extract per second of video"

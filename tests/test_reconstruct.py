@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 
@@ -297,6 +298,59 @@ def test_no_overlap_is_a_clear_error(tmp_path):
         Image.fromarray(rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)).save(images / f"{i}.png")
     with pytest.raises(Ace0Error, match="overlap"):
         run_reconstruction(images, tmp_path / "out", QUICK)
+
+
+@pytest.mark.parametrize(
+    "option, value, words",
+    [
+        ("num_seeds", 0, "--num-seeds 0 is below 1"),
+        ("buffer_passes", 0, "--buffer-passes 0 is below 1"),
+        ("batch_size", 0, "--batch-size 0 is below 1"),
+        ("max_rounds", 0, "--max-rounds 0 is below 1"),
+        ("schedule_scale", -1.0, "--schedule-scale -1.0 is not positive"),
+        ("refit_scale", 0.0, "--refit-scale 0.0 is not positive"),
+        ("max_images", 1, "--max-images 1 leaves too few images"),
+        ("focal", -5.0, "--focal -5.0 is not positive"),
+        ("min_new_share", 1.0, r"--min-new-share 1.0 is outside \[0, 1\)"),
+    ],
+)
+def test_an_option_out_of_range_stops_before_any_work(scene, tmp_path, option, value, words):
+    # A zero once read as "the preset's" (--num-seeds 0 tried 3 seeds) or ran a seed that could not work.
+    _, folder = scene
+    with pytest.raises(Ace0Error, match=words):
+        run_reconstruction(folder / "images", tmp_path / "out", dataclasses.replace(QUICK, **{option: value}))
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_the_paper_preset_a_gpu_user_gets_runs_end_to_end(synthetic_scene, tmp_path):
+    """`--preset paper` (the default with CUDA) through the command line on the CPU: the paper's head,
+    seeds at the rounds' batch, a refit from scratch; its schedule cut through the preset's own knobs,
+    iterations x0.02 and a batch of 512 instead of 5120, so that it takes a minute or two."""
+    truth, folder = synthetic_scene(10, 320, 240, trajectory="orbit", seed=1, arc_deg=60, shuffle=True)
+    out = tmp_path / "out"
+    quick = ("--schedule-scale", "0.02", "--batch-size", "512", "--num-seeds", "1", "--buffer-passes", "2")
+    proc = subprocess.run(
+        [sys.executable, "-m", "ace0_core.cli", "reconstruct", "--images", str(folder / "images")]
+        + ["--output", str(out), "--device", "cpu", "--preset", "paper", "--short-side", "240", *quick],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    stats = json.loads((out / "stats.json").read_text())
+    engine = stats["run"]["engine"]
+    assert engine["preset"] == "paper" and engine["head_width"] == PRESETS["paper"].head.width == 512
+    assert engine["batch_size"] == engine["seed_batch_size"] == 512 and engine["refit_from_scratch"]
+    assert engine["max_iterations"] == round(0.02 * PRESETS["paper"].mapping.max_iterations)
+    refit = next(r for r in stats["rounds"] if r["round"] == "refit")
+    assert refit["iterations"] > 0  # from scratch: the refit maps even after a round that added nothing
+    assert stats["stage_posed"]["loop"] >= 8  # ACE0's own loop, not the additions, posed most images
+    frames = {f.name: f.c2w for f in read_transforms(out / "transforms.json") if f.extra["registered"]}
+    metrics = evaluate_poses(frames, dict(zip(truth.names, truth.c2w)))
+    print(metrics.summary())
+    assert metrics.registration_rate >= 0.9 and metrics.median_rotation_deg < 2.0
 
 
 def test_cli_prints_one_line_without_traceback(tmp_path):

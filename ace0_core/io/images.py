@@ -27,6 +27,8 @@ from ace0_core.common.geometry import Intrinsics, default_focal
 
 LOGGER = logging.getLogger(__name__)
 
+MIN_IMAGES = 2
+"""Fewest images a reconstruction takes."""
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
 """File name endings read as images, compared case-insensitively."""
 
@@ -40,7 +42,7 @@ def is_image_file(path: Path) -> bool:
     return path.suffix.lower() in IMAGE_EXTENSIONS and not path.name.startswith(".")
 
 
-def list_images(source: Path | str | Sequence[Path | str], min_images: int = 2) -> list[Path]:
+def list_images(source: Path | str | Sequence[Path | str], min_images: int = MIN_IMAGES) -> list[Path]:
     """The image files of a folder (not recursive, sorted by file name) or an explicit list.
 
     An explicit list keeps its order. File names must be unique, since they are the images'
@@ -269,7 +271,7 @@ def load_image_collection(
     short_side: int = 480,
     focal: float | None = None,
     skip_corrupt: bool = False,
-    min_images: int = 2,
+    min_images: int = MIN_IMAGES,
     masks: Path | str | None = None,
 ) -> ImageCollection:
     """Find and validate the images of `source` (a folder or a list of files).
