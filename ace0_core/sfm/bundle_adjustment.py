@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.sparse import bsr_matrix, coo_matrix
+from scipy.spatial.transform import Rotation
 
 
 def skew(v):
@@ -87,3 +88,80 @@ def levenberg_marquardt(blocks, x, cols, track, m, p, robust_px, max_evaluations
         if converged:
             break
     return x, res
+
+
+def own_bundle_adjust(
+    w2c: np.ndarray,
+    points: np.ndarray,
+    track: np.ndarray,
+    image: np.ndarray,
+    uv: np.ndarray,
+    focal: np.ndarray,
+    principal: np.ndarray,
+    free: np.ndarray,
+    refine_focal: bool,
+    robust_px: float,
+    max_evaluations: int,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Refine the `free` world-to-camera poses, all points and (optionally) one factor on every
+    focal length by `levenberg_marquardt` on pinhole pixels: the counterpart of
+    `colmap_ba.colmap_bundle_adjust`, dense in the cameras (a step costs the cube of the free images).
+
+    w2c: (N, 4, 4); points: (P, 3); per observation (M,): track, image, pixel uv (M, 2), focal
+    (M, 2) and principal point (M, 2). Returns the poses, the points and the focal factor.
+    """
+    n, m, p = len(w2c), len(free), len(points)
+    slot = np.full(n, -1)
+    slot[free] = np.arange(m)
+    s = slot[image]
+    moving = s >= 0
+    # Parameters: per free image a rotation vector (a delta on its rotation) and its translation,
+    # the points, and the log of the focal factor.
+    x = np.concatenate([np.zeros(3 * m), w2c[free, :3, 3].ravel(), points.ravel(), [0.0]])
+
+    def unpack(x):
+        out = w2c.copy()
+        out[free, :3, :3] = Rotation.from_rotvec(x[: 3 * m].reshape(m, 3)).as_matrix() @ w2c[free, :3, :3]
+        out[free, :3, 3] = x[3 * m : 6 * m].reshape(m, 3)
+        return out, x[6 * m : 6 * m + 3 * p].reshape(p, 3), (x[-1] if refine_focal else 0.0)
+
+    def blocks(x):
+        """Residuals (M, 2) and their Jacobian blocks per observation: camera (M, 2, 6; zero for a
+        fixed camera), focal (M, 2) and point (M, 2, 3). d exp(phi) R0 X / d phi = -[R X]x J_l(phi)."""
+        poses, pts, log_f = unpack(x)
+        rot, trans = poses[image, :3, :3], poses[image, :3, 3]
+        rotated = np.einsum("mij,mj->mi", rot, pts[track])
+        cam = rotated + trans
+        z = np.where(np.abs(cam[:, 2]) < 1e-12, 1e-12, cam[:, 2])
+        f = focal * np.exp(log_f)
+        normalized = cam[:, :2] / z[:, None]
+        d_cam = np.zeros((len(track), 2, 3))  # d proj / d camera point
+        d_cam[:, 0, 0] = f[:, 0] / z
+        d_cam[:, 1, 1] = f[:, 1] / z
+        d_cam[:, :, 2] = -f * normalized / z[:, None]
+        phi = x[: 3 * m].reshape(m, 3)[s[moving]]
+        theta = np.linalg.norm(phi, axis=1)[:, None, None]
+        small = theta < 1e-8
+        theta = np.where(small, 1.0, theta)
+        hat = skew(phi)
+        left = (
+            np.eye(3)[None]
+            + np.where(small, 0.5, (1 - np.cos(theta)) / theta**2) * hat
+            + np.where(small, 1.0 / 6.0, (theta - np.sin(theta)) / theta**3) * hat @ hat
+        )
+        camera = np.zeros((len(track), 2, 6))
+        camera[moving, :, :3] = d_cam[moving] @ (-skew(rotated[moving]) @ left)
+        camera[moving, :, 3:] = d_cam[moving]
+        d_focal = f * normalized if refine_focal else np.zeros((len(track), 2))
+        return f * normalized + principal - uv, camera, d_focal, d_cam @ rot
+
+    # Per observation its 7 columns in the reduced (camera + focal) system; a fixed camera's: a spare column.
+    spare = 6 * m + 1
+    cols = np.empty((len(image), 7), np.int64)
+    for d in range(3):
+        cols[:, d] = np.where(moving, 3 * s + d, spare)
+        cols[:, 3 + d] = np.where(moving, 3 * m + 3 * s + d, spare)
+    cols[:, 6] = 6 * m if refine_focal else spare
+    x, _ = levenberg_marquardt(blocks, x, cols, track, m, p, robust_px, max_evaluations)
+    poses, pts, log_f = unpack(x)
+    return poses, pts, float(np.exp(log_f))

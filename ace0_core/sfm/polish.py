@@ -37,12 +37,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import poselib
-from scipy.spatial.transform import Rotation
 
 from ace0_core.common.console import CONSOLE
 from ace0_core.common.features import EncodedImages
 from ace0_core.common.geometry import camera_centers, fit_similarity, invert_pose, make_pose
-from ace0_core.sfm.bundle_adjustment import levenberg_marquardt, skew
+from ace0_core.sfm.bundle_adjustment import own_bundle_adjust
 from ace0_core.sfm.colmap_ba import colmap_bundle_adjust
 from ace0_core.sfm.matching import KeypointMatcher, keypoint_tracks, ransac_options
 from ace0_core.sfm.triangulation import (
@@ -235,20 +234,9 @@ def polish_poses(
                 if result is None:
                     return attempt
                 break  # the last joiners spoilt the adjustment: the previous one stands (without them)
-            moved = abs(np.log(attempt.focal_scale / scale))
             if pass_ == 0 and refine_focal:
-                tracks_scale = attempt.focal_scale / scale
-            if pass_ == 0 and refine_focal and moved > np.log1p(config.focal_check_change):
-                given = adjust(poses, posed[image], scale, False, quiet=True)
-                gain = np.log(given.error_after_px / attempt.error_after_px)
-                if given.polished.any() and not gain > 0:
-                    tracks_scale = 1.0  # the tracks do not prefer the moved focal
-                if given.polished.any() and not gain >= config.focal_min_stiffness * moved:
-                    focal_note = (
-                        f"; the focal kept: refined, it moved x{attempt.focal_scale / scale:.3f} for a median error of "
-                        f"{attempt.error_after_px:.3f} px against {given.error_after_px:.3f} px at the given focal"
-                    )
-                    attempt, refine_focal = given, False
+                given = lambda: adjust(poses, posed[image], scale, False, quiet=True)  # noqa: E731
+                attempt, refine_focal, tracks_scale, focal_note = _focal_check(attempt, given, scale, config)
             result, scale, radial = attempt, attempt.focal_scale, attempt.radial
             poses = result.poses.copy()
         if pass_ == 0:
@@ -274,34 +262,57 @@ def polish_poses(
             result = final
         # else the joiners spoilt the adjustment of everything: the last one stands, without them
     # A joiner the last adjustment did not hold (too few observations left) is dropped again.
-    resected &= result.polished
-    reposed = np.zeros(n, bool)
-    reposed[stray] = resected[stray]
-    resected[stray] = False
+    result = dataclasses.replace(result, message=result.message + focal_note, tracks_focal_scale=tracks_scale)
+    return _with_joiners(result, c2w, unposed, resected & result.polished, stray, stray_poses)
+
+
+def _with_joiners(
+    result: PolishResult, c2w: np.ndarray, unposed: np.ndarray, joined: np.ndarray, stray: np.ndarray, stray_poses
+) -> PolishResult:
+    """The last adjustment with what the resection passes did: `joined` (N,) are the images that
+    joined by PnP and stayed in it, of the images without a pose (`unposed`) or of the posed ones
+    the tracks contradicted (`stray`, posed before at `stray_poses`). An image without a pose that
+    did not join keeps `c2w`'s; a contradicted one that did not, its pose from before."""
+    reposed = np.zeros(len(c2w), bool)
+    reposed[stray] = joined[stray]
+    resected = joined & ~reposed
     out = result.poses.copy()
     out[unposed[~resected[unposed]]] = c2w[unposed[~resected[unposed]]]
     lost = ~reposed[stray]
     out[stray[lost]] = stray_poses[lost]
-    message = (
-        result.message
-        + focal_note
-        + (
-            f"; {int(resected.sum())} of {len(unposed)} images without a pose joined by PnP on the tracks"
-            if len(unposed)
-            else ""
-        )
-    )
+    message = result.message
+    if len(unposed):
+        message += f"; {int(resected.sum())} of {len(unposed)} images without a pose joined by PnP on the tracks"
     if len(stray):
         message += f"; {int(reposed.sum())} of {len(stray)} posed images the tracks contradicted posed anew on them"
     return dataclasses.replace(
-        result,
-        poses=out,
-        polished=result.polished & ~resected,
-        resected=resected,
-        reposed=reposed,
-        message=message,
-        tracks_focal_scale=tracks_scale,
+        result, poses=out, polished=result.polished & ~resected, resected=resected, reposed=reposed, message=message
     )
+
+
+def _focal_check(refined: PolishResult, at_given, scale: float, config: PolishConfig):
+    """Whether the focal the adjustment `refined` moved from `scale` stands: where it moved by more
+    than `focal_check_change`, the adjustment at the given focal (`at_given()`) is made too, and
+    the given focal stays unless the move lowered the error enough (`focal_min_stiffness`).
+    Returns (the adjustment that stands, whether the focal stays refined, the factor the tracks
+    prefer (1 where they prefer none), a note for the message)."""
+    tracks_scale = refined.focal_scale / scale
+    moved = abs(np.log(tracks_scale))
+    if not moved > np.log1p(config.focal_check_change):
+        return refined, True, tracks_scale, ""
+    given = at_given()
+    if not given.polished.any():
+        return refined, True, tracks_scale, ""
+    gain = np.log(given.error_after_px / refined.error_after_px)
+    if not gain > 0:
+        tracks_scale = 1.0  # the tracks do not prefer the moved focal
+    if gain >= config.focal_min_stiffness * moved:
+        return refined, True, tracks_scale, ""
+    note = (
+        f"; the focal kept: refined, it moved x{refined.focal_scale / scale:.3f} for a median error of "
+        f"{refined.error_after_px:.3f} px against {given.error_after_px:.3f} px at the given focal"
+    )
+    return given, False, tracks_scale, note
 
 
 def _unposed_pairs(images: EncodedImages, unposed: np.ndarray, posed: np.ndarray, count: int) -> list[tuple[int, int]]:
@@ -382,170 +393,56 @@ def bundle_adjust(
     fixed = np.zeros(n, bool) if fixed is None else np.asarray(fixed, bool)
     unchanged = lambda why, given=radial: _unchanged(c2w, focal_scale, why, given)  # the camera as given
     k = np.asarray(intrinsics, dtype=np.float64)
-    f0, principal = k[image, :2] * focal_scale, k[image, 2:]
+    f0 = k[image, :2] * focal_scale
     # Triangulation, the filters and our own solver work on pinhole pixels (at the given radial term);
     # COLMAP's adjuster on the pixels as seen, its camera distorting them.
-    seen, uv = uv, radial_undistort(uv, f0, principal, radial)
-
-    def triangulate_and_filter(track, image, uv, f0, principal):
-        num = int(track.max()) + 1 if len(track) else 0
-        rays = pixel_rays(image, uv, c2w, (f0, principal))
-        points = triangulate_rays(track, rays, camera_centers(c2w)[image], num)
-        proj, z = project_points(points[track], invert_pose(c2w)[image], f0, principal)
-        err = np.linalg.norm(proj - uv, axis=1)
-        keep = np.isfinite(err) & (err < config.triangulation_px) & (z > 0)
-        return keep, points, err
-
-    def observations(keep):
-        """The observations' arrays (tracks, images, pinhole and seen pixels, focals, principal points) at `keep`."""
-        return track[keep], image[keep], uv[keep], seen[keep], f0[keep], principal[keep]
-
-    # Triangulate, drop what does not fit, triangulate again from the rest.
-    for _ in range(2):
-        keep, points, err = triangulate_and_filter(track, image, uv, f0, principal)
-        count = np.bincount(track[keep], minlength=int(track.max()) + 1)
-        keep &= count[track] >= 2
-        track, image, uv, seen, f0, principal = observations(keep)
-        _, track = np.unique(track, return_inverse=True)
-    if len(track) == 0:
+    obs = _Observations(track, image, radial_undistort(uv, f0, k[image, 2:], radial), uv, f0, k[image, 2:])
+    obs, points = _fitting_tracks(obs, c2w, config)
+    if obs is None:
         return unchanged("polish skipped: no keypoint track fits ACE0's poses")
-    _, points, err = triangulate_and_filter(track, image, uv, f0, principal)
-    # Wide enough rays only: a track seen along nearly one ray fixes no depth.
-    rays = pixel_rays(image, uv, c2w, (f0, principal))
-    wide = ray_spread(track, rays, len(points))[track] >= 0.5 * config.min_triangulation_deg
-    track, image, uv, seen, f0, principal = observations(wide)
-    used_tracks, track = np.unique(track, return_inverse=True)
-    points = points[used_tracks]
-    per_image = np.bincount(image, minlength=n)
+    per_image = np.bincount(obs.image, minlength=n)
     free = np.flatnonzero((per_image >= config.min_observations) & ~fixed)
     anchored = (per_image[fixed] >= config.min_observations).sum() >= 2
     if len(free) == 0 or (not anchored and len(free) < config.min_images):
         return unchanged(
             f"polish skipped: only {len(free)} images have {config.min_observations} or more track observations"
         )
-
-    def residuals(w2c, points, track, image, seen, focal, principal, radial):
-        """Reprojection residuals (M, 2) against the pixels as seen."""
-        pinhole = project_points(points[track], w2c[image], focal, principal)[0]
-        return radial_distort(pinhole, focal, principal, radial) - seen
-
-    before = float(
-        np.median(
-            np.linalg.norm(residuals(invert_pose(c2w), points, track, image, seen, f0, principal, radial), axis=1)
-        )
-    )
-
-    # Parameters: per free image a rotation vector (delta on its world-to-camera rotation) and
-    # its translation, the points, and log of the focal factor.
-    slot = np.full(n, -1)
-    slot[free] = np.arange(len(free))
-    w2c0 = invert_pose(c2w)
-    m, p = len(free), len(points)
-
-    def unpack(x):
-        rot = Rotation.from_rotvec(x[: 3 * m].reshape(m, 3)).as_matrix() @ w2c0[free, :3, :3]
-        w2c = w2c0.copy()
-        w2c[free, :3, :3] = rot
-        w2c[free, :3, 3] = x[3 * m : 6 * m].reshape(m, 3)
-        pts = x[6 * m : 6 * m + 3 * p].reshape(p, 3)
-        log_f = x[-1] if refine_focal else 0.0
-        return w2c, pts, log_f
-
-    def blocks(x, track, image, uv, f0, principal):
-        """Residuals (M, 2) and their Jacobian blocks per observation: camera (M, 2, 6; zero for a
-        fixed camera), focal (M, 2) and point (M, 2, 3). d exp(phi) R0 X / d phi = -[R X]x J_l(phi)."""
-        w2c, pts, log_f = unpack(x)
-        rot, trans = w2c[image, :3, :3], w2c[image, :3, 3]
-        rotated = np.einsum("mij,mj->mi", rot, pts[track])
-        cam = rotated + trans
-        z = np.where(np.abs(cam[:, 2]) < 1e-12, 1e-12, cam[:, 2])
-        focal = f0 * np.exp(log_f)
-        normalized = cam[:, :2] / z[:, None]
-        d_cam = np.zeros((len(track), 2, 3))  # d proj / d camera point
-        d_cam[:, 0, 0] = focal[:, 0] / z
-        d_cam[:, 1, 1] = focal[:, 1] / z
-        d_cam[:, :, 2] = -focal * normalized / z[:, None]
-        s = slot[image]
-        moving = s >= 0
-        phi = x[: 3 * m].reshape(m, 3)[s[moving]]
-        theta = np.linalg.norm(phi, axis=1)[:, None, None]
-        small = theta < 1e-8
-        theta = np.where(small, 1.0, theta)
-        hat = skew(phi)
-        left = (
-            np.eye(3)[None]
-            + np.where(small, 0.5, (1 - np.cos(theta)) / theta**2) * hat
-            + np.where(small, 1.0 / 6.0, (theta - np.sin(theta)) / theta**3) * hat @ hat
-        )
-        camera = np.zeros((len(track), 2, 6))
-        camera[moving, :, :3] = d_cam[moving] @ (-skew(rotated[moving]) @ left)
-        camera[moving, :, 3:] = d_cam[moving]
-        d_focal = focal * normalized if refine_focal else np.zeros((len(track), 2))
-        return focal * normalized + principal - uv, camera, d_focal, d_cam @ rot
-
-    def columns(image):
-        """Per observation, its 7 columns in the reduced (camera + focal) system; fixed: a spare column."""
-        s = slot[image]
-        spare = 6 * m + 1
-        cols = np.empty((len(image), 7), np.int64)
-        for d in range(3):
-            cols[:, d] = np.where(s >= 0, 3 * s + d, spare)
-            cols[:, 3 + d] = np.where(s >= 0, 3 * m + 3 * s + d, spare)
-        cols[:, 6] = 6 * m if refine_focal else spare
-        return cols
-
+    w2c = invert_pose(c2w)
+    before = float(np.median(np.linalg.norm(obs.residuals(w2c, points, 1.0, radial), axis=1)))
     solver = config.solver
     if solver == "colmap" and not (
-        np.ptp(f0, axis=0).max() <= 1e-9 * f0.max() and np.ptp(principal, axis=0).max() <= 1e-9
+        np.ptp(obs.focal, axis=0).max() <= 1e-9 * obs.focal.max() and np.ptp(obs.principal, axis=0).max() <= 1e-9
     ):
         solver = "own"  # COLMAP's adjuster here shares one camera; per-image cameras go to our own
     refine_radial = refine_radial and solver == "colmap"  # our own solver keeps the radial term as given
     if not quiet:
-        CONSOLE.print(f"polish: adjusting {m} poses and {p} points on {len(track)} observations")
-    x = np.concatenate([np.zeros(3 * m), w2c0[free, :3, 3].ravel(), points.ravel(), [0.0]])
-    w2c, log_f = w2c0, 0.0
+        CONSOLE.print(f"polish: adjusting {len(free)} poses and {len(points)} points on {len(obs.track)} observations")
+    factor = 1.0  # on f0
     for pass_ in range(2):
+        focal = obs.focal * factor
         if solver == "colmap":
-            fx, fy = f0[0] * np.exp(log_f)
-            cx, cy = principal[0]
+            (fx, fy), (cx, cy) = focal[0], obs.principal[0]
             camera = (fx, fy, cx, cy, max(1, round(2 * cx)), max(1, round(2 * cy)))
-            w2c, points, factor, radial = colmap_bundle_adjust(
-                w2c,
-                points,
-                track,
-                image,
-                seen,
-                camera,
-                free,
-                refine_focal,
-                config.robust_px,
-                config.max_evaluations,
-                radial=radial,
-                refine_radial=refine_radial,
-            )
-            log_f += np.log(factor)
-            res = residuals(w2c, points, track, image, seen, f0 * np.exp(log_f), principal, radial)
+            w2c, points, step, radial = colmap_bundle_adjust(
+                w2c, points, obs.track, obs.image, obs.seen, camera, free, refine_focal,
+                config.robust_px, config.max_evaluations, radial=radial, refine_radial=refine_radial,
+            )  # fmt: skip
         else:
-            args = (track, image, uv, f0, principal)
-            x, res = levenberg_marquardt(
-                lambda x: blocks(x, *args), x, columns(image), track, m, p, config.robust_px, config.max_evaluations
-            )
-            w2c, own_points, log_f = unpack(x)
-            res = residuals(w2c, own_points, track, image, seen, f0 * np.exp(log_f), principal, radial)
-        err = np.linalg.norm(res, axis=1)
-        if pass_ == 0:
+            w2c, points, step = own_bundle_adjust(
+                w2c, points, obs.track, obs.image, obs.uv, focal, obs.principal, free, refine_focal,
+                config.robust_px, config.max_evaluations,
+            )  # fmt: skip
+        factor *= step
+        err = np.linalg.norm(obs.residuals(w2c, points, factor, radial), axis=1)
+        if pass_ == 0:  # the observations that do not fit go, and a point left with one observation
             keep = err < config.reprojection_px
-            if solver == "colmap":  # a point left with one observation has no depth: it goes
-                keep &= np.bincount(track[keep], minlength=len(points))[track] >= 2
-            track, image, uv, seen, f0, principal = observations(keep)
-            if solver == "colmap":
-                used, track = np.unique(track, return_inverse=True)
-                points = points[used]
+            keep &= np.bincount(obs.track[keep], minlength=len(points))[obs.track] >= 2
+            obs, points = obs.select(keep, points)
     after = float(np.median(err))
     if not after < before:
         return unchanged(f"polish skipped: the adjustment did not lower the reprojection error ({before:.2f} px)")
     # An image left with few observations after the filter was not held by the tracks: it keeps its pose.
-    free = free[np.bincount(image, minlength=n)[free] >= config.min_observations]
+    free = free[np.bincount(obs.image, minlength=n)[free] >= config.min_observations]
     if len(free) == 0 or (not anchored and len(free) < config.min_images):
         return unchanged("polish skipped: too few images kept enough track observations")
     polished = np.zeros(n, bool)
@@ -560,22 +457,75 @@ def bundle_adjust(
         if sim is None:
             return unchanged("polish skipped: the refined cameras collapsed")
         out[free] = sim.apply_to_poses(new[free])
-    points = len(np.unique(track))
     message = (
-        f"polish: {len(free)} images, {points} points, {len(track)} observations; median reprojection "
-        f"error {before:.2f} -> {after:.2f} px, focal x{np.exp(log_f):.4f}"
+        f"polish: {len(free)} images, {len(points)} points, {len(obs.track)} observations; median reprojection "
+        f"error {before:.2f} -> {after:.2f} px, focal x{factor:.4f}"
         + (f", radial distortion k {radial:+.4f}" if refine_radial or radial != 0.0 else "")
     )
+    none = np.zeros(n, bool)
     return PolishResult(
         out,
-        focal_scale * float(np.exp(log_f)),
+        focal_scale * factor,
         polished,
-        np.zeros(n, bool),
-        np.zeros(n, bool),
-        points,
-        len(track),
+        none,
+        none.copy(),
+        len(points),
+        len(obs.track),
         before,
         after,
         message,
         radial,
     )
+
+
+@dataclass(frozen=True)
+class _Observations:
+    """The polish's track observations: track id (M,), image (M,), pinhole pixel (M, 2) at the given
+    radial term, the pixel as seen (M, 2), focal (M, 2) and principal point (M, 2)."""
+
+    track: np.ndarray
+    image: np.ndarray
+    uv: np.ndarray
+    seen: np.ndarray
+    focal: np.ndarray
+    principal: np.ndarray
+
+    def select(self, keep: np.ndarray, points: np.ndarray) -> tuple["_Observations", np.ndarray]:
+        """The observations at `keep`, their tracks numbered anew, and those tracks' points."""
+        used, track = np.unique(self.track[keep], return_inverse=True)
+        kept = _Observations(track, *(a[keep] for a in (self.image, self.uv, self.seen, self.focal, self.principal)))
+        return kept, points[used]
+
+    def triangulate(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Points (P, 3) by rays from the poses, each observation's reprojection error and depth."""
+        rays = pixel_rays(self.image, self.uv, c2w, (self.focal, self.principal))
+        points = triangulate_rays(self.track, rays, camera_centers(c2w)[self.image], int(self.track.max()) + 1)
+        proj, z = project_points(points[self.track], invert_pose(c2w)[self.image], self.focal, self.principal)
+        return points, np.linalg.norm(proj - self.uv, axis=1), z
+
+    def residuals(self, w2c: np.ndarray, points: np.ndarray, factor: float, radial: float) -> np.ndarray:
+        """Reprojection residuals (M, 2) against the pixels as seen, at `factor` times the focal."""
+        focal = self.focal * factor
+        pinhole = project_points(points[self.track], w2c[self.image], focal, self.principal)[0]
+        return radial_distort(pinhole, focal, self.principal, radial) - self.seen
+
+
+def _fitting_tracks(obs: _Observations, c2w: np.ndarray, config: PolishConfig):
+    """The observations that fit the poses and their triangulated points -> (observations, points),
+    (None, None) if none: twice, the observations that lie far from their point (or behind the
+    camera) go and the points are triangulated again from the rest; then the tracks whose rays
+    span too little angle to fix a depth go."""
+    for _ in range(2):
+        if len(obs.track) == 0:
+            return None, None
+        points, err, z = obs.triangulate(c2w)
+        keep = np.isfinite(err) & (err < config.triangulation_px) & (z > 0)
+        keep &= np.bincount(obs.track[keep], minlength=len(points))[obs.track] >= 2
+        obs, points = obs.select(keep, points)
+    if len(obs.track) == 0:
+        return None, None
+    points, _, _ = obs.triangulate(c2w)
+    rays = pixel_rays(obs.image, obs.uv, c2w, (obs.focal, obs.principal))
+    wide = ray_spread(obs.track, rays, len(points))[obs.track] >= 0.5 * config.min_triangulation_deg
+    obs, points = obs.select(wide, points)
+    return (obs, points) if len(obs.track) else (None, None)
