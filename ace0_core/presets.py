@@ -29,6 +29,11 @@ class EnginePreset(ScrConfig):
     map_scale: float = 1.0
     """`ace0 map`'s iteration counts relative to a round's: a map is trained once and no polish follows."""
 
+    @property
+    def trial_batch_size(self) -> int:
+        """The seed trials' mapping batch."""
+        return self.seed_batch_size or self.mapping.batch_size
+
     def for_map(self) -> "EnginePreset":
         """The settings `ace0 map` trains a supervised scene model with."""
         if self.map_scale == 1.0:

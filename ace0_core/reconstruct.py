@@ -756,7 +756,7 @@ def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
             "preset": config.preset_name,
             "head_width": engine.head.width,
             "batch_size": engine.mapping.batch_size,
-            "seed_batch_size": engine.seed_batch_size or engine.mapping.batch_size,
+            "seed_batch_size": engine.trial_batch_size,
             "max_iterations": engine.mapping.max_iterations,
             "num_seeds": engine.num_seeds,
             "refit_from_scratch": engine.refit_from_scratch,
@@ -1043,7 +1043,7 @@ def seed_reconstruction(
         refine_poses=False,
         refine_focal=False,
         seed=config.seed,
-        batch_size=engine.seed_batch_size or engine.mapping.batch_size,
+        batch_size=engine.trial_batch_size,
     )
     best: LoopState | None = None
     for trial, seed in enumerate(candidates):
@@ -1052,7 +1052,7 @@ def seed_reconstruction(
             continue
         state = LoopState(
             0,
-            seeded_head(config.engine.head, config.seed + trial),
+            seeded_head(engine.head, config.seed + trial),
             np.tile(np.eye(4), (n, 1, 1)),
             np.zeros(n, np.int64),
             np.zeros(n, bool),

@@ -496,12 +496,12 @@ class _Observations:
         kept = _Observations(track, *(a[keep] for a in (self.image, self.uv, self.seen, self.focal, self.principal)))
         return kept, points[used]
 
-    def triangulate(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Points (P, 3) by rays from the poses, each observation's reprojection error and depth."""
+    def triangulate(self, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Points (P, 3) by rays from the poses, each observation's reprojection error and depth, and the rays."""
         rays = pixel_rays(self.image, self.uv, c2w, (self.focal, self.principal))
         points = triangulate_rays(self.track, rays, camera_centers(c2w)[self.image], int(self.track.max()) + 1)
         proj, z = project_points(points[self.track], invert_pose(c2w)[self.image], self.focal, self.principal)
-        return points, np.linalg.norm(proj - self.uv, axis=1), z
+        return points, np.linalg.norm(proj - self.uv, axis=1), z, rays
 
     def residuals(self, w2c: np.ndarray, points: np.ndarray, factor: float, radial: float) -> np.ndarray:
         """Reprojection residuals (M, 2) against the pixels as seen, at `factor` times the focal."""
@@ -518,14 +518,13 @@ def _fitting_tracks(obs: _Observations, c2w: np.ndarray, config: PolishConfig):
     for _ in range(2):
         if len(obs.track) == 0:
             return None, None
-        points, err, z = obs.triangulate(c2w)
+        points, err, z, _ = obs.triangulate(c2w)
         keep = np.isfinite(err) & (err < config.triangulation_px) & (z > 0)
         keep &= np.bincount(obs.track[keep], minlength=len(points))[obs.track] >= 2
         obs, points = obs.select(keep, points)
     if len(obs.track) == 0:
         return None, None
-    points, _, _ = obs.triangulate(c2w)
-    rays = pixel_rays(obs.image, obs.uv, c2w, (obs.focal, obs.principal))
+    points, _, _, rays = obs.triangulate(c2w)
     wide = ray_spread(obs.track, rays, len(points))[obs.track] >= 0.5 * config.min_triangulation_deg
     obs, points = obs.select(wide, points)
     return (obs, points) if len(obs.track) else (None, None)
