@@ -413,14 +413,21 @@ def _mapping_settings(run: _Run, state: LoopState) -> tuple[MappingConfig, bool,
     """The rounds' mapping config, whether the focal is refined at all, and whether during mapping."""
     # Anchored (given) poses come with their intrinsics: both stay as given.
     refine_focal = not run.config.fixed_focal and not state.anchored.any()
-    # A focal only the multi-view sweep could fix, or one no two pieces of evidence agree on, is weakly
-    # observed: the mapping refiner drifts with it (round after round, in one direction: a poorly fit
-    # head's errors shrink with the focal), so only the polish refines it, on SIFT tracks. A second
-    # pass starts from the tracks' focal, which the mapping refiner can only make worse.
+    # The mapping refiner fits the focal to the head's own predictions, and their errors bias it: a
+    # least-squares slope fitted to noisy regressors shrinks (errors in the variables), so the focal
+    # drifts shorter round after round wherever the head fits poorly or the view is narrow. The
+    # polish refines it without that bias, on SIFT tracks, so where the polish runs the loop keeps its
+    # start. Without the polish (the paper's loop alone) the mapping refines a focal that image pairs
+    # or EXIF fixed, as in the paper, and keeps one only the sweep found or none agreed on.
     weak = state.focal_from_sweep or state.focal_uncertain or state.focal_pass > 1
-    refine_in_mapping = refine_focal and not weak
-    if refine_focal and weak:
-        why = "the first pass's tracks found it" if state.focal_pass > 1 else "image pairs could not fix it"
+    refine_in_mapping = refine_focal and not weak and not run.config.polish
+    if refine_focal and not refine_in_mapping:
+        if state.focal_pass > 1:
+            why = "the first pass's tracks found it"
+        elif weak:
+            why = "image pairs could not fix it"
+        else:
+            why = "the mapping's refiner is biased shorter"
         CONSOLE.print(f"focal: kept during mapping ({why}); the polish refines it on SIFT tracks")
     refine_poses = run.refine_only if run.config.refine_poses is None else run.config.refine_poses
     mapping = replace(run.engine.mapping, refine_poses=refine_poses and run.engine.mapping.refine_poses)

@@ -210,10 +210,11 @@ def test_resume_after_a_crash_gives_the_uninterrupted_result(scene, tmp_path, mo
     assert resumed.intrinsics[0].fx == pytest.approx(straight.intrinsics[0].fx, abs=1e-6)
 
 
-@pytest.mark.parametrize("from_sweep", [False, True])
+@pytest.mark.parametrize(("from_sweep", "polish"), [(False, True), (False, False), (True, False)])
 @pytest.mark.slow
-def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_path, monkeypatch, from_sweep):
-    """Pairs' focal: refined while mapping; the sweep's (weakly observed): kept, the polish refines it."""
+def test_the_mapping_refines_the_focal_only_without_the_polish(scene, tmp_path, monkeypatch, from_sweep, polish):
+    """With the polish the loop keeps its start and the polish refines it on tracks; without it the
+    mapping refines the pairs' focal (the paper's loop) and keeps the sweep's (weakly observed)."""
     from ace0_core.sfm.calibration import FocalEstimate
 
     _, folder = scene
@@ -229,21 +230,24 @@ def test_a_focal_only_the_multiview_sweep_fixed_stays_during_mapping(scene, tmp_
         calls.append((description, args[3].refine_focal))
         return real_train(*args, description=description, **kwargs)
 
-    def polish(*args, **kwargs):
+    def polish_poses(*args, **kwargs):
         calls.append(("polish", kwargs["refine_focal"]))
         return real_polish(*args, **kwargs)
 
     monkeypatch.setattr(reconstruct_module, "train_scene_model", train)
-    monkeypatch.setattr(reconstruct_module, "polish_poses", polish)
+    monkeypatch.setattr(reconstruct_module, "polish_poses", polish_poses)
     # Two seeds and 0.4 of the schedule: one seed at 0.25 left no reliable pose in a full-suite run (bf16).
-    config = ReconstructionConfig(short_side=240, schedule_scale=0.4, buffer_passes=2, num_seeds=2, max_rounds=1)
+    config = ReconstructionConfig(
+        short_side=240, schedule_scale=0.4, buffer_passes=2, num_seeds=2, max_rounds=1, polish=polish, extend=False
+    )
     run_reconstruction(folder / "images", tmp_path / "out", config)
 
     def refined(step):
         return {r for d, r in calls if d.startswith(step)}
 
-    assert refined("seed") == {False} and refined("polish") == {True}
-    assert refined("round 1") == {not from_sweep} and refined("final refit") == {not from_sweep}
+    in_mapping = not polish and not from_sweep
+    assert refined("seed") == {False} and refined("polish") == ({True} if polish else set())
+    assert refined("round 1") == {in_mapping} and refined("final refit") == {in_mapping}
     assert LoopState.latest(tmp_path / "out").focal_from_sweep is from_sweep
 
 
