@@ -508,7 +508,7 @@ SHORT_ROUND_FLOOR = 0.5
 
 
 def round_schedule_factor(state: LoopState, round_: int) -> float:
-    """The share of the preset's schedule a round runs (--short-rounds): the head comes warm from the
+    """The share of the preset's schedule a round runs (short rounds, the default): the head comes warm from the
     last round, so a round whose mapping set is mostly what the last round mapped needs less of it.
     The round after the seed (its head fit two images) and rounds where a quarter or more are new run
     in full."""

@@ -362,15 +362,15 @@ class Ace0Method:
     """Use the scene's masks/ folder (`ace0 reconstruct --masks`)."""
     extend: bool = True
     """Continue the model with COLMAP's incremental registration (`ace0 reconstruct --no-extend` when False)."""
-    short_rounds: bool = False
-    """Shorter schedules for rounds that map few new images (`ace0 reconstruct --short-rounds`)."""
+    short_rounds: bool = True
+    """Shorter schedules for rounds that map few new images (the engine's default; `ace0 reconstruct --no-short-rounds` when False)."""
 
     def settings(self) -> dict:
         extra = {"match_register": True} if self.match_register else {}  # earlier caches stay valid
         extra.update({"short_side": self.short_side} if self.short_side is not None else {})
         extra.update({"masks": True} if self.masks else {})
         extra.update({"extend": False} if not self.extend else {})
-        extra.update({"short_rounds": True} if self.short_rounds else {})
+        extra.update({"short_rounds": True} if self.short_rounds else {})  # full rounds: no key, as before
         return {"device": self.device, "depth_prior": self.depth_prior, "polish": self.polish, **extra}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:

@@ -21,9 +21,8 @@ from ace0_core.io.poses import read_transforms
 from ace0_core.presets import PRESETS
 from ace0_core.reconstruct import loop_ends, round_schedule_factor, run_reconstruction, seed_trials_end
 
-# Small and short: CI runs this on two CPU cores.
-# --short-rounds here, so the accuracy tests of the shared reconstruction check it end to end.
-QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6, short_rounds=True)
+# Small and short: CI runs this on two CPU cores (short rounds: the default).
+QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6)
 
 
 @pytest.fixture(scope="module")
