@@ -279,8 +279,16 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     # Its cache is its own; the default's settings (and so its earlier caches) are unchanged.
     assert small.settings()["short_side"] == 240 and "short_side" not in registry.METHODS["ace0"]("cpu").settings()
     loop, _ = run_method(registry.METHODS["ace0-loop"]("cpu"), scene, tmp_path / "loop")
-    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", polish=False, extend=False)
+    # The paper's loop alone: no polish, no extension, every round in full.
+    assert calls[-1][2] == reconstruct.ReconstructionConfig(
+        device="cpu", polish=False, extend=False, short_rounds=False
+    )
     assert loop.method == "ace0-loop"
+    run_method(registry.METHODS["ace0-full-rounds"]("cpu"), scene, tmp_path / "full")
+    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", short_rounds=False)
+    # Short rounds (the default) are in the default's fingerprint: caches of the full-round default rerun.
+    assert registry.METHODS["ace0"]("cpu").settings()["short_rounds"] is True
+    assert "short_rounds" not in registry.METHODS["ace0-full-rounds"]("cpu").settings()
     (scene.folder / "masks").mkdir(exist_ok=True)
     run_method(registry.METHODS["ace0-masks"]("cpu"), scene, tmp_path / "masks")
     assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", masks=scene.folder / "masks")
