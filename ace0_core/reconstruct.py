@@ -428,7 +428,8 @@ def _mapping_settings(run: _Run, state: LoopState) -> tuple[MappingConfig, bool,
             why = "image pairs could not fix it"
         else:
             why = "the mapping's refiner is biased shorter"
-        CONSOLE.print(f"focal: kept during mapping ({why}); the polish refines it on SIFT tracks")
+        after = "the polish refines it on SIFT tracks" if run.config.polish else "nothing refines it (--no-polish)"
+        CONSOLE.print(f"focal: kept during mapping ({why}); {after}")
     refine_poses = run.refine_only if run.config.refine_poses is None else run.config.refine_poses
     mapping = replace(run.engine.mapping, refine_poses=refine_poses and run.engine.mapping.refine_poses)
     return mapping, refine_focal, refine_in_mapping
