@@ -444,6 +444,9 @@ def _grow(
         replace(mapping, pose_frozen_iterations=run.engine.mapping.max_iterations // 5) if run.init_frames else mapping
     )
     start = time.perf_counter()
+    if not first_round_needed(state, config.short_rounds, bool(run.init_frames)):
+        CONSOLE.print("the seed model registered every image: no round; the final refit maps them all")
+        state.loop_done = True
     while not state.loop_done and state.round < config.max_rounds and not (run.refine_only and state.round >= 1):
         round_ = state.round + 1
         before = int(state.registered.sum())
@@ -506,6 +509,13 @@ SHORT_ROUND_GAIN = 4.0
 """A round's schedule is this many times its share of new images ..."""
 SHORT_ROUND_FLOOR = 0.5
 """... and at least this share of the preset's (`round_schedule_factor`)."""
+
+
+def first_round_needed(state: LoopState, short_rounds: bool, given_poses: bool) -> bool:
+    """Whether the loop maps a first round after the seed. Not with short rounds when the seed model
+    registered every image: that round would map the very images the final refit maps, so the refit
+    (warm and half a round with the cpu preset) is the only mapping. Given poses always start a round."""
+    return not (short_rounds and state.round == 0 and bool(state.registered.all()) and not given_poses)
 
 
 def round_schedule_factor(state: LoopState, round_: int) -> float:

@@ -19,7 +19,13 @@ from ace0_core.common.geometry import parse_pose_line
 from ace0_core.config import ReconstructionConfig
 from ace0_core.io.poses import read_transforms
 from ace0_core.presets import PRESETS
-from ace0_core.reconstruct import loop_ends, round_schedule_factor, run_reconstruction, seed_trials_end
+from ace0_core.reconstruct import (
+    first_round_needed,
+    loop_ends,
+    round_schedule_factor,
+    run_reconstruction,
+    seed_trials_end,
+)
 
 # Small and short: CI runs this on two CPU cores (short rounds: the default).
 QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6)
@@ -155,6 +161,29 @@ def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
     assert round_schedule_factor(some, 3) == 0.5  # 4 x 10% is under the floor
     more = state([0] * 2 + [1] * 14 + [2] * 4 + [-1] * 5, round_=2)  # 4 new of 20: 4 x 20%
     assert round_schedule_factor(more, 3) == pytest.approx(0.8)
+
+
+def test_no_first_round_when_the_seed_model_registered_every_image():
+    def state(registered: list[bool], round_: int = 0) -> LoopState:
+        flags = np.array(registered)
+        return LoopState(round_, None, np.zeros((len(flags), 4, 4)), np.zeros(len(flags)), flags, np.where(flags, 0, -1))
+
+    assert not first_round_needed(state([True] * 6), short_rounds=True, given_poses=False)
+    assert first_round_needed(state([True] * 6), short_rounds=False, given_poses=False)  # the paper's loop
+    assert first_round_needed(state([True] * 6), short_rounds=True, given_poses=True)  # given poses
+    assert first_round_needed(state([True] * 5 + [False]), short_rounds=True, given_poses=False)
+    assert first_round_needed(state([True] * 6, round_=1), short_rounds=True, given_poses=False)  # resumed
+
+
+@pytest.mark.slow
+def test_a_seed_that_registers_every_image_leaves_the_mapping_to_the_final_refit(synthetic_scene, tmp_path):
+    scene, folder = synthetic_scene(6, 320, 240, trajectory="orbit", seed=3, arc_deg=15)
+    rec = run_reconstruction(folder / "images", tmp_path / "out", QUICK)
+    seed = next(r for r in rec.rounds if r["round"] == 0)
+    assert seed["registration_rate"] == 1.0  # the case under test: the seed model registers all the others
+    assert not [r for r in rec.rounds if isinstance(r["round"], int) and r["round"] > 0]
+    refit = next(r for r in rec.rounds if r["round"] == "refit")
+    assert refit["iterations"] > 0 and refit["reliable"] == 6 and rec.registered.all()
 
 
 @pytest.mark.xdist_group("reconstruction")
