@@ -166,7 +166,9 @@ def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
 def test_no_first_round_when_the_seed_model_registered_every_image():
     def state(registered: list[bool], round_: int = 0) -> LoopState:
         flags = np.array(registered)
-        return LoopState(round_, None, np.zeros((len(flags), 4, 4)), np.zeros(len(flags)), flags, np.where(flags, 0, -1))
+        return LoopState(
+            round_, None, np.zeros((len(flags), 4, 4)), np.zeros(len(flags)), flags, np.where(flags, 0, -1)
+        )
 
     assert not first_round_needed(state([True] * 6), short_rounds=True, given_poses=False)
     assert first_round_needed(state([True] * 6), short_rounds=False, given_poses=False)  # the paper's loop
