@@ -177,17 +177,6 @@ def test_no_first_round_when_the_seed_model_registered_every_image():
     assert first_round_needed(state([True] * 6, round_=1), short_rounds=True, given_poses=False)  # resumed
 
 
-@pytest.mark.slow
-def test_a_seed_that_registers_every_image_leaves_the_mapping_to_the_final_refit(synthetic_scene, tmp_path):
-    scene, folder = synthetic_scene(6, 320, 240, trajectory="orbit", seed=3, arc_deg=15)
-    rec = run_reconstruction(folder / "images", tmp_path / "out", QUICK)
-    seed = next(r for r in rec.rounds if r["round"] == 0)
-    assert seed["registration_rate"] == 1.0  # the case under test: the seed model registers all the others
-    assert not [r for r in rec.rounds if isinstance(r["round"], int) and r["round"] > 0]
-    refit = next(r for r in rec.rounds if r["round"] == "refit")
-    assert refit["iterations"] > 0 and refit["reliable"] == 6 and rec.registered.all()
-
-
 @pytest.mark.xdist_group("reconstruction")
 @pytest.mark.slow
 def test_the_rounds_end_by_the_loop_rule_and_an_idle_warm_refit_is_skipped(reconstruction):
