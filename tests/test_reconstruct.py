@@ -145,13 +145,16 @@ def test_seed_trials_end_at_a_seed_that_registers_most_of_the_others():
     assert not seed_trials_end(0.89, 19, 20, paper) and seed_trials_end(1.0, 20, 20, paper)  # the paper tries all
 
 
-def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
-    def state(joined: list[int], round_: int) -> LoopState:
-        joined_round = np.array(joined)
-        return LoopState(
-            round_, None, np.zeros((len(joined), 4, 4)), np.zeros(len(joined)), joined_round >= 0, joined_round
-        )
+def _loop_state(joined: list[int], round_: int) -> LoopState:
+    """A loop state whose image i joined in round joined[i] (-1: not registered)."""
+    joined_round = np.array(joined)
+    return LoopState(
+        round_, None, np.zeros((len(joined), 4, 4)), np.zeros(len(joined)), joined_round >= 0, joined_round
+    )
 
+
+def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
+    state = _loop_state
     seeded = state([0, 0, 1, 1, 1, -1, -1, -1], round_=1)  # round 1 registered 3 beside the 2 seed images
     assert round_schedule_factor(seeded, 1) == 1.0  # the round after the seed: always in full
     assert round_schedule_factor(seeded, 2) == 1.0  # 3 new of 5: in full
@@ -164,17 +167,12 @@ def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
 
 
 def test_no_first_round_when_the_seed_model_registered_every_image():
-    def state(registered: list[bool], round_: int = 0) -> LoopState:
-        flags = np.array(registered)
-        return LoopState(
-            round_, None, np.zeros((len(flags), 4, 4)), np.zeros(len(flags)), flags, np.where(flags, 0, -1)
-        )
-
-    assert not first_round_needed(state([True] * 6), short_rounds=True, given_poses=False)
-    assert first_round_needed(state([True] * 6), short_rounds=False, given_poses=False)  # the paper's loop
-    assert first_round_needed(state([True] * 6), short_rounds=True, given_poses=True)  # given poses
-    assert first_round_needed(state([True] * 5 + [False]), short_rounds=True, given_poses=False)
-    assert first_round_needed(state([True] * 6, round_=1), short_rounds=True, given_poses=False)  # resumed
+    seeded = _loop_state([0] * 6, round_=0)  # the seed model registered all six
+    assert not first_round_needed(seeded, short_rounds=True, given_poses=False)
+    assert first_round_needed(seeded, short_rounds=False, given_poses=False)  # the paper's loop
+    assert first_round_needed(seeded, short_rounds=True, given_poses=True)  # given poses
+    assert first_round_needed(_loop_state([0] * 5 + [-1], round_=0), short_rounds=True, given_poses=False)
+    assert first_round_needed(_loop_state([0] * 6, round_=1), short_rounds=True, given_poses=False)  # resumed
 
 
 @pytest.mark.xdist_group("reconstruction")
