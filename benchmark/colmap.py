@@ -28,12 +28,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pycolmap
 
 from ace0_core.common.errors import Ace0Error
 from ace0_core.io.poses import read_colmap_model
 from ace0_core.sfm.colmap_extend import quiet_colmap
-from benchmark.methods import MethodResult, reconstruction_result
+from benchmark.methods import MethodResult, reconstruction_result, sparse_depth
 from benchmark.scenes import Scene
 
 SEED = 0
@@ -116,14 +117,23 @@ class ColmapMethod:
         index, model = max(models.items(), key=lambda item: item[1].num_reg_images())
         frames = read_colmap_model(sparse / str(index))
         observed = {model.image(i).name: model.image(i).num_points3D for i in model.reg_image_ids()}
+        poses = {f.name: f.c2w for f in frames}
+        intrinsics = {f.name: f.intrinsics for f in frames}
+        reliable = {f.name: True for f in frames}
+        points = np.array([point.xyz for point in model.points3D.values()]).reshape(-1, 3)
         return MethodResult(
             self.name,
             scene.names,
-            poses={f.name: f.c2w for f in frames},
-            intrinsics={f.name: f.intrinsics for f in frames},
-            reliable={f.name: True for f in frames},
+            poses=poses,
+            intrinsics=intrinsics,
+            reliable=reliable,
             confidence={f.name: float(observed[f.file_path]) for f in frames},
-            details={**details, "model": str(sparse / str(index)), "points3D": model.num_points3D()},
+            details={
+                **details,
+                "model": str(sparse / str(index)),
+                "points3D": model.num_points3D(),
+                "sparse_depth": sparse_depth(points, poses, intrinsics, reliable),
+            },
             radial=frames[0].radial,
         )
 

@@ -41,6 +41,12 @@ CHILD_ERROR_FILE = "child_error.json"
 CHILD_RESULT_FILE = "child_result.json"
 RSS_INTERVAL_S = 0.5
 """How often the memory of an isolated method is sampled."""
+SPARSE_DEPTH_PERCENTILE = 99.0
+"""`sparse_depth`: this percentile of the camera-space depths of the method's sparse points."""
+SPARSE_DEPTH_POINTS = 20000
+"""`sparse_depth` looks at most this many of the points (an evenly spaced subset)."""
+SPARSE_DEPTH_MIN_OBSERVATIONS = 100
+"""`sparse_depth` gives no depth from fewer observations (point in front of a camera, inside its image)."""
 
 
 class OverBudget(Exception):
@@ -125,6 +131,37 @@ class MethodResult:
             details=dict(data["details"]),
             radial=float(data.get("radial", 0.0)),
         )
+
+
+def sparse_depth(
+    points: np.ndarray, poses: dict[str, np.ndarray], intrinsics: dict[str, Intrinsics], reliable: dict[str, bool]
+) -> float | None:
+    """How deep a method's own scene reaches, in its world units: the `SPARSE_DEPTH_PERCENTILE`th
+    percentile of the depths of its sparse points (N, 3) over every reliably posed camera
+    (camera-to-world, OpenCV axes) that has them in front of it and inside its image; None with
+    fewer than `SPARSE_DEPTH_MIN_OBSERVATIONS` such observations. The view synthesis sets
+    Nerfacto's far plane from it (`benchmark.nerf.far_plane`)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if len(points) > SPARSE_DEPTH_POINTS:
+        points = points[np.linspace(0, len(points) - 1, SPARSE_DEPTH_POINTS).astype(int)]
+    depths = []
+    for name, c2w in poses.items():
+        if not reliable.get(name, False):
+            continue
+        w2c = np.linalg.inv(c2w)
+        local = points @ w2c[:3, :3].T + w2c[:3, 3]
+        z = local[:, 2]
+        front = z > 1e-9
+        k = intrinsics[name]
+        u = k.fx * local[front, 0] / z[front] + k.cx
+        v = k.fy * local[front, 1] / z[front] + k.cy
+        inside = (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+        depths.append(z[front][inside])
+    depths = np.concatenate(depths) if depths else np.zeros(0)
+    if len(depths) < SPARSE_DEPTH_MIN_OBSERVATIONS:
+        return None
+    return float(np.percentile(depths, SPARSE_DEPTH_PERCENTILE))
 
 
 class Method(Protocol):
@@ -400,14 +437,18 @@ class Ace0Method:
 def reconstruction_result(name: str, rec, details: dict) -> MethodResult:
     """An ACE0 `Reconstruction` as a method result."""
     posed = [i for i in range(len(rec)) if rec.registered[i]]
+    poses = {rec.names[i]: rec.poses[i] for i in posed}
+    intrinsics = {rec.names[i]: rec.intrinsics[i] for i in posed}
+    reliable = {rec.names[i]: bool(rec.reliable[i]) for i in posed}
     return MethodResult(
         name,
         list(rec.names),
-        poses={rec.names[i]: rec.poses[i] for i in posed},
-        intrinsics={rec.names[i]: rec.intrinsics[i] for i in posed},
-        reliable={rec.names[i]: bool(rec.reliable[i]) for i in posed},
+        poses=poses,
+        intrinsics=intrinsics,
+        reliable=reliable,
         confidence={rec.names[i]: float(rec.confidence[i]) for i in posed},
         details={
+            "sparse_depth": sparse_depth(rec.points, poses, intrinsics, reliable),
             "reliable": int(rec.reliable.sum()),
             "rounds": len(rec.rounds),
             "stage_posed": rec.stage_posed,

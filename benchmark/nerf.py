@@ -9,6 +9,11 @@ The protocol (ACE0_SPEC.md, "The benchmark protocol"):
   frames the method posed, so that identity poses of unposed views do not shift it, and written
   into one transforms.json with the split as `train_filenames` / `val_filenames` / `test_filenames`;
   the dataparser then applies no normalisation of its own.
+- Nerfacto's far plane is `FAR_MARGIN` times the method's own scene depth (`sparse_depth` in the
+  result's details: a high percentile of its sparse points' depths), in the normalised units;
+  nerfstudio's default of 1000 only where the method has no sparse points. On an inward-facing
+  ring before a plain backdrop the default lets each view be painted on a background no other
+  camera sees, and the test views then measure that, not the poses (docs/experiments.md).
 - Images are resized once per scene so that their longest side is at most `max_side` pixels.
 - nerfstudio's Nerfacto model and Trainer, with camera optimisation off: it would move the
   training cameras but not the test cameras, so test views would be rendered in a world
@@ -102,6 +107,10 @@ PRESETS: dict[str, NerfPreset | None] = {
 """`--nerf-preset` name -> preset; "none" skips view synthesis."""
 
 
+FAR_MARGIN = 2.0
+"""Nerfacto's far plane is this many times the method's scene depth (see the module docstring)."""
+
+
 # --- the training data ------------------------------------------------------------------------
 
 
@@ -154,10 +163,18 @@ def normalisation(c2w: np.ndarray) -> tuple[np.ndarray, float]:
     return matrix, 1.0 / extent if extent > 0 else 1.0
 
 
+def far_plane(result: MethodResult, scale: float) -> float | None:
+    """Nerfacto's far plane for `result` in the normalised units (poses scaled by `scale`, see
+    `normalisation`): `FAR_MARGIN` times its `sparse_depth`; None (Nerfacto's default) without one."""
+    depth = result.details.get("sparse_depth")
+    return None if depth is None else FAR_MARGIN * float(depth) * scale
+
+
 def nerf_frames(
     scene: Scene, result: MethodResult, images: dict[str, Path], folder: Path
-) -> tuple[list[PosedFrame], list[str], list[str]]:
-    """The frames of the NeRF's transforms.json in `folder` -> (frames, train names, test names).
+) -> tuple[list[PosedFrame], list[str], list[str], float]:
+    """The frames of the NeRF's transforms.json in `folder` -> (frames, train names, test names,
+    the normalisation's scale).
 
     Training frames are the scene's training images that the method posed reliably; test
     frames are all test images, with the identity pose where the method gave none. Poses
@@ -191,11 +208,12 @@ def nerf_frames(
                 extra={"posed": name in result.poses},
             )
         )
-    return frames, train, test
+    return frames, train, test, scale
 
 
-def trainer_config(preset: NerfPreset, transforms: Path, folder: Path):
-    """nerfstudio's nerfacto TrainerConfig for `preset`, on `transforms`, writing into `folder`."""
+def trainer_config(preset: NerfPreset, transforms: Path, folder: Path, far: float | None = None):
+    """nerfstudio's nerfacto TrainerConfig for `preset`, on `transforms`, writing into `folder`;
+    `far`: the model's far plane (None: Nerfacto's default)."""
     from nerfstudio.cameras.camera_optimizers import CameraOptimizerConfig
     from nerfstudio.configs.method_configs import method_configs
     from nerfstudio.data.datamanagers.base_datamanager import VanillaDataManagerConfig
@@ -232,6 +250,8 @@ def trainer_config(preset: NerfPreset, transforms: Path, folder: Path):
     model.eval_num_rays_per_chunk = preset.eval_rays_per_chunk
     for key, value in preset.model.items():
         setattr(model, key, value)
+    if far is not None:
+        model.far_plane = far
     return config
 
 
@@ -294,7 +314,8 @@ def train_and_evaluate(
         from benchmark.nerfacto import UnavailableLPIPS
 
         images = resized_images(scene, preset.max_side, images_folder)
-        frames, train, test = nerf_frames(scene, result, images, folder)
+        frames, train, test, scale = nerf_frames(scene, result, images, folder)
+        far = far_plane(result, scale)
         transforms = folder / TRANSFORMS_FILE
         files = {frame.name: frame.file_path for frame in frames}
         write_transforms(
@@ -307,7 +328,7 @@ def train_and_evaluate(
             },
         )
 
-        config = trainer_config(preset, transforms, folder)
+        config = trainer_config(preset, transforms, folder, far)
         config.save_config()
         with _nerfstudio_writers():
             trainer = config.setup(local_rank=0, world_size=1)
@@ -348,6 +369,7 @@ def train_and_evaluate(
         "num_train_unposed": sum(1 for n in scene.train if n not in result.poses),
         "num_test": len(test),
         "num_test_unposed": sum(1 for n in test if n not in result.poses),
+        "far_plane": config.pipeline.model.far_plane,
         "iterations": preset.iterations,
         "rays_per_batch": preset.rays_per_batch,
         "max_side": preset.max_side,

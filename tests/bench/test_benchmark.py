@@ -25,8 +25,17 @@ from ace0_core.common.geometry import c2w_to_nerfstudio, make_pose, quaternion_t
 from ace0_core.io.poses import PosedFrame, write_transforms
 from benchmark import cli, registry, report
 from benchmark.accuracy import pose_accuracy
-from benchmark.methods import MethodResult, ReferenceMethod, run_method
-from benchmark.nerf import PRESETS, nerf_frames, normalisation, resized_images, run_view_synthesis
+from benchmark.methods import MethodResult, ReferenceMethod, run_method, sparse_depth
+from benchmark.nerf import (
+    FAR_MARGIN,
+    PRESETS,
+    far_plane,
+    nerf_frames,
+    normalisation,
+    resized_images,
+    run_view_synthesis,
+    trainer_config,
+)
 from benchmark.scenes import is_metric_source, load_scene, subsample_evenly
 
 NUM_IMAGES = 17  # test images at sorted indices 0, 8, 16
@@ -143,7 +152,7 @@ def test_unposed_test_views_get_the_identity_pose(scene, tmp_path):
         {n: n != "frame_004.png" for n in reference.poses if n not in dropped},
     )
     images = resized_images(scene, 48, tmp_path / "images-48")
-    frames, train, test = nerf_frames(scene, result, images, tmp_path / "nerf")
+    frames, train, test, _ = nerf_frames(scene, result, images, tmp_path / "nerf")
 
     assert test == scene.test
     assert train == [n for n in scene.train if n not in {"frame_003.png", "frame_004.png"}]  # unposed, unreliable
@@ -173,7 +182,7 @@ def test_normalisation_is_nerfstudios(scene, tmp_path):
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
     reference = ReferenceMethod().run(scene, tmp_path)
-    frames, _, _ = nerf_frames(scene, reference, resized_images(scene, 48, tmp_path / "images"), tmp_path)
+    frames, _, _, _ = nerf_frames(scene, reference, resized_images(scene, 48, tmp_path / "images"), tmp_path)
     raw = [PosedFrame(f.name, f.file_path, reference.poses[f.name], f.intrinsics) for f in frames]
     write_transforms(tmp_path / "transforms.json", raw)
     parser = NerfstudioDataParserConfig(data=tmp_path / "transforms.json", downscale_factor=1, eval_mode="all").setup()
@@ -187,12 +196,38 @@ def test_a_methods_radial_distortion_reaches_nerfstudios_cameras(scene, tmp_path
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
     reference = replace(ReferenceMethod().run(scene, tmp_path), radial=0.05)
-    frames, _, _ = nerf_frames(scene, reference, resized_images(scene, 48, tmp_path / "images"), tmp_path)
+    frames, _, _, _ = nerf_frames(scene, reference, resized_images(scene, 48, tmp_path / "images"), tmp_path)
     write_transforms(tmp_path / "transforms.json", frames)
     parser = NerfstudioDataParserConfig(data=tmp_path / "transforms.json", downscale_factor=1, eval_mode="all").setup()
     distortion = parser.get_dataparser_outputs("train").cameras.distortion_params.numpy()
     np.testing.assert_allclose(distortion[:, 0], 0.05)
     assert not distortion[:, 1:].any()
+
+
+def test_the_far_plane_comes_from_the_depth_of_the_methods_own_points(tmp_path):
+    """sparse_depth: the 99th percentile of the depths that reliable cameras see in front of them
+    and inside their image; points behind, outside the image or seen only by an unreliable
+    camera do not count. The NeRF's far plane is FAR_MARGIN times it, in normalised units."""
+    from ace0_core.common.geometry import Intrinsics
+
+    k = Intrinsics.centered(100.0, 200, 100)
+    near = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 20), np.linspace(-0.2, 0.2, 10), [2.0]), -1).reshape(-1, 3)
+    ignored = np.array([[0.0, 0.0, -50.0], [40.0, 0.0, 40.0]] * 50)  # behind the camera; far off to the side
+    points = np.concatenate([near, ignored])
+    seen = {"a": np.eye(4)}
+    assert sparse_depth(points, seen, {"a": k}, {"a": True}) == pytest.approx(2.0)
+    turned = make_pose(np.diag([1.0, -1.0, -1.0]), np.zeros(3))  # looking backwards: sees z = -50 at depth 50
+    both = {"a": np.eye(4), "b": turned}
+    assert sparse_depth(points, both, {"a": k, "b": k}, {"a": True, "b": False}) == pytest.approx(2.0)
+    assert sparse_depth(points, both, {"a": k, "b": k}, {"a": True, "b": True}) == pytest.approx(50.0)
+    assert sparse_depth(near[:50], seen, {"a": k}, {"a": True}) is None  # too few observations
+
+    result = MethodResult("m", ["a"], seen, {"a": k}, {"a": True}, details={"sparse_depth": 2.0})
+    assert far_plane(result, 0.25) == pytest.approx(FAR_MARGIN * 0.5)
+    assert far_plane(replace(result, details={"sparse_depth": None}), 0.25) is None
+    config = trainer_config(PRESETS["cpu-quick"], tmp_path / "transforms.json", tmp_path, far=1.5)
+    assert config.pipeline.model.far_plane == 1.5
+    assert trainer_config(PRESETS["cpu-quick"], tmp_path / "t.json", tmp_path).pipeline.model.far_plane == 1000.0
 
 
 # --- pose accuracy ----------------------------------------------------------------------------
