@@ -107,7 +107,7 @@ PRESETS: dict[str, NerfPreset | None] = {
 """`--nerf-preset` name -> preset; "none" skips view synthesis."""
 
 
-FAR_MARGIN = 2.0
+FAR_MARGIN = 4.0
 """Nerfacto's far plane is this many times the method's scene depth (see the module docstring)."""
 
 
@@ -278,6 +278,7 @@ def run_view_synthesis(
     """
     result_text = (result_folder / RESULT_FILE).read_text(encoding="utf-8")
     settings = {key: value for key, value in asdict(preset).items() if key != "threads"}  # speed only
+    settings["far_margin"] = FAR_MARGIN
     fingerprint = hashlib.sha256(json.dumps([result_text, settings, scene.train, scene.test]).encode()).hexdigest()
     marker = folder / METRICS_FILE
     if marker.is_file():
