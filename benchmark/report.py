@@ -256,7 +256,7 @@ def results_markdown(results: dict) -> str:
             continue
         if "psnr" not in nerf:
             why = f"skipped: {nerf['skipped']}" if "skipped" in nerf else "failed"
-            nerf_rows.append([name, method, *["–"] * 5, why])
+            nerf_rows.append([name, method, *["–"] * 6, why])
             continue
         nerf_rows.append(
             [
@@ -267,6 +267,7 @@ def results_markdown(results: dict) -> str:
                 _fmt(nerf["lpips"], 3),
                 f"{nerf['num_train']}",
                 f"{nerf['num_test']} ({nerf['num_test_unposed']} unposed)",
+                _fmt(nerf.get("far_plane"), 1),
                 f"{_duration(nerf['train_seconds'] + nerf['eval_seconds'])}, {nerf['iterations_per_second']:.2f} it/s",
             ]
         )
@@ -276,10 +277,13 @@ def results_markdown(results: dict) -> str:
             f"## View synthesis ({settings['nerf']})",
             "",
             "Nerfacto trained on the reliably posed training images, test views rendered at the method's own "
-            "poses (identity where it gave none).",
+            "poses (identity where it gave none). Far: Nerfacto's far plane in the normalised units (the largest "
+            "camera coordinate is 1), from the method's own sparse points (docs/benchmark.md).",
             "",
         ]
-        lines += _table(["Scene", "Method", "PSNR ↑", "SSIM ↑", "LPIPS ↓", "Train", "Test", "NeRF time"], nerf_rows)
+        lines += _table(
+            ["Scene", "Method", "PSNR ↑", "SSIM ↑", "LPIPS ↓", "Train", "Test", "Far", "NeRF time"], nerf_rows
+        )
         reasons = sorted(
             {n["lpips_unavailable"] for *_, e in _entries(results) if (n := e.get("nerf")) and "lpips_unavailable" in n}
         )
