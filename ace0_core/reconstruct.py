@@ -653,7 +653,9 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     run.tracks_focal_scale = polished.tracks_focal_scale
     run.focal_kept = abs(np.log(polished.focal_scale / focal_scale)) < 0.01
     run.timed("polish", start)
-    return polished.focal_scale, reliable | joined
+    # Reliable too: the images the tracks hold as firmly as a joiner, whatever the head's inlier count.
+    confirmed = joined if polished.confirmed is None else joined | polished.confirmed
+    return polished.focal_scale, reliable | confirmed
 
 
 def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool, reliable: np.ndarray):

@@ -42,7 +42,8 @@ class Reconstruction:
     registered: np.ndarray
     """(N,) bool: confidence above the registration threshold, or posed by the polish's tracks."""
     reliable: np.ndarray
-    """(N,) bool: confidence above the reliable threshold, or posed by the polish's tracks (use for NeRF training)."""
+    """(N,) bool: confidence above the reliable threshold, or posed or confirmed by the polish's tracks, and
+    not flagged by the whole-reconstruction checks (use for NeRF training)."""
     joined_round: np.ndarray
     """(N,) int: the round an image first registered in (0 = seed), -1 if never."""
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))

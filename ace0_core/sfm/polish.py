@@ -128,6 +128,10 @@ class PolishResult:
     """The factor on the given focal that refining it on the tracks found at a lower error than the
     given focal's, also where the focal was kept (`PolishConfig.focal_min_stiffness`); 1 where it was
     not refined or did not lower the error."""
+    confirmed: np.ndarray | None = None
+    """(N,) bool, polished images that kept at least `PolishConfig.min_resection_inliers` observations
+    through the filter after the adjustment: the tracks hold their pose as firmly as a joiner's (None:
+    none)."""
 
 
 def _pairs(c2w: np.ndarray, indices: np.ndarray, config: PolishConfig) -> list[tuple[int, int]]:
@@ -475,6 +479,7 @@ def bundle_adjust(
         after,
         message,
         radial,
+        confirmed=polished & (np.bincount(obs.image, minlength=n) >= config.min_resection_inliers),
     )
 
 

@@ -42,6 +42,44 @@ def _metrics(c2w, scene):
     )
 
 
+def _true_tracks(scene, camera, seed: int = 0):
+    """Observations (track (M,), image (M,), pixel (M, 2)) of 100 surface points per view, seen by
+    every view they project into, with 0.3 px of noise."""
+    rng = np.random.default_rng(seed)
+    track, image, uv = [], [], []
+    points = np.concatenate(
+        [scene.point_at(i, rng.integers(0, 320, 100), rng.integers(0, 240, 100)) for i in range(len(scene))]
+    )
+    for j in range(len(scene)):
+        pixels, depth = project(points, scene.c2w[j], camera)
+        seen = np.flatnonzero((depth > 0) & (pixels >= 0).all(1) & (pixels < [320, 240]).all(1))
+        track += list(seen)
+        image += [j] * len(seen)
+        uv.append(pixels[seen] + rng.normal(0, 0.3, (len(seen), 2)))
+    _, track = np.unique(np.array(track), return_inverse=True)
+    return track, np.array(image), np.concatenate(uv)
+
+
+def test_an_image_on_few_tracks_is_polished_but_not_confirmed(orbit):
+    """The tracks confirm a pose (`confirmed`, which the loop marks reliable) only where the adjustment
+    kept as many of its observations as a joiner needs; between `min_observations` and that it is
+    adjusted, not confirmed."""
+    scene, _ = orbit
+    track, image, uv = _true_tracks(scene, scene.intrinsics)
+    config = PolishConfig(solver="colmap")
+    sparse = 4
+    mine = np.flatnonzero(image == sparse)
+    assert len(mine) > 2 * config.min_resection_inliers
+    keep = np.ones(len(track), bool)
+    keep[mine[40:]] = False  # 40 observations left: above min_observations (30), below 50
+    intrinsics = np.tile(scene.intrinsics.vector, (len(scene), 1))
+    start = _distorted(scene, degrees=1.0, shift=0.01)
+    result = bundle_adjust(start, intrinsics, track[keep], image[keep], uv[keep], 1.0, config=config)
+    print(result.message)
+    assert result.polished.all()
+    assert not result.confirmed[sparse] and result.confirmed[np.arange(len(scene)) != sparse].all()
+
+
 SOLVERS = pytest.mark.parametrize("solver", ["own", "colmap"])
 
 
@@ -74,26 +112,13 @@ def test_bundle_adjustment_recovers_the_poses_from_true_tracks(orbit, solver, as
     does) both solvers refine one factor on fx and fy together and recover the poses and focal."""
     scene, _ = orbit
     camera = dataclasses.replace(scene.intrinsics, fy=scene.intrinsics.fx * aspect)
-    rng = np.random.default_rng(0)
-    track, image, uv = [], [], []
-    points = np.concatenate(
-        [scene.point_at(i, rng.integers(0, 320, 100), rng.integers(0, 240, 100)) for i in range(len(scene))]
-    )
-    for j in range(len(scene)):
-        pixels, depth = project(points, scene.c2w[j], camera)
-        seen = np.flatnonzero((depth > 0) & (pixels >= 0).all(1) & (pixels < [320, 240]).all(1))
-        track += list(seen)
-        image += [j] * len(seen)
-        uv.append(pixels[seen] + rng.normal(0, 0.3, (len(seen), 2)))
-    _, track = np.unique(np.array(track), return_inverse=True)
+    track, image, uv = _true_tracks(scene, camera)
     intrinsics = np.tile(camera.vector, (len(scene), 1))
     start = _distorted(scene, degrees=3.0, shift=0.04)
-    result = bundle_adjust(
-        start, intrinsics, track, np.array(image), np.concatenate(uv), focal_start, config=PolishConfig(solver=solver)
-    )
+    result = bundle_adjust(start, intrinsics, track, image, uv, focal_start, config=PolishConfig(solver=solver))
     after = _metrics(result.poses, scene)
     print(result.message, "|", after.summary())
-    assert result.polished.all()
+    assert result.polished.all() and result.confirmed.all()
     assert result.error_after_px < 0.5
     assert after.median_rotation_deg < 0.4 and after.median_centre_error < 0.015
     assert result.focal_scale == pytest.approx(1.0, abs=0.01)
