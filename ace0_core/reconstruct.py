@@ -654,8 +654,7 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     run.focal_kept = abs(np.log(polished.focal_scale / focal_scale)) < 0.01
     run.timed("polish", start)
     # Reliable too: the images the tracks hold as firmly as a joiner, whatever the head's inlier count.
-    confirmed = joined if polished.confirmed is None else joined | polished.confirmed
-    return polished.focal_scale, reliable | confirmed
+    return polished.focal_scale, reliable | joined | polished.confirmed
 
 
 def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool, reliable: np.ndarray):

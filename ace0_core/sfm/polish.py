@@ -116,6 +116,9 @@ class PolishResult:
     reposed: np.ndarray
     """(N,) bool, posed images whose pose the tracks contradicted, posed anew by PnP on the tracks and
     adjusted with the rest (also in `polished`)."""
+    confirmed: np.ndarray
+    """(N,) bool, polished images that kept at least `PolishConfig.min_resection_inliers` observations
+    through the filter after the adjustment: the tracks hold their pose as firmly as a joiner's."""
     points: int
     observations: int
     error_before_px: float
@@ -128,10 +131,6 @@ class PolishResult:
     """The factor on the given focal that refining it on the tracks found at a lower error than the
     given focal's, also where the focal was kept (`PolishConfig.focal_min_stiffness`); 1 where it was
     not refined or did not lower the error."""
-    confirmed: np.ndarray | None = None
-    """(N,) bool, polished images that kept at least `PolishConfig.min_resection_inliers` observations
-    through the filter after the adjustment: the tracks hold their pose as firmly as a joiner's (None:
-    none)."""
 
 
 def _pairs(c2w: np.ndarray, indices: np.ndarray, config: PolishConfig) -> list[tuple[int, int]]:
@@ -366,7 +365,7 @@ def _resect(
 
 def _unchanged(c2w: np.ndarray, focal_scale: float, why: str, radial: float = 0.0) -> PolishResult:
     n = len(c2w)
-    none = np.zeros((3, n), bool)  # polished, resected, reposed: three arrays
+    none = np.zeros((4, n), bool)  # polished, resected, reposed, confirmed: four arrays
     return PolishResult(c2w.copy(), focal_scale, *none, 0, 0, float("nan"), float("nan"), why, radial)
 
 
@@ -446,7 +445,8 @@ def bundle_adjust(
     if not after < before:
         return unchanged(f"polish skipped: the adjustment did not lower the reprojection error ({before:.2f} px)")
     # An image left with few observations after the filter was not held by the tracks: it keeps its pose.
-    free = free[np.bincount(obs.image, minlength=n)[free] >= config.min_observations]
+    kept = np.bincount(obs.image, minlength=n)  # each image's observations through the filter
+    free = free[kept[free] >= config.min_observations]
     if len(free) == 0 or (not anchored and len(free) < config.min_images):
         return unchanged("polish skipped: too few images kept enough track observations")
     polished = np.zeros(n, bool)
@@ -473,13 +473,13 @@ def bundle_adjust(
         polished,
         none,
         none.copy(),
+        polished & (kept >= config.min_resection_inliers),
         len(points),
         len(obs.track),
         before,
         after,
         message,
         radial,
-        confirmed=polished & (np.bincount(obs.image, minlength=n) >= config.min_resection_inliers),
     )
 
 
