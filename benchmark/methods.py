@@ -401,6 +401,8 @@ class Ace0Method:
     """Continue the model with COLMAP's incremental registration (`ace0 reconstruct --no-extend` when False)."""
     short_rounds: bool = True
     """Shorter schedules for rounds that map few new images (the engine's default; `ace0 reconstruct --no-short-rounds` when False)."""
+    min_new_share: float = 0.0
+    """End the loop after a round that registers fewer new images than this share of all (`ace0 reconstruct --min-new-share`)."""
 
     def settings(self) -> dict:
         extra = {"match_register": True} if self.match_register else {}  # earlier caches stay valid
@@ -408,6 +410,7 @@ class Ace0Method:
         extra.update({"masks": True} if self.masks else {})
         extra.update({"extend": False} if not self.extend else {})
         extra.update({"short_rounds": True} if self.short_rounds else {})  # full rounds: no key, as before
+        extra.update({"min_new_share": self.min_new_share} if self.min_new_share else {})
         return {"device": self.device, "depth_prior": self.depth_prior, "polish": self.polish, **extra}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
@@ -428,6 +431,7 @@ class Ace0Method:
             masks=masks,
             extend=self.extend,
             short_rounds=self.short_rounds,
+            min_new_share=self.min_new_share,
             **({"short_side": self.short_side} if self.short_side is not None else {}),
         )
         rec = run_reconstruction(scene.images, output, config, resume=True)

@@ -17,6 +17,7 @@ METHODS: dict[str, Callable[[str], Method]] = {
     "ace0-masks": lambda device: Ace0Method(device, "ace0-masks", masks=True),
     "ace0-loop": lambda device: Ace0Method(device, "ace0-loop", polish=False, extend=False, short_rounds=False),
     "ace0-full-rounds": lambda device: Ace0Method(device, "ace0-full-rounds", short_rounds=False),
+    "ace0-min-new-share-0.1": lambda device: Ace0Method(device, "ace0-min-new-share-0.1", min_new_share=0.1),
     "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
     "colmap": lambda device: ColmapMethod("colmap", fast=False),
     "colmap-fast": lambda device: ColmapMethod("colmap-fast", fast=True),
