@@ -29,7 +29,7 @@ from ace0_core.io.files import atomic_write_text
 from benchmark.accuracy import method_agreement, pose_accuracy
 from benchmark.methods import Method, MethodFailed, NotRun, OverBudget, exit_on_sigterm, run_method
 from benchmark.nerf import PRESETS, NerfPreset, run_view_synthesis
-from benchmark.registry import make_methods
+from benchmark.registry import make_methods, methods_help
 from benchmark.report import PLOTS, RESULTS_MD, machine_description, plot_trajectory, write_report
 from benchmark.scenes import Scene, load_scene, subset_scene
 
@@ -45,8 +45,7 @@ class BenchmarkConfig:
     """Scene folders, each with images/ and optionally reference.json (reference poses) and split.json (own train/test split)."""
     output: Path
     """Output folder: the report, plots/, and per scene and method the cached poses and NeRF runs."""
-    methods: tuple[str, ...] = ("ace0", "colmap")
-    """Methods to compare: ace0 (default config: two-view seed depth), ace0-constant-depth (ACE0 with a constant seed depth), ace0-no-polish (ACE0's own poses, without the bundle-adjustment polish), ace0-match-register (ACE0 --match-register), ace0-short-side-240 (ACE0 at a 240-px working resolution: small images are not enlarged to the default 480), ace0-masks (ACE0 --masks with the scene's masks/ folder), ace0-loop (ACE0's own loop alone, the paper's method: no polish, no extension, every round in full), ace0-full-rounds (ACE0 --no-short-rounds), ace0-min-new-share-0.1 (ACE0 --min-new-share 0.1: the loop also ends after a round that registers under 10% of the images new, the polish and extension pose the rest), colmap (pycolmap defaults), colmap-fast (COLMAP's low-quality settings), colmap-sequential (sequential matching of the next 10 images by name, for video), colmap-global (exhaustive matching, COLMAP's global mapper), colmap-sequential-global (sequential matching, global mapper), sparse-colmap-ace0 (COLMAP on every 3rd image, then ACE0 --init-from that model with all images), reference (the scene's reference poses, an upper bound)."""
+    methods: Annotated[tuple[str, ...], tyro.conf.arg(help=methods_help())] = ("ace0", "colmap")
     nerf_preset: Literal["none", "cpu-quick", "paper"] = "none"
     """View synthesis: none (pose accuracy only); cpu-quick (reduced Nerfacto, 3000 iterations, 320 px, CPU, sized for about 30 min per scene and method on 2 free cores); paper (Nerfacto, 30k iterations, 640 px, GPU)."""
     device: Annotated[str, help_default("cuda if available, else cpu")] = field(default_factory=default_device)

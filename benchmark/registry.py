@@ -30,6 +30,34 @@ METHODS: dict[str, Callable[[str], Method]] = {
 }
 """Method name -> its constructor, given the torch device for the methods that use one."""
 
+DESCRIPTIONS: dict[str, str] = {
+    "ace0": "default config: two-view seed depth",
+    "ace0-constant-depth": "ACE0 with a constant seed depth",
+    "ace0-no-polish": "ACE0's own poses, without the bundle-adjustment polish",
+    "ace0-match-register": "ACE0 --match-register",
+    "ace0-short-side-240": "ACE0 at a 240-px working resolution: small images are not enlarged to the default 480",
+    "ace0-masks": "ACE0 --masks with the scene's masks/ folder",
+    "ace0-loop": "ACE0's own loop alone, the paper's method: no polish, no extension, every round in full",
+    "ace0-full-rounds": "ACE0 --no-short-rounds",
+    "ace0-min-new-share-0.1": (
+        "ACE0 --min-new-share 0.1: the loop also ends after a round that registers under 10% of the images new, "
+        "the polish and extension pose the rest"
+    ),
+    "colmap": "pycolmap defaults",
+    "colmap-fast": "COLMAP's low-quality settings",
+    "colmap-sequential": "sequential matching of the next 10 images by name, for video",
+    "colmap-global": "exhaustive matching, COLMAP's global mapper",
+    "colmap-sequential-global": "sequential matching, global mapper",
+    "sparse-colmap-ace0": "COLMAP on every 3rd image, then ACE0 --init-from that model with all images",
+    "reference": "the scene's reference poses, an upper bound",
+}
+"""Method name -> what it is, for `ace0-benchmark --help` (the same names as METHODS)."""
+
+
+def methods_help() -> str:
+    """The `--methods` help: every method of METHODS with its description."""
+    return "Methods to compare: " + ", ".join(f"{name} ({DESCRIPTIONS[name]})" for name in METHODS) + "."
+
 
 def make_methods(names: list[str] | tuple[str, ...], device: str) -> list[Method]:
     """The methods of `names`, in that order; an unknown name is a one-line error."""

@@ -15,6 +15,7 @@ import tyro
 
 from ace0_core.cli import Commands
 from ace0_core.config import OPTION_GROUPS, ReconstructionConfig, StartOptions
+from benchmark import registry
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -95,3 +96,7 @@ def test_benchmark_help_has_one_default_per_option_and_no_none():
     assert not [option for option in options if option.count("(default:") > 1]
     for flag in ("--device STR", "--nerf-scenes NAME", "--nerf-threads INT", "--sizes INT", "--time-budget SECONDS"):
         assert [o for o in options if o.startswith(flag)], f"{flag} is not in the benchmark's --help"
+    methods = next(o for o in options if o.startswith("--methods"))
+    assert set(registry.DESCRIPTIONS) == set(registry.METHODS)
+    for name, description in registry.DESCRIPTIONS.items():
+        assert f"{name} ({description})" in methods, f"--methods' help does not describe {name}"
