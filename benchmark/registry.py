@@ -18,6 +18,7 @@ METHODS: dict[str, Callable[[str], Method]] = {
     "ace0-loop": lambda device: Ace0Method(device, "ace0-loop", polish=False, extend=False, short_rounds=False),
     "ace0-full-rounds": lambda device: Ace0Method(device, "ace0-full-rounds", short_rounds=False),
     "ace0-min-new-share-0.1": lambda device: Ace0Method(device, "ace0-min-new-share-0.1", min_new_share=0.1),
+    "ace0-min-new-share-0.05": lambda device: Ace0Method(device, "ace0-min-new-share-0.05", min_new_share=0.05),
     "sparse-colmap-ace0": lambda device: SparseColmapAce0Method(device),
     "colmap": lambda device: ColmapMethod("colmap", fast=False),
     "colmap-fast": lambda device: ColmapMethod("colmap-fast", fast=True),
@@ -43,6 +44,7 @@ DESCRIPTIONS: dict[str, str] = {
         "ACE0 --min-new-share 0.1: the loop also ends after a round that registers under 10% of the images new, "
         "the polish and extension pose the rest"
     ),
+    "ace0-min-new-share-0.05": "ACE0 --min-new-share 0.05: the same with 5%",
     "colmap": "pycolmap defaults",
     "colmap-fast": "COLMAP's low-quality settings",
     "colmap-sequential": "sequential matching of the next 10 images by name, for video",
