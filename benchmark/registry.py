@@ -2,74 +2,69 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Callable
 
 from ace0_core.common.errors import Ace0Error
 from benchmark.colmap import ColmapMethod, SparseColmapAce0Method
 from benchmark.methods import Ace0Method, Method, ReferenceMethod
 
-_ENTRIES: dict[str, tuple[str, Callable[[str], Method]]] = {
-    "ace0": ("default config: two-view seed depth", lambda device: Ace0Method(device)),
-    "ace0-constant-depth": (
-        "ACE0 with a constant seed depth",
-        lambda device: Ace0Method(device, "ace0-constant-depth", "constant"),
-    ),
-    "ace0-no-polish": (
-        "ACE0's own poses, without the bundle-adjustment polish",
-        lambda device: Ace0Method(device, "ace0-no-polish", polish=False),
-    ),
-    "ace0-match-register": (
-        "ACE0 --match-register",
-        lambda device: Ace0Method(device, "ace0-match-register", match_register=True),
-    ),
+Factory = Callable[[str, str], Method]
+"""(method name, torch device) -> the method."""
+
+
+def _ace0(**options) -> Factory:
+    """An ACE0 variant: `options` are Ace0Method's fields beside its device and name."""
+    return lambda name, device: Ace0Method(device, name, **options)
+
+
+def _colmap(**options) -> Factory:
+    """A COLMAP baseline: `options` are ColmapMethod's fields beside its name."""
+    return lambda name, device: ColmapMethod(name, **options)
+
+
+_ENTRIES: dict[str, tuple[str, Factory]] = {
+    "ace0": ("default config: two-view seed depth", _ace0()),
+    "ace0-constant-depth": ("ACE0 with a constant seed depth", _ace0(depth_prior="constant")),
+    "ace0-no-polish": ("ACE0's own poses, without the bundle-adjustment polish", _ace0(polish=False)),
+    "ace0-match-register": ("ACE0 --match-register", _ace0(match_register=True)),
     "ace0-short-side-240": (
         "ACE0 at a 240-px working resolution: small images are not enlarged to the default 480",
-        lambda device: Ace0Method(device, "ace0-short-side-240", short_side=240),
+        _ace0(short_side=240),
     ),
-    "ace0-masks": (
-        "ACE0 --masks with the scene's masks/ folder",
-        lambda device: Ace0Method(device, "ace0-masks", masks=True),
-    ),
+    "ace0-masks": ("ACE0 --masks with the scene's masks/ folder", _ace0(masks=True)),
     "ace0-loop": (
         "ACE0's own loop alone, the paper's method: no polish, no extension, every round in full",
-        lambda device: Ace0Method(device, "ace0-loop", polish=False, extend=False, short_rounds=False),
+        _ace0(polish=False, extend=False, short_rounds=False),
     ),
-    "ace0-full-rounds": (
-        "ACE0 --no-short-rounds",
-        lambda device: Ace0Method(device, "ace0-full-rounds", short_rounds=False),
-    ),
+    "ace0-full-rounds": ("ACE0 --no-short-rounds", _ace0(short_rounds=False)),
     "ace0-min-new-share-0.1": (
         "ACE0 --min-new-share 0.1: the loop also ends after a round that registers under 10% of the images new, "
         "the polish and extension pose the rest",
-        lambda device: Ace0Method(device, "ace0-min-new-share-0.1", min_new_share=0.1),
+        _ace0(min_new_share=0.1),
     ),
-    "ace0-min-new-share-0.05": (
-        "ACE0 --min-new-share 0.05: the same with 5%",
-        lambda device: Ace0Method(device, "ace0-min-new-share-0.05", min_new_share=0.05),
-    ),
+    "ace0-min-new-share-0.05": ("ACE0 --min-new-share 0.05: the same with 5%", _ace0(min_new_share=0.05)),
     "sparse-colmap-ace0": (
         "COLMAP on every 3rd image, then ACE0 --init-from that model with all images",
-        lambda device: SparseColmapAce0Method(device),
+        lambda name, device: SparseColmapAce0Method(device, name=name),
     ),
-    "colmap": ("pycolmap defaults", lambda device: ColmapMethod("colmap", fast=False)),
-    "colmap-fast": ("COLMAP's low-quality settings", lambda device: ColmapMethod("colmap-fast", fast=True)),
+    "colmap": ("pycolmap defaults", _colmap()),
+    "colmap-fast": ("COLMAP's low-quality settings", _colmap(fast=True)),
     "colmap-sequential": (
         "sequential matching of the next 10 images by name, for video",
-        lambda device: ColmapMethod("colmap-sequential", matching="sequential"),
+        _colmap(matching="sequential"),
     ),
-    "colmap-global": (
-        "exhaustive matching, COLMAP's global mapper",
-        lambda device: ColmapMethod("colmap-global", mapper="global"),
-    ),
+    "colmap-global": ("exhaustive matching, COLMAP's global mapper", _colmap(mapper="global")),
     "colmap-sequential-global": (
         "sequential matching, global mapper",
-        lambda device: ColmapMethod("colmap-sequential-global", matching="sequential", mapper="global"),
+        _colmap(matching="sequential", mapper="global"),
     ),
-    "reference": ("the scene's reference poses, an upper bound", lambda device: ReferenceMethod()),
+    "reference": ("the scene's reference poses, an upper bound", lambda name, device: ReferenceMethod(name)),
 }
-"""Every method once: name -> (what it is, for `--help`; its constructor, given the torch device)."""
+"""Every method once: name -> (what it is, for `--help`; its factory, given the name and the torch device).
+The name is given to the method by its key, so no entry spells it twice."""
 
-METHODS: dict[str, Callable[[str], Method]] = {name: make for name, (_, make) in _ENTRIES.items()}
+METHODS: dict[str, Callable[[str], Method]] = {name: partial(make, name) for name, (_, make) in _ENTRIES.items()}
 """Method name -> its constructor, given the torch device for the methods that use one."""
 
 DESCRIPTIONS: dict[str, str] = {name: description for name, (description, _) in _ENTRIES.items()}
