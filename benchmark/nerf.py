@@ -24,7 +24,10 @@ The protocol (ACE0_SPEC.md, "The benchmark protocol"):
   unavailable with the reason, and no other weights are ever used.
 
 A run writes `metrics.json` last, holding a fingerprint of the method's result, the preset
-and the split, so a rerun with the same inputs skips it.
+and the split, so a rerun with the same inputs skips it. An interrupted run resumes: training
+from nerfstudio's latest checkpoint (one every tenth of the iterations, recorded in
+`training.json` once it is complete), rendering after the views already scored (`views.json`);
+both files carry the same fingerprint, and state of other inputs is discarded.
 """
 
 from __future__ import annotations
@@ -56,6 +59,12 @@ from benchmark.scenes import Scene
 
 METRICS_FILE = "metrics.json"
 TRANSFORMS_FILE = "transforms.json"
+TRAINING_FILE = "training.json"
+"""The last complete checkpoint of an unfinished NeRF: step, training seconds, fingerprint."""
+VIEWS_FILE = "views.json"
+"""The test views scored so far by a trained NeRF, with their fingerprint."""
+CHECKPOINTS_PER_TRAINING = 10
+"""nerfstudio saves a checkpoint this many times over a training, for an interrupted run to resume."""
 
 
 @dataclass(frozen=True)
@@ -224,7 +233,10 @@ def trainer_config(preset: NerfPreset, transforms: Path, folder: Path, far: floa
     config = copy.deepcopy(method_configs["nerfacto"])
     config.output_dir, config.experiment_name, config.timestamp = folder, "nerfstudio", "run"
     config.max_num_iterations = preset.iterations
-    config.steps_per_save = preset.iterations
+    # A checkpoint every tenth of the training, for an interrupted run to resume; the
+    # benchmark deletes each once the next is complete.
+    config.steps_per_save = max(1, preset.iterations // CHECKPOINTS_PER_TRAINING)
+    config.save_only_latest_checkpoint = False
     # No evaluation while training: the test views are rendered once, at the end.
     config.steps_per_eval_batch = config.steps_per_eval_image = config.steps_per_eval_all_images = 0
     config.vis = "tensorboard"
@@ -292,10 +304,8 @@ def run_view_synthesis(
     if not any(result.reliable.get(name, False) for name in scene.train):
         metrics = {"preset": preset.name, "skipped": "the method posed no training image reliably"}
     else:
-        metrics = train_and_evaluate(scene, result, preset, folder, images_folder, progress)
-    atomic_write_text(
-        marker, json.dumps({"fingerprint": fingerprint, "metrics": metrics}, indent=1, allow_nan=False) + "\n"
-    )
+        metrics = train_and_evaluate(scene, result, preset, folder, images_folder, progress, fingerprint)
+    _write_json(marker, {"fingerprint": fingerprint, "metrics": metrics})
     return metrics, False
 
 
@@ -306,8 +316,12 @@ def train_and_evaluate(
     folder: Path,
     images_folder: Path,
     progress: ProgressCallback | None = None,
+    fingerprint: str = "",
 ) -> dict:
-    """Write the NeRF's transforms.json into `folder`, train Nerfacto, render and score the test views."""
+    """Write the NeRF's transforms.json into `folder`, train Nerfacto, render and score the test views.
+
+    Resumes the training and the scoring of an interrupted call with the same `fingerprint`.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     with _nerfstudio_output_to(folder / "nerfstudio.log"), _torch_threads(preset.threads):
         from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
@@ -330,29 +344,61 @@ def train_and_evaluate(
         )
 
         config = trainer_config(preset, transforms, folder, far)
+        state = _resume_training(config, folder / TRAINING_FILE, fingerprint, preset.iterations)
+        done_step, seconds_before = state["step"], state["train_seconds"]
         config.save_config()
         with _nerfstudio_writers():
             trainer = config.setup(local_rank=0, world_size=1)
-            trainer.setup()
-            if progress is not None:
-                trainer.callbacks.append(
-                    TrainingCallback(
-                        [TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
-                        lambda step: progress("train", step + 1, preset.iterations),
-                        update_every_num_iters=max(1, preset.iterations // 200),
-                    )
-                )
+            with _full_checkpoint_loads():  # nerfstudio's checkpoints hold more than weights
+                trainer.setup()
             start = time.perf_counter()
-            trainer.train()
-            train_seconds = time.perf_counter() - start
+            if done_step + 1 < preset.iterations:
+                if done_step >= 0:
+                    state["resumed_at"].append(done_step + 1)
+                if progress is not None:
+                    trainer.callbacks.append(
+                        TrainingCallback(
+                            [TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
+                            lambda step: progress("train", step + 1, preset.iterations),
+                            update_every_num_iters=max(1, preset.iterations // 200),
+                        )
+                    )
 
-        start = time.perf_counter()
+                def record(step: int) -> None:  # before `step`, the checkpoint of `step - 1` is complete
+                    if step > done_step + 1 and (step - 1) % config.steps_per_save == 0:
+                        seconds = seconds_before + time.perf_counter() - start
+                        state.update(step=step - 1, train_seconds=seconds)
+                        _write_json(folder / TRAINING_FILE, state)
+                        _keep_checkpoint(config, step - 1)
+
+                trainer.callbacks.append(TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], record))
+                trainer.train()
+            train_seconds = seconds_before + time.perf_counter() - start
+            state.update(step=preset.iterations - 1, train_seconds=train_seconds)
+            _write_json(folder / TRAINING_FILE, state)
+            _keep_checkpoint(config, preset.iterations - 1)
+
+        views_file = folder / VIEWS_FILE
+        views = _read_json(views_file)
+        if views.get("fingerprint") != fingerprint:
+            views = {"fingerprint": fingerprint, "eval_seconds": 0.0, "per_view": {}}
+        start, seconds_before = time.perf_counter(), views["eval_seconds"]
+
+        def save(per_view: dict[str, dict]) -> None:
+            views["per_view"], views["eval_seconds"] = per_view, seconds_before + time.perf_counter() - start
+            _write_json(views_file, views)
+
         per_view = render_test_views(
-            trainer.pipeline, {Path(files[n]).name: n for n in test}, folder / "renders", progress
+            trainer.pipeline,
+            {Path(files[n]).name: n for n in test},
+            folder / "renders",
+            progress,
+            scored=views["per_view"],
+            save=save,
         )
         for name, view in per_view.items():
             view["posed"] = name in result.poses
-        eval_seconds = time.perf_counter() - start
+        eval_seconds = seconds_before + time.perf_counter() - start
         lpips_model = trainer.pipeline.model.lpips
 
     def mean(key: str) -> float:
@@ -377,6 +423,7 @@ def train_and_evaluate(
         "device": preset.device,
         "threads": torch.get_num_threads() if preset.threads is None else preset.threads,
         "train_seconds": train_seconds,
+        **({"train_resumed_at": state["resumed_at"]} if state["resumed_at"] else {}),
         "eval_seconds": eval_seconds,
         "iterations_per_second": preset.iterations / train_seconds,
         "per_view": per_view,
@@ -385,32 +432,77 @@ def train_and_evaluate(
 
 @torch.no_grad()
 def render_test_views(
-    pipeline, name_of_file: dict[str, str], renders: Path, progress: ProgressCallback | None = None
+    pipeline,
+    name_of_file: dict[str, str],
+    renders: Path,
+    progress: ProgressCallback | None = None,
+    scored: dict[str, dict] | None = None,
+    save: Callable[[dict[str, dict]], None] | None = None,
 ) -> dict[str, dict]:
     """Render every view of the pipeline's eval set, score it with the model's own metrics and
     save ground truth | rendering side by side into `renders`.
 
-    name_of_file maps the file names nerfstudio loads to the scene's image names.
+    name_of_file maps the file names nerfstudio loads to the scene's image names; views in
+    `scored` (image name -> scores) are kept, not rendered again; `save` is called with the
+    scores so far after each view.
     Returns image name -> {"psnr", "ssim", "lpips" (None when unavailable)}.
     """
     renders.mkdir(parents=True, exist_ok=True)
     pipeline.eval()
     datamanager = pipeline.datamanager
     files = [Path(path).name for path in datamanager.eval_dataset.image_filenames]
-    per_view = {}
+    per_view = dict(scored or {})
     for camera, batch in datamanager.fixed_indices_eval_dataloader:
-        outputs = pipeline.model.get_outputs_for_camera(camera=camera)
-        scores, images = pipeline.model.get_image_metrics_and_images(outputs, batch)
         name = name_of_file[files[int(batch["image_idx"])]]
-        _save_image(images["img"], renders / png_name(name))
-        per_view[name] = {
-            "psnr": float(scores["psnr"]),
-            "ssim": float(scores["ssim"]),
-            "lpips": _finite(scores["lpips"]),
-        }
+        if name not in per_view:
+            outputs = pipeline.model.get_outputs_for_camera(camera=camera)
+            scores, images = pipeline.model.get_image_metrics_and_images(outputs, batch)
+            _save_image(images["img"], renders / png_name(name))
+            per_view[name] = {
+                "psnr": float(scores["psnr"]),
+                "ssim": float(scores["ssim"]),
+                "lpips": _finite(scores["lpips"]),
+            }
+            if save is not None:
+                save(per_view)
         if progress is not None:
             progress("render", len(per_view), len(files))
     return per_view
+
+
+def _resume_training(config, state_file: Path, fingerprint: str, iterations: int) -> dict:
+    """Point `config` at the checkpoint an interrupted training of the same `fingerprint` left
+    and shorten its run to the iterations left -> the training's state: "step" of the
+    checkpoint, "train_seconds" so far, "resumed_at" (the steps earlier runs resumed at);
+    step -1 and no checkpoints kept when there is none to resume."""
+    checkpoints = config.get_checkpoint_dir()
+    state = _read_json(state_file)
+    if state.get("fingerprint") == fingerprint and (checkpoints / f"step-{state['step']:09d}.ckpt").is_file():
+        config.load_dir, config.load_step = checkpoints, state["step"]
+        config.max_num_iterations = max(0, iterations - state["step"] - 1)
+        return state
+    _keep_checkpoint(config, None)  # the benchmark's own checkpoints, of other inputs or unrecorded
+    return {"fingerprint": fingerprint, "step": -1, "train_seconds": 0.0, "resumed_at": []}
+
+
+def _keep_checkpoint(config, step: int | None) -> None:
+    """Delete the checkpoints of `config`'s training but the one of `step` (None: all)."""
+    checkpoints = config.get_checkpoint_dir()
+    if checkpoints.is_dir():
+        for path in checkpoints.glob("step-*.ckpt"):
+            if step is None or path.name != f"step-{step:09d}.ckpt":
+                path.unlink()
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_json(path: Path, data: dict) -> None:
+    atomic_write_text(path, json.dumps(data, indent=1, allow_nan=False) + "\n")
 
 
 def _finite(value: float) -> float | None:
@@ -435,6 +527,23 @@ def _torch_threads(threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+@contextmanager
+def _full_checkpoint_loads() -> Iterator[None]:
+    """torch.load unpickles whole files, not only weights, while the block runs: nerfstudio's
+    checkpoints hold numpy scalars, which torch's weights-only default refuses. Used only for
+    the checkpoints this benchmark wrote itself."""
+    variable = "TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD"
+    before = os.environ.get(variable)
+    os.environ[variable] = "1"
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ[variable]
+        else:
+            os.environ[variable] = before
 
 
 @contextmanager

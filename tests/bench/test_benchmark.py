@@ -500,6 +500,27 @@ def test_bad_input_is_a_one_line_error(scene_folder, tmp_path, monkeypatch, caps
 SMOKE = replace(PRESETS["cpu-quick"], name="smoke", iterations=8, rays_per_batch=256, max_side=48)
 
 
+@dataclass
+class Partial:
+    """The reference poses of every image but frame_016 (a test view)."""
+
+    name: str = "partial"
+
+    def settings(self) -> dict:
+        return {}
+
+    def run(self, scene, workdir):
+        full = ReferenceMethod().run(scene, workdir)
+        kept = [n for n in full.poses if n != "frame_016.png"]
+        return MethodResult(
+            self.name,
+            scene.names,
+            {n: full.poses[n] for n in kept},
+            {n: full.intrinsics[n] for n in kept},
+            {n: True for n in kept},
+        )
+
+
 @pytest.mark.slow
 def test_nerfacto_smoke_run(scene, tmp_path):
     """Nerfacto trains for a few iterations, renders every test view (one unposed) and scores
@@ -508,25 +529,6 @@ def test_nerfacto_smoke_run(scene, tmp_path):
 
     original = lpip.LearnedPerceptualImagePatchSimilarity
     result_folder = tmp_path / "partial"
-
-    @dataclass
-    class Partial:
-        name: str = "partial"
-
-        def settings(self) -> dict:
-            return {}
-
-        def run(self, scene, workdir):
-            full = ReferenceMethod().run(scene, workdir)
-            kept = [n for n in full.poses if n != "frame_016.png"]
-            return MethodResult(
-                self.name,
-                scene.names,
-                {n: full.poses[n] for n in kept},
-                {n: full.intrinsics[n] for n in kept},
-                {n: True for n in kept},
-            )
-
     run_method(Partial(), scene, result_folder)
     calls = []
     metrics, cached = run_view_synthesis(
@@ -553,3 +555,71 @@ def test_nerfacto_smoke_run(scene, tmp_path):
 
     again, cached = run_view_synthesis(scene, result_folder, SMOKE, result_folder / "nerf", tmp_path / "images")
     assert cached and again == metrics
+
+
+class Interrupt(Exception):
+    pass
+
+
+@pytest.mark.slow
+def test_an_interrupted_nerf_resumes_its_training_and_its_scoring(scene, tmp_path):
+    """A run stopped while training resumes from its last checkpoint, not from the start; one
+    stopped while rendering keeps the views it scored; at the end one checkpoint is left."""
+    preset = replace(SMOKE, iterations=20)  # a checkpoint every 2 iterations
+    result_folder, nerf = tmp_path / "partial", tmp_path / "partial" / "nerf"
+    run_method(Partial(), scene, result_folder)
+
+    def stop_at(phase: str, step: int, calls: list):
+        def progress(this_phase, done, total):
+            calls.append((this_phase, done))
+            if (this_phase, done) == (phase, step):
+                raise Interrupt
+
+        return progress
+
+    first: list = []
+    with pytest.raises(Interrupt):
+        run_view_synthesis(scene, result_folder, preset, nerf, tmp_path / "images", stop_at("train", 11, first))
+    state = json.loads((nerf / "training.json").read_text())
+    assert state["step"] == 8 and state["train_seconds"] > 0  # the checkpoint of step 10 was never saved
+    checkpoints = sorted(p.name for p in (nerf / "nerfstudio").rglob("*.ckpt"))
+    assert checkpoints == ["step-000000008.ckpt"]
+
+    second: list = []
+    with pytest.raises(Interrupt):
+        run_view_synthesis(scene, result_folder, preset, nerf, tmp_path / "images", stop_at("render", 1, second))
+    trained = [done for phase, done in second if phase == "train"]
+    assert trained[0] > 9 and trained[-1] == 20  # resumed after step 8
+    views = json.loads((nerf / "views.json").read_text())
+    (scored,) = views["per_view"].values()  # the view scored before the second stop
+    scored["psnr"] = 123.0  # marks it: a resumed run must keep it, not render it again
+    (nerf / "views.json").write_text(json.dumps(views))
+
+    third: list = []
+    metrics, cached = run_view_synthesis(
+        scene, result_folder, preset, nerf, tmp_path / "images", lambda p, d, t: third.append((p, d))
+    )
+    assert not cached and metrics["train_resumed_at"] == [9]
+    assert not any(phase == "train" for phase, _ in third)  # training was complete: loaded, not run
+    assert sorted(view["psnr"] for view in metrics["per_view"].values())[-1] == 123.0
+    assert math.isfinite(metrics["psnr"]) and set(metrics["per_view"]) == set(scene.test)
+    assert sorted(p.name for p in (nerf / "nerfstudio").rglob("*.ckpt")) == ["step-000000019.ckpt"]
+
+
+def test_a_nerf_of_other_inputs_is_not_resumed(scene, tmp_path):
+    """Checkpoints left by a training of another fingerprint are deleted, not loaded."""
+    from benchmark.nerf import _resume_training
+
+    config = trainer_config(SMOKE, tmp_path / "transforms.json", tmp_path)
+    checkpoints = config.get_checkpoint_dir()
+    checkpoints.mkdir(parents=True)
+    (checkpoints / "step-000000004.ckpt").write_bytes(b"x")
+    state = tmp_path / "training.json"
+    old = {"fingerprint": "old", "step": 4, "train_seconds": 3.0, "resumed_at": []}
+    state.write_text(json.dumps(old))
+    assert _resume_training(config, state, "old", SMOKE.iterations) == old
+    assert config.load_step == 4 and config.max_num_iterations == SMOKE.iterations - 5
+
+    config = trainer_config(SMOKE, tmp_path / "transforms.json", tmp_path)
+    assert _resume_training(config, state, "new", SMOKE.iterations)["step"] == -1
+    assert config.load_dir is None and not list(checkpoints.iterdir())
