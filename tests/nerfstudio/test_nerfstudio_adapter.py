@@ -424,3 +424,44 @@ def test_unknown_flag_and_missing_required_flag_are_usage_errors(tmp_path):
     for args in (["--output-dir", str(tmp_path / "out")], ["--data", str(tmp_path), "--output-dir", "x", "--nope"]):
         result = run_command(*args)
         assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+
+
+@pytest.mark.slow
+def test_ns_train_nerfacto_trains_on_the_ace0_dataset(scene, images_dir, tmp_path, fake_engine):
+    """`ns-train nerfacto --data <the ace0 command's output>` runs 10 iterations on the CPU and saves
+    its model: nerfstudio's own command, from the LPIPS weights in the torch hub cache (./install.sh
+    puts them there) and without the network."""
+    from benchmark.lpips_weights import weights_path
+
+    assert weights_path().is_file(), f"no AlexNet weights at {weights_path()}: run ./install.sh"
+    out = tmp_path / "out"
+    ProcessAce0(data=images_dir, output_dir=out, engine=ReconstructionConfig(device="cpu")).main()
+    runs = tmp_path / "outputs"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for variable in ("http_proxy", "https_proxy", "HTTP_PROXY", "HTTPS_PROXY"):
+        env[variable] = "http://127.0.0.1:9"  # nothing listens: any download fails at once
+    result = subprocess.run(
+        [
+            str(Path(sys.executable).parent / "ns-train"),
+            "nerfacto",
+            "--data",
+            str(out),
+            "--output-dir",
+            str(runs),
+            "--machine.device-type",
+            "cpu",
+            "--max-num-iterations",
+            "10",
+            "--vis",
+            "tensorboard",
+            "--pipeline.datamanager.train-num-rays-per-batch",
+            "512",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
+    checkpoints = list(runs.rglob("nerfstudio_models/step-*.ckpt"))
+    assert [p.name for p in checkpoints] == ["step-000000009.ckpt"], result.stdout[-2000:]
