@@ -324,8 +324,6 @@ def train_and_evaluate(
     """
     folder.mkdir(parents=True, exist_ok=True)
     with _nerfstudio_output_to(folder / "nerfstudio.log"), _torch_threads(preset.threads):
-        from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
-
         from benchmark.nerfacto import UnavailableLPIPS
 
         images = resized_images(scene, preset.max_side, images_folder)
@@ -344,61 +342,12 @@ def train_and_evaluate(
         )
 
         config = trainer_config(preset, transforms, folder, far)
-        state = _resume_training(config, folder / TRAINING_FILE, fingerprint, preset.iterations)
-        done_step, seconds_before = state["step"], state["train_seconds"]
-        config.save_config()
-        with _nerfstudio_writers():
-            trainer = config.setup(local_rank=0, world_size=1)
-            with _full_checkpoint_loads():  # nerfstudio's checkpoints hold more than weights
-                trainer.setup()
-            start = time.perf_counter()
-            if done_step + 1 < preset.iterations:
-                if done_step >= 0:
-                    state["resumed_at"].append(done_step + 1)
-                if progress is not None:
-                    trainer.callbacks.append(
-                        TrainingCallback(
-                            [TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
-                            lambda step: progress("train", step + 1, preset.iterations),
-                            update_every_num_iters=max(1, preset.iterations // 200),
-                        )
-                    )
-
-                def record(step: int) -> None:  # before `step`, the checkpoint of `step - 1` is complete
-                    if step > done_step + 1 and (step - 1) % config.steps_per_save == 0:
-                        seconds = seconds_before + time.perf_counter() - start
-                        state.update(step=step - 1, train_seconds=seconds)
-                        _write_json(folder / TRAINING_FILE, state)
-                        _keep_checkpoint(config, step - 1)
-
-                trainer.callbacks.append(TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], record))
-                trainer.train()
-            train_seconds = seconds_before + time.perf_counter() - start
-            state.update(step=preset.iterations - 1, train_seconds=train_seconds)
-            _write_json(folder / TRAINING_FILE, state)
-            _keep_checkpoint(config, preset.iterations - 1)
-
-        views_file = folder / VIEWS_FILE
-        views = _read_json(views_file)
-        if views.get("fingerprint") != fingerprint:
-            views = {"fingerprint": fingerprint, "eval_seconds": 0.0, "per_view": {}}
-        start, seconds_before = time.perf_counter(), views["eval_seconds"]
-
-        def save(per_view: dict[str, dict]) -> None:
-            views["per_view"], views["eval_seconds"] = per_view, seconds_before + time.perf_counter() - start
-            _write_json(views_file, views)
-
-        per_view = render_test_views(
-            trainer.pipeline,
-            {Path(files[n]).name: n for n in test},
-            folder / "renders",
-            progress,
-            scored=views["per_view"],
-            save=save,
+        trainer, training = _train(config, preset, folder, fingerprint, progress)
+        per_view, eval_seconds = _score(
+            trainer.pipeline, {Path(files[n]).name: n for n in test}, folder, fingerprint, progress
         )
         for name, view in per_view.items():
             view["posed"] = name in result.poses
-        eval_seconds = seconds_before + time.perf_counter() - start
         lpips_model = trainer.pipeline.model.lpips
 
     def mean(key: str) -> float:
@@ -422,12 +371,71 @@ def train_and_evaluate(
         "max_side": preset.max_side,
         "device": preset.device,
         "threads": torch.get_num_threads() if preset.threads is None else preset.threads,
-        "train_seconds": train_seconds,
-        **({"train_resumed_at": state["resumed_at"]} if state["resumed_at"] else {}),
+        "train_seconds": training["train_seconds"],
+        **({"train_resumed_at": training["resumed_at"]} if training["resumed_at"] else {}),
         "eval_seconds": eval_seconds,
-        "iterations_per_second": preset.iterations / train_seconds,
+        "iterations_per_second": preset.iterations / training["train_seconds"],
         "per_view": per_view,
     }
+
+
+def _train(config, preset: NerfPreset, folder: Path, fingerprint: str, progress: ProgressCallback | None):
+    """Set up nerfstudio's Trainer for `config` and train it, from the checkpoint an interrupted
+    run with the same `fingerprint` left -> (the trainer, the training's state: "train_seconds"
+    over all runs, "resumed_at")."""
+    from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackLocation
+
+    state = _resume_training(config, folder / TRAINING_FILE, fingerprint, preset.iterations)
+    done_step, seconds_before = state["step"], state["train_seconds"]
+    config.save_config()
+    with _nerfstudio_writers():
+        trainer = config.setup(local_rank=0, world_size=1)
+        with _full_checkpoint_loads():  # nerfstudio's checkpoints hold more than weights
+            trainer.setup()
+        start = time.perf_counter()
+        if done_step + 1 < preset.iterations:
+            if done_step >= 0:
+                state["resumed_at"].append(done_step + 1)
+            if progress is not None:
+                trainer.callbacks.append(
+                    TrainingCallback(
+                        [TrainingCallbackLocation.AFTER_TRAIN_ITERATION],
+                        lambda step: progress("train", step + 1, preset.iterations),
+                        update_every_num_iters=max(1, preset.iterations // 200),
+                    )
+                )
+
+            def record(step: int) -> None:  # before `step`, the checkpoint of `step - 1` is complete
+                if step > done_step + 1 and (step - 1) % config.steps_per_save == 0:
+                    state.update(step=step - 1, train_seconds=seconds_before + time.perf_counter() - start)
+                    _write_json(folder / TRAINING_FILE, state)
+                    _keep_checkpoint(config, step - 1)
+
+            trainer.callbacks.append(TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], record))
+            trainer.train()
+        state.update(step=preset.iterations - 1, train_seconds=seconds_before + time.perf_counter() - start)
+        _write_json(folder / TRAINING_FILE, state)
+        _keep_checkpoint(config, preset.iterations - 1)
+    return trainer, state
+
+
+def _score(
+    pipeline, name_of_file: dict[str, str], folder: Path, fingerprint: str, progress: ProgressCallback | None
+) -> tuple[dict[str, dict], float]:
+    """`render_test_views` into `folder/renders`, after the views an interrupted run with the same
+    `fingerprint` scored -> (scores per view, rendering seconds over all runs)."""
+    views_file = folder / VIEWS_FILE
+    views = _read_json(views_file)
+    if views.get("fingerprint") != fingerprint:
+        views = {"fingerprint": fingerprint, "eval_seconds": 0.0, "per_view": {}}
+    start, seconds_before = time.perf_counter(), views["eval_seconds"]
+
+    def save(per_view: dict[str, dict]) -> None:
+        views["per_view"], views["eval_seconds"] = per_view, seconds_before + time.perf_counter() - start
+        _write_json(views_file, views)
+
+    per_view = render_test_views(pipeline, name_of_file, folder / "renders", progress, views["per_view"], save)
+    return per_view, seconds_before + time.perf_counter() - start
 
 
 @torch.no_grad()
