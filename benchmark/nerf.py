@@ -293,10 +293,8 @@ def run_view_synthesis(
     settings["far_margin"] = FAR_MARGIN
     fingerprint = hashlib.sha256(json.dumps([result_text, settings, scene.train, scene.test]).encode()).hexdigest()
     marker = folder / METRICS_FILE
-    if marker.is_file():
-        data = json.loads(marker.read_text(encoding="utf-8"))
-        if data.get("fingerprint") == fingerprint:
-            return data["metrics"], True
+    if cached := _read_fingerprinted(marker, fingerprint):
+        return cached["metrics"], True
     if cached_only:
         return {"preset": preset.name, "skipped": "not run (--report-only)"}, False
 
@@ -413,9 +411,9 @@ def _train(config, preset: NerfPreset, folder: Path, fingerprint: str, progress:
 
             trainer.callbacks.append(TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], record))
             trainer.train()
-        state.update(step=preset.iterations - 1, train_seconds=seconds_before + time.perf_counter() - start)
-        _write_json(folder / TRAINING_FILE, state)
-        _keep_checkpoint(config, preset.iterations - 1)
+            state.update(step=preset.iterations - 1, train_seconds=seconds_before + time.perf_counter() - start)
+            _write_json(folder / TRAINING_FILE, state)
+            _keep_checkpoint(config, preset.iterations - 1)
     return trainer, state
 
 
@@ -425,9 +423,11 @@ def _score(
     """`render_test_views` into `folder/renders`, after the views an interrupted run with the same
     `fingerprint` scored -> (scores per view, rendering seconds over all runs)."""
     views_file = folder / VIEWS_FILE
-    views = _read_json(views_file)
-    if views.get("fingerprint") != fingerprint:
-        views = {"fingerprint": fingerprint, "eval_seconds": 0.0, "per_view": {}}
+    views = _read_fingerprinted(views_file, fingerprint) or {
+        "fingerprint": fingerprint,
+        "eval_seconds": 0.0,
+        "per_view": {},
+    }
     start, seconds_before = time.perf_counter(), views["eval_seconds"]
 
     def save(per_view: dict[str, dict]) -> None:
@@ -484,8 +484,8 @@ def _resume_training(config, state_file: Path, fingerprint: str, iterations: int
     checkpoint, "train_seconds" so far, "resumed_at" (the steps earlier runs resumed at);
     step -1 and no checkpoints kept when there is none to resume."""
     checkpoints = config.get_checkpoint_dir()
-    state = _read_json(state_file)
-    if state.get("fingerprint") == fingerprint and (checkpoints / f"step-{state['step']:09d}.ckpt").is_file():
+    state = _read_fingerprinted(state_file, fingerprint)
+    if state and (checkpoints / f"step-{state['step']:09d}.ckpt").is_file():
         config.load_dir, config.load_step = checkpoints, state["step"]
         config.max_num_iterations = max(0, iterations - state["step"] - 1)
         return state
@@ -502,11 +502,13 @@ def _keep_checkpoint(config, step: int | None) -> None:
                 path.unlink()
 
 
-def _read_json(path: Path) -> dict:
+def _read_fingerprinted(path: Path, fingerprint: str) -> dict:
+    """The JSON object at `path` if it carries `fingerprint`, else {} (also when absent or unreadable)."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
+    return data if isinstance(data, dict) and data.get("fingerprint") == fingerprint else {}
 
 
 def _write_json(path: Path, data: dict) -> None:
