@@ -193,10 +193,8 @@ def run_method(
     """
     fingerprint = {"method": method.name, "settings": method.settings(), "names": scene.names}
     marker = folder / RESULT_FILE
-    if marker.is_file():
-        data = json.loads(marker.read_text(encoding="utf-8"))
-        if data.get("fingerprint") == fingerprint:
-            return MethodResult.from_json(data), True
+    if data := read_fingerprinted(marker, fingerprint):
+        return MethodResult.from_json(data), True
     over = folder / OVER_BUDGET_FILE
     if cached_only:
         if remembered := _remembered_over_budget(over, fingerprint, None):
@@ -233,12 +231,20 @@ def run_method(
 def _remembered_over_budget(path: Path, fingerprint: dict, budget: float | None) -> OverBudget | None:
     """The over-budget record at `path` for this fingerprint, if its budget was at least `budget`
     (None: any budget), as a cached `OverBudget`; else None."""
-    if not path.is_file():
-        return None
-    data = json.loads(path.read_text(encoding="utf-8"))
-    if data.get("fingerprint") != fingerprint or (budget is not None and data["budget_s"] < budget):
+    data = read_fingerprinted(path, fingerprint)
+    if not data or (budget is not None and data["budget_s"] < budget):
         return None
     return OverBudget(data["seconds"], data["budget_s"], data.get("peak_rss_bytes"), cached=True)
+
+
+def read_fingerprinted(path: Path, fingerprint) -> dict:
+    """The JSON object at `path` if it carries `fingerprint` (a cache file of the benchmark), else {}
+    (also when absent or unreadable)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) and data.get("fingerprint") == fingerprint else {}
 
 
 def _run_and_write(method: Method, scene: Scene, folder: Path, fingerprint: dict) -> MethodResult:

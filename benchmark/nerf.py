@@ -54,7 +54,7 @@ from ace0_core.common.geometry import Intrinsics, c2w_to_nerfstudio
 from ace0_core.io.files import atomic_write_bytes, atomic_write_text
 from ace0_core.io.images import read_image
 from ace0_core.io.poses import PosedFrame, write_transforms
-from benchmark.methods import RESULT_FILE, MethodResult
+from benchmark.methods import RESULT_FILE, MethodResult, read_fingerprinted
 from benchmark.scenes import Scene
 
 METRICS_FILE = "metrics.json"
@@ -293,7 +293,7 @@ def run_view_synthesis(
     settings["far_margin"] = FAR_MARGIN
     fingerprint = hashlib.sha256(json.dumps([result_text, settings, scene.train, scene.test]).encode()).hexdigest()
     marker = folder / METRICS_FILE
-    if cached := _read_fingerprinted(marker, fingerprint):
+    if cached := read_fingerprinted(marker, fingerprint):
         return cached["metrics"], True
     if cached_only:
         return {"preset": preset.name, "skipped": "not run (--report-only)"}, False
@@ -403,17 +403,18 @@ def _train(config, preset: NerfPreset, folder: Path, fingerprint: str, progress:
                     )
                 )
 
+            def complete(step: int) -> None:  # the checkpoint of `step` is written: record it, drop older ones
+                state.update(step=step, train_seconds=seconds_before + time.perf_counter() - start)
+                _write_json(folder / TRAINING_FILE, state)
+                _keep_checkpoint(config, step)
+
             def record(step: int) -> None:  # before `step`, the checkpoint of `step - 1` is complete
                 if step > done_step + 1 and (step - 1) % config.steps_per_save == 0:
-                    state.update(step=step - 1, train_seconds=seconds_before + time.perf_counter() - start)
-                    _write_json(folder / TRAINING_FILE, state)
-                    _keep_checkpoint(config, step - 1)
+                    complete(step - 1)
 
             trainer.callbacks.append(TrainingCallback([TrainingCallbackLocation.BEFORE_TRAIN_ITERATION], record))
             trainer.train()
-            state.update(step=preset.iterations - 1, train_seconds=seconds_before + time.perf_counter() - start)
-            _write_json(folder / TRAINING_FILE, state)
-            _keep_checkpoint(config, preset.iterations - 1)
+            complete(preset.iterations - 1)
     return trainer, state
 
 
@@ -423,7 +424,7 @@ def _score(
     """`render_test_views` into `folder/renders`, after the views an interrupted run with the same
     `fingerprint` scored -> (scores per view, rendering seconds over all runs)."""
     views_file = folder / VIEWS_FILE
-    views = _read_fingerprinted(views_file, fingerprint) or {
+    views = read_fingerprinted(views_file, fingerprint) or {
         "fingerprint": fingerprint,
         "eval_seconds": 0.0,
         "per_view": {},
@@ -484,7 +485,7 @@ def _resume_training(config, state_file: Path, fingerprint: str, iterations: int
     checkpoint, "train_seconds" so far, "resumed_at" (the steps earlier runs resumed at);
     step -1 and no checkpoints kept when there is none to resume."""
     checkpoints = config.get_checkpoint_dir()
-    state = _read_fingerprinted(state_file, fingerprint)
+    state = read_fingerprinted(state_file, fingerprint)
     if state and (checkpoints / f"step-{state['step']:09d}.ckpt").is_file():
         config.load_dir, config.load_step = checkpoints, state["step"]
         config.max_num_iterations = max(0, iterations - state["step"] - 1)
@@ -500,15 +501,6 @@ def _keep_checkpoint(config, step: int | None) -> None:
         for path in checkpoints.glob("step-*.ckpt"):
             if step is None or path.name != f"step-{step:09d}.ckpt":
                 path.unlink()
-
-
-def _read_fingerprinted(path: Path, fingerprint: str) -> dict:
-    """The JSON object at `path` if it carries `fingerprint`, else {} (also when absent or unreadable)."""
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) and data.get("fingerprint") == fingerprint else {}
 
 
 def _write_json(path: Path, data: dict) -> None:
