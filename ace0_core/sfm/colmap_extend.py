@@ -67,6 +67,11 @@ class ExtendConfig:
     check_max_translation_deg: float = 30.0
     """... or whose direction from one camera to the other is further than this from it (where the pair
     has a baseline: COLMAP's geometry is an essential or fundamental matrix, not a homography)."""
+    check_min_refuting_matches: int = 200
+    """A group is refused only on at least this many verified matches of its disagreeing pairs with the
+    groups taken before: two weak pairs are not evidence against a group of images. On the three shared
+    scenes where this check refuses a group, the refusals it must keep rest on 394 (opensfm_lund) and
+    1319 matches (britishmuseum_mold_cape with masks); the false ones on 109 and 173 (tum_fr1_rpy)."""
 
 
 @dataclass
@@ -301,7 +306,7 @@ def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, 
     finally:
         db.close()
     w2c = invert_pose(c2w)
-    agree, disagree = [], []
+    agree, disagree, matches = [], [], []
     for pair_id, geometry in zip(pair_ids, geometries):
         first, second = (ids[int(i)] for i in pycolmap.pair_id_to_image_pair(pair_id))
         if not (posed[first] and posed[second]) or len(geometry.inlier_matches) < config.check_min_inliers:
@@ -318,10 +323,16 @@ def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, 
         cosine = rel @ direction / (np.linalg.norm(rel) * np.linalg.norm(direction) + 1e-12)
         moved = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
         moved_too_far = int(geometry.config) in _WITH_TRANSLATION and moved > config.check_max_translation_deg
-        (agree if angle <= config.check_max_deg and not moved_too_far else disagree).append((first, second))
+        if angle <= config.check_max_deg and not moved_too_far:
+            agree.append((first, second))
+        else:
+            disagree.append((first, second))
+            matches.append(len(geometry.inlier_matches))
     if not agree:
         return posed.copy()  # nothing to check against: the poses stand as given
-    return posed & groups_taken(len(c2w), agree, disagree)
+    return posed & groups_taken(
+        len(c2w), agree, disagree, weights=matches, min_weight=config.check_min_refuting_matches
+    )
 
 
 _WITH_ROTATION = {

@@ -185,10 +185,21 @@ def _explained(rays_i: np.ndarray, x_j: np.ndarray, relative: np.ndarray, k_j: n
     return by_rotation | (distance < px)
 
 
-def groups_taken(n: int, agree, disagree, between=(), alone: bool = False, min_against: int = 1) -> np.ndarray:
+def groups_taken(
+    n: int,
+    agree,
+    disagree,
+    between=(),
+    alone: bool = False,
+    min_against: int = 1,
+    weights=None,
+    min_weight: float = 0.0,
+) -> np.ndarray:
     """(N,) bool: the images of the groups that stand. Images linked by `agree` pairs form groups,
     taken largest first unless at least `min_against` `disagree` pairs link one to the groups taken
-    before and they outnumber its `between` pairs with them (pairs that neither agree nor disagree). A pair across two groups does not agree: it would have joined them. An image in no
+    before, they outnumber its `between` pairs with them (pairs that neither agree nor disagree) and
+    their `weights` (one per `disagree` pair, e.g. its matches; 1 each if None) sum to at least
+    `min_weight`. A pair across two groups does not agree: it would have joined them. An image in no
     agreeing pair stands in no group, or with `alone` is a group of its own (last)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -205,11 +216,18 @@ def groups_taken(n: int, agree, disagree, between=(), alone: bool = False, min_a
     neutral = component[np.asarray(between, np.int64).reshape(-1, 2)].T
     taken = np.zeros(len(sizes), bool)
 
+    weight = np.ones(against.shape[1]) if weights is None else np.asarray(weights, np.float64)
+
     def with_taken(pairs, group):
         a, b = pairs
-        return int(np.sum(((a == group) & taken[b]) | ((b == group) & taken[a])))
+        return ((a == group) & taken[b]) | ((b == group) & taken[a])
 
     for group in np.argsort(-sizes, kind="stable")[: np.count_nonzero(sizes)]:
-        count = with_taken(against, group)
-        taken[group] = count < max(1, min_against) or count <= with_taken(neutral, group)
+        refusing = with_taken(against, group)
+        count = int(np.sum(refusing))
+        taken[group] = (
+            count < max(1, min_against)
+            or count <= int(np.sum(with_taken(neutral, group)))
+            or float(np.sum(weight[refusing])) < min_weight
+        )
     return linked & taken[component]

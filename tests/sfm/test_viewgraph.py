@@ -96,3 +96,8 @@ def test_a_group_is_refused_where_its_contradictions_outnumber_the_rest_of_its_e
     assert groups_taken(6, agree, [(2, 3)], min_against=2).tolist() == both.tolist()
     # Alone, an image in no agreeing pair is a group of its own, refused like the others.
     assert groups_taken(6, agree, [(2, 5), (1, 5)], alone=True, min_against=2).tolist() == [True] * 5 + [False]
+    # Weighted (the extension weighs a pair by its verified matches): weak pairs refuse nothing ...
+    assert groups_taken(6, agree, [(2, 3), (0, 4)], weights=[50, 59], min_weight=200).tolist() == both.tolist()
+    # ... strong ones refuse as before.
+    refused = [True, True, True, False, False, False]
+    assert groups_taken(6, agree, [(2, 3), (0, 4)], weights=[150, 59], min_weight=200).tolist() == refused
