@@ -113,6 +113,13 @@ def _duration(seconds: float | None) -> str:
     return f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
 
 
+def _method_time(entry: dict) -> str:
+    """The method's wall time; "resumed" where it continued an interrupted run, so that the time
+    counts only the last run's part (the report's header says so)."""
+    resumed = (entry.get("details") or {}).get("resumed")
+    return _duration(entry["seconds"]) + (" (resumed)" if resumed else "")
+
+
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return [
         "| " + " | ".join(header) + " |",
@@ -143,7 +150,7 @@ def _summary_cell(entry: dict, num_images: int) -> str:
     if poses:
         parts.append(f"5°/5% {100 * poses['share_5deg_5pct']:.0f}%")
     parts.append(f"{entry['num_posed']}/{num_images} reg.")
-    parts.append(_duration(entry["seconds"]))
+    parts.append(_method_time(entry))
     return " · ".join(parts)
 
 
@@ -177,6 +184,14 @@ def results_markdown(results: dict) -> str:
         ]
         if runs := _run_commits(results, machine["commit"]):
             lines += [runs, ""]
+    if any(
+        (entry.get("details") or {}).get("resumed") for *_, entry in _entries(results) if entry.get("status") == "ok"
+    ):
+        lines += [
+            "A time marked (resumed) is that of a run which continued an interrupted one from its saved "
+            "state: it leaves out the time spent before the interruption.",
+            "",
+        ]
 
     lines += [
         "## Summary",
@@ -226,7 +241,7 @@ def results_markdown(results: dict) -> str:
             _fmt(100 * p["share_5deg_5pct"], 1, "%"),
             _fmt(100 * p["share_2deg_2pct"], 1, "%"),
             "–" if p["share_5cm_5deg"] is None else _fmt(100 * p["share_5cm_5deg"], 1, "%"),
-            _duration(entry["seconds"]),
+            _method_time(entry),
         ]
         for name, _, method, entry in _entries(results)
         if (p := entry.get("poses"))

@@ -447,6 +447,14 @@ def test_benchmark_writes_the_report_and_skips_finished_work(scene_folder, tmp_p
     cli.run_benchmark(config)
     line = next(x for x in (out / "results.md").read_text().splitlines() if x.startswith("The poses were computed"))
     assert "0123abc (1 run)" in line and f"{commit} (1 run)" in line and line.endswith(f"written at {commit}.")
+    assert "(resumed)" not in (out / "results.md").read_text()
+
+    # A run that continued an interrupted one says so: its time leaves out the part before.
+    older["details"]["resumed"] = True
+    cache.write_text(json.dumps(older))
+    cli.run_benchmark(config)
+    markdown = (out / "results.md").read_text()
+    assert "reg. · " in markdown and " (resumed) |" in markdown and "leaves out the time spent before" in markdown
 
 
 def test_scene_without_reference_is_posed_but_not_scored(scene_folder, tmp_path):
