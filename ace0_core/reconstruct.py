@@ -683,6 +683,8 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         radial=run.radial,
         masks=collection.masks,
     )
+    if refine_focal and run.camera_adjusted and not anchored and not (state.registered | extended.joined).all():
+        extended = _extend_at_colmaps_camera(run, state, camera, pairs, config, extended)
     CONSOLE.print(extended.message)
     joined = extended.joined
     state.poses = extended.poses
@@ -706,6 +708,59 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     if joined.any():
         run.extra_points = (extended.points, extended.colors)
     return focal_scale * extended.focal_scale, reliable | joined
+
+
+CAMERA_RETRY_CHANGE = 1.1
+"""Where the extension leaves images without a pose and COLMAP's adjustment, given the camera to refine,
+would move the focal by more than this factor, the extension runs again from that camera
+(`_extend_at_colmaps_camera`)."""
+
+
+RETRY_EVERY_PAIR_UP_TO = 2000
+"""That second extension matches every image pair up to this many pairs (64 images), else each image
+with its 40 most similar (on opensfm_lund each image's 20 most similar joined 6 of the 11 left, every
+pair 9)."""
+
+
+def _extend_at_colmaps_camera(run: _Run, state: LoopState, camera, pairs, config: ExtendConfig, shipped):
+    """The extension again where the polish's camera may be what stops COLMAP's loop: once refining the
+    camera (the polish's few tracks can hold a focal that COLMAP's many reject: opensfm_lund 985 px
+    with k +0.35 where COLMAP finds 764 px and no radial term), then, where the focal moved beyond
+    `CAMERA_RETRY_CHANGE`, from that run's poses and camera over more image pairs.
+    The second result where it poses more images than `shipped`, else `shipped`."""
+    paths, masks, n = run.collection.paths, run.collection.masks, len(run.collection)
+    probe = extend_reconstruction(
+        paths, state.poses, state.registered, camera, pairs, True, config=config, radial=run.radial, masks=masks
+    )
+    if abs(np.log(probe.focal_scale)) <= np.log(CAMERA_RETRY_CHANGE):
+        return shipped
+    CONSOLE.print(
+        f"extension: {int((~(state.registered | shipped.joined)).sum())} images left without a pose, and COLMAP's "
+        f"adjustment would move the focal x{probe.focal_scale:.3f}: again from that camera"
+    )
+    again = extend_reconstruction(
+        paths,
+        probe.poses,
+        probe.registered,
+        camera.with_focal_scale(probe.focal_scale),
+        None if n * (n - 1) // 2 <= RETRY_EVERY_PAIR_UP_TO else _extension_pairs(run.encoded, np.zeros(n, bool), 40),
+        True,
+        config=config,
+        radial=probe.radial,
+        masks=masks,
+    )
+    given = state.registered
+    if int((again.registered | given).sum()) <= int((shipped.registered | given).sum()):
+        return shipped
+    reposed = given & again.registered & (probe.reposed | again.reposed | again.joined)
+    return replace(
+        again,
+        joined=again.registered & ~given,
+        reposed=reposed,
+        unconfirmed=(given & ~again.registered) | reposed,
+        focal_scale=probe.focal_scale * again.focal_scale,
+        message=f"{again.message} (from COLMAP's camera, x{probe.focal_scale:.3f} on the polish's)",
+    )
 
 
 def _extension_pairs(images: EncodedImages, registered: np.ndarray, count: int = 20, posed_count: int = 5):
