@@ -728,7 +728,8 @@ def _extend_at_colmaps_camera(run: _Run, state: LoopState, camera, pairs, config
     with k +0.35 where COLMAP finds 764 px and no radial term), then, where the focal moved beyond
     `CAMERA_RETRY_CHANGE`, from that run's poses and camera over more image pairs.
     The second result where it poses more images than `shipped`, else `shipped`."""
-    paths, masks, n = run.collection.paths, run.collection.masks, len(run.collection)
+    paths, masks = run.collection.paths, run.collection.masks
+    n = len(paths)
     probe = extend_reconstruction(
         paths, state.poses, state.registered, camera, pairs, True, config=config, radial=run.radial, masks=masks
     )

@@ -540,3 +540,68 @@ def test_resume_with_other_images_is_refused_in_one_line(scene, reconstruction, 
     saved.save(copy)
     with pytest.raises(Ace0Error, match="started with 24 images, not these 21"):
         run_reconstruction(fewer, copy, QUICK, resume=True)
+
+
+def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_focal_and_poses_more(monkeypatch):
+    from types import SimpleNamespace
+
+    from ace0_core.common.geometry import Intrinsics
+    from ace0_core.sfm.colmap_extend import ExtendConfig, ExtendResult
+
+    n = 6
+    given = np.array([1, 1, 1, 1, 0, 0], bool)
+
+    def result(registered, focal_scale=1.0, reposed=(), joined=None):
+        registered = np.asarray(registered, bool)
+        flags = np.zeros(n, bool)
+        flags[list(reposed)] = True
+        joined = registered & ~given if joined is None else np.asarray(joined, bool)
+        return ExtendResult(
+            np.tile(np.eye(4), (n, 1, 1)),
+            registered,
+            joined,
+            flags,
+            focal_scale,
+            0.01,
+            np.zeros((0, 3)),
+            np.zeros((0, 3), np.uint8),
+            "grown",
+            flags.copy(),
+        )
+
+    shipped = result([1, 1, 1, 1, 0, 0])
+    calls = []
+
+    def fake_extend(paths, c2w, posed, camera, pairs, refine, **kwargs):
+        calls.append((camera.fx, pairs, refine, posed.copy()))
+        # The probe (camera as the polish left it) refines the focal; from that camera every image joins.
+        if len(calls) == 1:
+            return result([1, 1, 0, 1, 0, 0], focal_scale=probe_scale)  # image 2 refused, not posed anew
+        return result([1, 1, 1, 1, 1, 1], focal_scale=1.01, joined=[0, 0, 1, 0, 1, 1])
+
+    monkeypatch.setattr(reconstruct_module, "extend_reconstruction", fake_extend)
+    run = SimpleNamespace(collection=SimpleNamespace(paths=[f"{i}.jpg" for i in range(n)], masks=None), radial=0.3)
+    state = SimpleNamespace(poses=np.tile(np.eye(4), (n, 1, 1)), registered=given)
+    camera = Intrinsics(1000.0, 1000.0, 320.0, 240.0, 640, 480)
+
+    probe_scale = 1.05  # COLMAP agrees with the polish's focal: the shipped result stands
+    assert (
+        reconstruct_module._extend_at_colmaps_camera(run, state, camera, [(0, 4)], ExtendConfig(), shipped) is shipped
+    )
+    assert len(calls) == 1 and calls[0][2]  # the probe refines the camera
+
+    calls.clear()
+    probe_scale = 0.776  # lund: COLMAP rejects the polish's focal
+    grown = reconstruct_module._extend_at_colmaps_camera(run, state, camera, [(0, 4)], ExtendConfig(), shipped)
+    assert len(calls) == 2
+    fx, pairs, refine, posed = calls[1]
+    assert fx == pytest.approx(776.0) and pairs is None and refine  # every pair of a small collection
+    assert posed.tolist() == [True, True, False, True, False, False]  # from the probe's model
+    assert grown.joined.tolist() == [False] * 4 + [True, True]  # joined: relative to the images given posed
+    assert grown.reposed.tolist() == [False, False, True, False, False, False]  # image 2: posed anew
+    assert not (grown.unconfirmed & ~grown.reposed).any()
+    assert grown.focal_scale == pytest.approx(0.776 * 1.01)
+
+    calls.clear()
+    fewer = result([1, 1, 1, 1, 1, 1])  # the shipped run already posed as many: it stands
+    assert reconstruct_module._extend_at_colmaps_camera(run, state, camera, [(0, 4)], ExtendConfig(), fewer) is fewer
