@@ -718,16 +718,15 @@ would move the focal by more than this factor, the extension runs again from tha
 
 RETRY_EVERY_PAIR_UP_TO = 2000
 """That second extension matches every image pair up to this many pairs (64 images), else each image
-with its 40 most similar (on opensfm_lund each image's 20 most similar joined 6 of the 11 left, every
-pair 9)."""
+with its 40 most similar: the pairs the first one leaves out are the ones that link the images it
+could not reach (docs/method.md, the extension)."""
 
 
 def _extend_at_colmaps_camera(run: _Run, state: LoopState, camera, pairs, config: ExtendConfig, shipped):
-    """The extension again where the polish's camera may be what stops COLMAP's loop: once refining the
-    camera (the polish's few tracks can hold a focal that COLMAP's many reject: opensfm_lund 985 px
-    with k +0.35 where COLMAP finds 764 px and no radial term), then, where the focal moved beyond
-    `CAMERA_RETRY_CHANGE`, from that run's poses and camera over more image pairs.
-    The second result where it poses more images than `shipped`, else `shipped`."""
+    """The extension again where the polish's camera may be what stops COLMAP's loop (its few tracks can
+    hold a focal that COLMAP's many matches reject): once refining the camera, then, where the focal
+    moved beyond `CAMERA_RETRY_CHANGE`, from that run's poses and camera over more image pairs. The
+    second result where it poses more images than `shipped`, else `shipped`."""
     paths, masks = run.collection.paths, run.collection.masks
     n = len(paths)
     probe = extend_reconstruction(
