@@ -475,8 +475,10 @@ def test_a_collection_of_two_worlds_reports_two_parts_and_reconstructs_the_large
     config = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6, seed_choice="connected")
     extension_refines = _camera_refined_by_the_extension(monkeypatch)
     rec = run_reconstruction(folder, tmp_path / "out", config)
-    # The polish adjusted the poses with its camera: the extension (tried on the other world) keeps it.
-    assert extension_refines == [False]
+    # The polish adjusted the poses with its camera: the extension (tried on the other world) keeps it,
+    # and as images stay without a pose it asks COLMAP once what it would make of the camera (a probe
+    # that refines it); the other world shares nothing, so no run poses more and the first one stands.
+    assert extension_refines in ([False], [False, True])
     registered = {n for n, ok in zip(rec.names, rec.registered) if ok}
     assert {n[0] for n in registered} == {"a"} and len(registered) >= 15
     truth_a, _ = worlds["a"]
