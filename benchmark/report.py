@@ -113,11 +113,14 @@ def _duration(seconds: float | None) -> str:
     return f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
 
 
+def _resumed(entry: dict) -> bool:
+    """Whether the method's run continued an interrupted one (its time counts only the last run's part)."""
+    return bool((entry.get("details") or {}).get("resumed"))
+
+
 def _method_time(entry: dict) -> str:
-    """The method's wall time; "resumed" where it continued an interrupted run, so that the time
-    counts only the last run's part (the report's header says so)."""
-    resumed = (entry.get("details") or {}).get("resumed")
-    return _duration(entry["seconds"]) + (" (resumed)" if resumed else "")
+    """The method's wall time, marked where `_resumed` (the report's header says what that means)."""
+    return _duration(entry["seconds"]) + (" (resumed)" if _resumed(entry) else "")
 
 
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
@@ -184,9 +187,7 @@ def results_markdown(results: dict) -> str:
         ]
         if runs := _run_commits(results, machine["commit"]):
             lines += [runs, ""]
-    if any(
-        (entry.get("details") or {}).get("resumed") for *_, entry in _entries(results) if entry.get("status") == "ok"
-    ):
+    if any(_resumed(entry) for *_, entry in _entries(results) if entry.get("status") == "ok"):
         lines += [
             "A time marked (resumed) is that of a run which continued an interrupted one from its saved "
             "state: it leaves out the time spent before the interruption.",
