@@ -71,18 +71,18 @@ def test_loglog_slope():
 def test_isolated_run_measures_memory_and_stops_at_its_budget(walk_folder, tmp_path):
     scene = subset_scene(load_scene(walk_folder), 10)
     small, _ = run_method(SleepMethod(1.0, 0), scene, tmp_path / "small", isolate=True)
-    large, _ = run_method(SleepMethod(1.0, 3000), scene, tmp_path / "large", isolate=True)
+    large, _ = run_method(SleepMethod(1.0, 5000), scene, tmp_path / "large", isolate=True)
     assert small.details["peak_rss_bytes"] > 10 << 20  # a Python process, measured
-    # The 3000 MiB it held. Peaks do not add: the imports' own transient peak (1.7 GB seen) hides
-    # part of it, so the difference to the small run is only bounded below loosely.
-    assert large.details["peak_rss_bytes"] > 3000 << 20
-    assert large.details["peak_rss_bytes"] - small.details["peak_rss_bytes"] > 1000 << 20
+    # The 5000 MiB it held. Peaks do not add: the imports' own transient peak (1.7 GB here, 2.8 GB
+    # seen on CI's machine) hides part of it, so the difference to the small run is bounded loosely.
+    assert large.details["peak_rss_bytes"] > 5000 << 20
+    assert large.details["peak_rss_bytes"] - small.details["peak_rss_bytes"] > 1500 << 20
     assert len(large.poses) == 10 and (tmp_path / "large" / "ran").is_file()
     # The child's pending result became result.json, written once with the peak; nothing else is left.
     assert sorted(p.name for p in (tmp_path / "large").iterdir()) == ["ran", "result.json"]
     written = json.loads((tmp_path / "large" / "result.json").read_text())
     assert written["details"]["peak_rss_bytes"] == large.details["peak_rss_bytes"]
-    cached, was_cached = run_method(SleepMethod(1.0, 3000), scene, tmp_path / "large", isolate=True)
+    cached, was_cached = run_method(SleepMethod(1.0, 5000), scene, tmp_path / "large", isolate=True)
     assert was_cached and cached.details["peak_rss_bytes"] == large.details["peak_rss_bytes"]
 
     start = time.perf_counter()
