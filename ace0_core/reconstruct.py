@@ -58,7 +58,7 @@ from ace0_core.scr.registration import RegistrationResult, register_images
 from ace0_core.scr.relocalizer import SceneModel, mapping_prior_depth
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
 from ace0_core.sfm.calibration import FocalStart, choose_start, self_calibrate
-from ace0_core.sfm.colmap_extend import ExtendConfig, extend_reconstruction
+from ace0_core.sfm.colmap_extend import ExtendConfig, ExtensionMatches, extend_reconstruction
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from ace0_core.sfm.polish import PolishConfig, polish_poses
 from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph, contradicted_poses
@@ -671,20 +671,15 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     pairs = _extension_pairs(run.encoded, state.registered)
     anchored = state.anchored is not None and bool(np.asarray(state.anchored).any())
     CONSOLE.print(f"extension: {int((~state.registered).sum())} images without a pose; COLMAP's SIFT and matching")
-    extended = extend_reconstruction(
-        collection.paths,
-        state.poses,
-        state.registered,
-        camera,
-        pairs,
-        refine_focal and not run.camera_adjusted,
-        keep_posed=anchored,
-        config=config,
-        radial=run.radial,
-        masks=collection.masks,
-    )
-    if refine_focal and run.camera_adjusted and not anchored and not (state.registered | extended.joined).all():
-        extended = _extend_at_colmaps_camera(run, state, camera, pairs, config, extended)
+    with ExtensionMatches(
+        collection.paths, state.registered, camera, pairs, config, run.radial, collection.masks
+    ) as matches:
+        extended = matches.grow(state.poses, refine_focal and not run.camera_adjusted, keep_posed=anchored)
+        probe = None
+        if refine_focal and run.camera_adjusted and not anchored and not (state.registered | extended.joined).all():
+            probe = matches.grow(state.poses, True)  # the same matches, COLMAP's adjustment refining the camera
+    if probe is not None:
+        extended = _extend_at_colmaps_camera(run, state, camera, probe, config, extended)
     CONSOLE.print(extended.message)
     joined = extended.joined
     state.poses = extended.poses
@@ -722,16 +717,13 @@ with its 40 most similar: the pairs the first one leaves out are the ones that l
 could not reach (docs/method.md, the extension)."""
 
 
-def _extend_at_colmaps_camera(run: _Run, state: LoopState, camera, pairs, config: ExtendConfig, shipped):
+def _extend_at_colmaps_camera(run: _Run, state: LoopState, camera, probe, config: ExtendConfig, shipped):
     """The extension again where the polish's camera may be what stops COLMAP's loop (its few tracks can
-    hold a focal that COLMAP's many matches reject): once refining the camera, then, where the focal
-    moved beyond `CAMERA_RETRY_CHANGE`, from that run's poses and camera over more image pairs. The
-    second result where it poses more images than `shipped`, else `shipped`."""
+    hold a focal that COLMAP's many matches reject): where the `probe` (the shipped extension's matches,
+    grown refining the camera) moved the focal beyond `CAMERA_RETRY_CHANGE`, from its poses and camera
+    over more image pairs. The second result where it poses more images than `shipped`, else `shipped`."""
     paths, masks = run.collection.paths, run.collection.masks
     n = len(paths)
-    probe = extend_reconstruction(
-        paths, state.poses, state.registered, camera, pairs, True, config=config, radial=run.radial, masks=masks
-    )
     if abs(np.log(probe.focal_scale)) <= np.log(CAMERA_RETRY_CHANGE):
         return shipped
     CONSOLE.print(

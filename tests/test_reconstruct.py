@@ -446,14 +446,16 @@ def test_init_from_a_colmap_model_of_half_the_frames_registers_the_rest(scene, t
 
 
 def _camera_refined_by_the_extension(monkeypatch) -> list[bool]:
-    """Records, per call of the extension, whether it may refine the camera."""
-    calls, extend = [], reconstruct_module.extend_reconstruction
+    """Records, per growth of the extension (COLMAP's loop on its matches), whether it may refine the camera."""
+    from ace0_core.sfm.colmap_extend import ExtensionMatches
 
-    def recording(paths, c2w, posed, camera, pairs, refine_focal, **kwargs):
+    calls, grow = [], ExtensionMatches.grow
+
+    def recording(self, c2w, refine_focal=True, keep_posed=False):
         calls.append(refine_focal)
-        return extend(paths, c2w, posed, camera, pairs, refine_focal, **kwargs)
+        return grow(self, c2w, refine_focal, keep_posed)
 
-    monkeypatch.setattr(reconstruct_module, "extend_reconstruction", recording)
+    monkeypatch.setattr(ExtensionMatches, "grow", recording)
     return calls
 
 
@@ -576,27 +578,22 @@ def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_fo
 
     def fake_extend(paths, c2w, posed, camera, pairs, refine, **kwargs):
         calls.append((camera.fx, pairs, refine, posed.copy()))
-        # The probe (camera as the polish left it) refines the focal; from that camera every image joins.
-        if len(calls) == 1:
-            return result([1, 1, 0, 1, 0, 0], focal_scale=probe_scale)  # image 2 refused, not posed anew
-        return result([1, 1, 1, 1, 1, 1], focal_scale=1.01, joined=[0, 0, 1, 0, 1, 1])
+        return result([1, 1, 1, 1, 1, 1], focal_scale=1.01, joined=[0, 0, 1, 0, 1, 1])  # from COLMAP's camera
 
     monkeypatch.setattr(reconstruct_module, "extend_reconstruction", fake_extend)
     run = SimpleNamespace(collection=SimpleNamespace(paths=[f"{i}.jpg" for i in range(n)], masks=None), radial=0.3)
     state = SimpleNamespace(poses=np.tile(np.eye(4), (n, 1, 1)), registered=given)
     camera = Intrinsics(1000.0, 1000.0, 320.0, 240.0, 640, 480)
 
-    probe_scale = 1.05  # COLMAP agrees with the polish's focal: the shipped result stands
-    assert (
-        reconstruct_module._extend_at_colmaps_camera(run, state, camera, [(0, 4)], ExtendConfig(), shipped) is shipped
-    )
-    assert len(calls) == 1 and calls[0][2]  # the probe refines the camera
+    # The probe: the shipped extension's matches grown refining the camera (image 2 refused, not posed anew).
+    probe = result([1, 1, 0, 1, 0, 0], focal_scale=1.05)  # COLMAP agrees with the polish's focal
+    assert reconstruct_module._extend_at_colmaps_camera(run, state, camera, probe, ExtendConfig(), shipped) is shipped
+    assert not calls
 
-    calls.clear()
-    probe_scale = 0.776  # lund: COLMAP rejects the polish's focal
-    grown = reconstruct_module._extend_at_colmaps_camera(run, state, camera, [(0, 4)], ExtendConfig(), shipped)
-    assert len(calls) == 2
-    fx, pairs, refine, posed = calls[1]
+    probe = result([1, 1, 0, 1, 0, 0], focal_scale=0.776)  # lund: COLMAP rejects the polish's focal
+    grown = reconstruct_module._extend_at_colmaps_camera(run, state, camera, probe, ExtendConfig(), shipped)
+    assert len(calls) == 1
+    fx, pairs, refine, posed = calls[0]
     assert fx == pytest.approx(776.0) and pairs is None and refine  # every pair of a small collection
     assert posed.tolist() == [True, True, False, True, False, False]  # from the probe's model
     assert grown.joined.tolist() == [False] * 4 + [True, True]  # joined: relative to the images given posed
@@ -606,4 +603,4 @@ def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_fo
 
     calls.clear()
     fewer = result([1, 1, 1, 1, 1, 1])  # the shipped run already posed as many: it stands
-    assert reconstruct_module._extend_at_colmaps_camera(run, state, camera, [(0, 4)], ExtendConfig(), fewer) is fewer
+    assert reconstruct_module._extend_at_colmaps_camera(run, state, camera, probe, ExtendConfig(), fewer) is fewer

@@ -123,85 +123,135 @@ def extend_reconstruction(
     images stay where they are (anchors of `--init-from`), else COLMAP's adjustment refines them too.
     masks: (N,) mask files (white = keep) that COLMAP's feature extraction applies, or None.
     """
-    c2w = np.asarray(c2w, dtype=np.float64)
-    posed = np.asarray(posed, bool)
-    n = len(c2w)
-    unchanged = lambda why: ExtendResult(
-        c2w.copy(),
-        posed.copy(),
-        np.zeros(n, bool),
-        np.zeros(n, bool),
-        1.0,
-        radial,
-        np.zeros((0, 3)),
-        np.zeros((0, 3), np.uint8),
-        why,
-    )
-    if posed.sum() < 2:
-        return unchanged(f"extension skipped: {int(posed.sum())} posed images, it needs 2")
-    if posed.all():
-        return unchanged("extension: every image is posed")
-    with tempfile.TemporaryDirectory(prefix="ace0-extend-") as tmp, quiet_colmap():
-        tmp = Path(tmp)
-        used = ~posed  # the images COLMAP sees: every one, or those of the pairs and the unposed
-        used[np.ravel(pairs).astype(np.int64) if pairs is not None else slice(None)] = True
-        folder, names = _linked_images(tmp / "images", paths, used)
-        mask_folder = _linked_masks(tmp / "masks", masks, names, used) if masks is not None else None
-        database = tmp / "database.db"
-        _features_and_matches(database, folder, names, used, camera, radial, pairs, config, mask_folder)
-        matched = posed & used  # the posed images COLMAP sees
-        anchors = matched if keep_posed else _agreeing_groups(database, names, c2w, matched, config)
-        grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
-        recheck = 0
-        if grown is not None and not keep_posed:
-            # The images the loop posed can link groups that no checked pair linked before (a group
-            # posed from the wrong side of an object has only images without a pose between it and the
-            # rest): checked again on the grown model, the anchors it contradicts are posed anew.
-            new, registered = _model_poses(grown, names)
-            dropped = anchors & registered & ~_agreeing_groups(database, names, new, registered, config)
-            if dropped.any():
-                recheck, anchors = int(dropped.sum()), anchors & ~dropped
-                grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
-        if grown is not None:
-            grown.extract_colors_for_all_images(str(folder))
-    if grown is None:
-        return unchanged("extension skipped: the posed images triangulate no point from COLMAP's matches")
-    new, registered = _model_poses(grown, names)
-    kept = np.flatnonzero(anchors & registered)
-    if len(kept) < 2:
-        return unchanged(f"extension: COLMAP's model kept {len(kept)} of the posed images, too few to map it back")
-    sim = fit_similarity(new[kept], c2w[kept])
-    if sim is None:
-        return unchanged("extension: the grown model's cameras collapsed")
-    poses = c2w.copy()
-    poses[registered] = sim.apply_to_poses(new[registered])
-    joined = registered & ~posed
-    unconfirmed = matched & ~anchors
-    reposed = registered & unconfirmed  # a posed image COLMAP did not match is not in its model
-    grown_camera = next(iter(grown.cameras.values()))
-    factor = float(grown_camera.params[0] / camera.fx)
-    radial = float(grown_camera.params[grown_camera.extra_params_idxs()[0]])  # k (SIMPLE_RADIAL) or k1 (OPENCV)
-    message = (
-        f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
-        f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int(matched.sum())} posed "
-        f"images it matched kept, {grown.num_points3D()} points, focal x{factor:.4f}, radial distortion k {radial:+.4f}"
-        + (
-            f"; {int(unconfirmed.sum())} of them not confirmed by the two-view geometry of their pairs "
-            "(a pair disagreed, or none could be checked), "
-            f"{int(reposed.sum())} of those posed anew"
-            if unconfirmed.any()
-            else ""
+    with ExtensionMatches(paths, posed, camera, pairs, config, radial, masks) as matches:
+        return matches.grow(c2w, refine_focal, keep_posed)
+
+
+class ExtensionMatches:
+    """COLMAP's SIFT and verified matches for an extension (`extend_reconstruction`'s arguments but the
+    poses and what COLMAP's adjustment refines), in a temporary folder while open: one extraction and
+    matching that several growths (`grow`) share. They are made at the first growth that needs them."""
+
+    def __init__(
+        self,
+        paths,
+        posed: np.ndarray,
+        camera: Intrinsics,
+        pairs=None,
+        config: ExtendConfig = ExtendConfig(),
+        radial: float = 0.0,
+        masks=None,
+    ) -> None:
+        self.paths, self.posed, self.camera, self.pairs = paths, np.asarray(posed, bool), camera, pairs
+        self.config, self.radial, self.masks = config, radial, masks
+        self.used = ~self.posed  # the images COLMAP sees: every one, or those of the pairs and the unposed
+        self.used[np.ravel(pairs).astype(np.int64) if pairs is not None else slice(None)] = True
+        self._tmp: tempfile.TemporaryDirectory | None = None
+        self.database: Path | None = None
+        self.names: list[str] = []
+
+    def __enter__(self) -> ExtensionMatches:
+        self._tmp = tempfile.TemporaryDirectory(prefix="ace0-extend-")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._tmp.cleanup()
+
+    def _matched(self) -> tuple[Path, Path, list[str]]:
+        """(database, image folder, the images' names), extracted and matched at the first call."""
+        tmp = Path(self._tmp.name)
+        folder = tmp / "images"
+        if self.database is None:
+            folder, self.names = _linked_images(folder, self.paths, self.used)
+            masks = _linked_masks(tmp / "masks", self.masks, self.names, self.used) if self.masks is not None else None
+            with quiet_colmap():
+                _features_and_matches(
+                    tmp / "database.db",
+                    folder,
+                    self.names,
+                    self.used,
+                    self.camera,
+                    self.radial,
+                    self.pairs,
+                    self.config,
+                    masks,
+                )
+            self.database = tmp / "database.db"
+        return self.database, folder, self.names
+
+    def grow(self, c2w: np.ndarray, refine_focal: bool = True, keep_posed: bool = False) -> ExtendResult:
+        """COLMAP's loop from the posed images at `c2w` (N, 4, 4): `extend_reconstruction`'s result."""
+        c2w, posed, config, n = np.asarray(c2w, dtype=np.float64), self.posed, self.config, len(self.posed)
+        unchanged = lambda why: ExtendResult(
+            c2w.copy(),
+            posed.copy(),
+            np.zeros(n, bool),
+            np.zeros(n, bool),
+            1.0,
+            self.radial,
+            np.zeros((0, 3)),
+            np.zeros((0, 3), np.uint8),
+            why,
         )
-        + (
-            f"; {recheck} of them contradicted only by the images that joined (checked again on the grown model)"
-            if recheck
-            else ""
+        if posed.sum() < 2:
+            return unchanged(f"extension skipped: {int(posed.sum())} posed images, it needs 2")
+        if posed.all():
+            return unchanged("extension: every image is posed")
+        database, folder, names = self._matched()
+        with quiet_colmap():
+            matched = posed & self.used  # the posed images COLMAP sees
+            anchors = matched if keep_posed else _agreeing_groups(database, names, c2w, matched, config)
+            grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
+            recheck = 0
+            if grown is not None and not keep_posed:
+                # The images the loop posed can link groups that no checked pair linked before (a group
+                # posed from the wrong side of an object has only images without a pose between it and
+                # the rest): checked again on the grown model, the anchors it contradicts are posed anew.
+                new, registered = _model_poses(grown, names)
+                dropped = anchors & registered & ~_agreeing_groups(database, names, new, registered, config)
+                if dropped.any():
+                    recheck, anchors = int(dropped.sum()), anchors & ~dropped
+                    grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
+            if grown is not None:
+                grown.extract_colors_for_all_images(str(folder))
+        if grown is None:
+            return unchanged("extension skipped: the posed images triangulate no point from COLMAP's matches")
+        new, registered = _model_poses(grown, names)
+        kept = np.flatnonzero(anchors & registered)
+        if len(kept) < 2:
+            return unchanged(f"extension: COLMAP's model kept {len(kept)} of the posed images, too few to map it back")
+        sim = fit_similarity(new[kept], c2w[kept])
+        if sim is None:
+            return unchanged("extension: the grown model's cameras collapsed")
+        poses = c2w.copy()
+        poses[registered] = sim.apply_to_poses(new[registered])
+        joined = registered & ~posed
+        unconfirmed = matched & ~anchors
+        reposed = registered & unconfirmed  # a posed image COLMAP did not match is not in its model
+        grown_camera = next(iter(grown.cameras.values()))
+        factor = float(grown_camera.params[0] / self.camera.fx)
+        radial = float(grown_camera.params[grown_camera.extra_params_idxs()[0]])  # k (SIMPLE_RADIAL) or k1 (OPENCV)
+        message = (
+            f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
+            f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int(matched.sum())} posed "
+            f"images it matched kept, {grown.num_points3D()} points, focal x{factor:.4f}, radial distortion k {radial:+.4f}"
+            + (
+                f"; {int(unconfirmed.sum())} of them not confirmed by the two-view geometry of their pairs "
+                "(a pair disagreed, or none could be checked), "
+                f"{int(reposed.sum())} of those posed anew"
+                if unconfirmed.any()
+                else ""
+            )
+            + (
+                f"; {recheck} of them contradicted only by the images that joined (checked again on the grown model)"
+                if recheck
+                else ""
+            )
         )
-    )
-    points = grown.points3D.values()
-    xyz = sim.apply_to_points(np.array([p.xyz for p in points]).reshape(-1, 3))
-    rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
-    return ExtendResult(poses, registered, joined, reposed, factor, radial, xyz, rgb, message, unconfirmed)
+        points = grown.points3D.values()
+        xyz = sim.apply_to_points(np.array([p.xyz for p in points]).reshape(-1, 3))
+        rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
+        return ExtendResult(poses, registered, joined, reposed, factor, radial, xyz, rgb, message, unconfirmed)
 
 
 def _model_poses(rec, names) -> tuple[np.ndarray, np.ndarray]:

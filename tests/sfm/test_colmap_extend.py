@@ -1,11 +1,14 @@
 """The extension of a reconstruction by COLMAP's incremental registration, on a synthetic orbit."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.common.geometry import camera_centers
-from ace0_core.sfm.colmap_extend import extend_reconstruction
+from ace0_core.sfm import colmap_extend
+from ace0_core.sfm.colmap_extend import ExtensionMatches, extend_reconstruction
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +50,32 @@ def test_kept_poses_stay_exactly_where_they_were(orbit):
     result = extend_reconstruction(paths, scene.c2w, posed, scene.intrinsics, keep_posed=True)
     assert result.joined.sum() >= 6, result.message
     np.testing.assert_allclose(result.poses[posed], scene.c2w[posed], atol=1e-9)
+
+
+def test_growths_on_one_set_of_matches_extract_and_match_once(orbit, monkeypatch):
+    """The shipped extension and the probe that refines the camera share COLMAP's SIFT and matches:
+    extracted once, each growth what its own `extend_reconstruction` gives."""
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 3)
+    start = np.where(posed[:, None, None], scene.c2w, np.eye(4))
+    paths = [folder / "images" / name for name in scene.names]
+    camera = scene.intrinsics.with_focal_scale(1.1)  # a camera that COLMAP's adjustment moves back
+    alone = extend_reconstruction(paths, start, posed, camera, refine_focal=True)
+    extractions, extract = [], colmap_extend._features_and_matches
+    monkeypatch.setattr(
+        colmap_extend, "_features_and_matches", lambda *a, **k: extractions.append(1) or extract(*a, **k)
+    )
+    with ExtensionMatches(paths, posed, camera) as matches:
+        held, refined = matches.grow(start, refine_focal=False), matches.grow(start, refine_focal=True)
+        used = Path(matches.database).parent
+    assert len(extractions) == 1 and not used.exists()  # one extraction; its folder gone after
+    assert held.focal_scale == 1.0 and held.registered.all()
+    assert refined.focal_scale == pytest.approx(1 / 1.1, rel=0.02) and refined.registered.all()
+    metrics = evaluate_poses(dict(zip(scene.names, refined.poses)), dict(zip(scene.names, scene.c2w)))
+    assert metrics.median_rotation_deg < 0.5 and metrics.share_5deg_5pct == 1.0, metrics.summary()
+    # Its own run extracts again (COLMAP's threads make the matches differ slightly): the same outcome.
+    np.testing.assert_array_equal(alone.registered, refined.registered)
+    assert alone.focal_scale == pytest.approx(refined.focal_scale, rel=0.01)
 
 
 def test_too_few_posed_images_leave_everything_as_it_was(orbit):
