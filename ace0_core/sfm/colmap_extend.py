@@ -41,7 +41,7 @@ from ace0_core.common.geometry import Intrinsics, fit_similarity, invert_pose
 from ace0_core.sfm.viewgraph import groups_taken
 
 SEED = 0
-"""COLMAP's random seed (its RANSACs), so that a rerun gives the same model."""
+"""COLMAP's random seed (its RANSACs); its threads can still make a rerun differ slightly."""
 
 
 @dataclass(frozen=True)
