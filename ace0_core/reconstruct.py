@@ -58,7 +58,7 @@ from ace0_core.scr.registration import RegistrationResult, register_images
 from ace0_core.scr.relocalizer import SceneModel, mapping_prior_depth
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
 from ace0_core.sfm.calibration import FocalStart, choose_start, self_calibrate
-from ace0_core.sfm.colmap_extend import ExtendConfig, ExtensionMatches, extend_reconstruction
+from ace0_core.sfm.colmap_extend import ExtendConfig, ExtensionMatches
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from ace0_core.sfm.polish import PolishConfig, polish_poses
 from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph, contradicted_poses
@@ -675,11 +675,8 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         collection.paths, state.registered, camera, pairs, config, run.radial, collection.masks
     ) as matches:
         extended = matches.grow(state.poses, refine_focal and not run.camera_adjusted, keep_posed=anchored)
-        probe = None
         if refine_focal and run.camera_adjusted and not anchored and not (state.registered | extended.joined).all():
-            probe = matches.grow(state.poses, True)  # the same matches, COLMAP's adjustment refining the camera
-    if probe is not None:
-        extended = _extend_at_colmaps_camera(run, state, camera, probe, config, extended)
+            extended = _extend_at_colmaps_camera(run, state, matches, extended)
     CONSOLE.print(extended.message)
     joined = extended.joined
     state.poses = extended.poses
@@ -717,30 +714,24 @@ with its 40 most similar: the pairs the first one leaves out are the ones that l
 could not reach (docs/method.md, the extension)."""
 
 
-def _extend_at_colmaps_camera(run: _Run, state: LoopState, camera, probe, config: ExtendConfig, shipped):
+def _extend_at_colmaps_camera(run: _Run, state: LoopState, matches: ExtensionMatches, shipped):
     """The extension again where the polish's camera may be what stops COLMAP's loop (its few tracks can
-    hold a focal that COLMAP's many matches reject): where the `probe` (the shipped extension's matches,
-    grown refining the camera) moved the focal beyond `CAMERA_RETRY_CHANGE`, from its poses and camera
-    over more image pairs. The second result where it poses more images than `shipped`, else `shipped`."""
-    paths, masks = run.collection.paths, run.collection.masks
-    n = len(paths)
+    hold a focal that COLMAP's many matches reject): COLMAP's loop on the shipped extension's `matches`
+    refining the camera (a probe), and where that moves the focal beyond `CAMERA_RETRY_CHANGE`, from its
+    poses and camera over more image pairs. That result where it poses more images than `shipped`, else
+    `shipped`."""
+    n = len(run.collection)
+    probe = matches.grow(state.poses, True)
     if abs(np.log(probe.focal_scale)) <= np.log(CAMERA_RETRY_CHANGE):
         return shipped
     CONSOLE.print(
         f"extension: {int((~(state.registered | shipped.joined)).sum())} images left without a pose, and COLMAP's "
         f"adjustment would move the focal x{probe.focal_scale:.3f}: again from that camera"
     )
-    again = extend_reconstruction(
-        paths,
-        probe.poses,
-        probe.registered,
-        camera.with_focal_scale(probe.focal_scale),
-        None if n * (n - 1) // 2 <= RETRY_EVERY_PAIR_UP_TO else _extension_pairs(run.encoded, np.zeros(n, bool), 40),
-        True,
-        config=config,
-        radial=probe.radial,
-        masks=masks,
-    )
+    pairs = None if n * (n - 1) // 2 <= RETRY_EVERY_PAIR_UP_TO else _extension_pairs(run.encoded, np.zeros(n, bool), 40)
+    camera = matches.camera.with_focal_scale(probe.focal_scale)
+    with matches.reverified(camera, probe.radial, probe.registered, pairs) as more:
+        again = more.grow(probe.poses, True)
     given = state.registered
     if int((again.registered | given).sum()) <= int((shipped.registered | given).sum()):
         return shipped

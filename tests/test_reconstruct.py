@@ -546,11 +546,11 @@ def test_resume_with_other_images_is_refused_in_one_line(scene, reconstruction, 
         run_reconstruction(fewer, copy, QUICK, resume=True)
 
 
-def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_focal_and_poses_more(monkeypatch):
+def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_focal_and_poses_more():
     from types import SimpleNamespace
 
     from ace0_core.common.geometry import Intrinsics
-    from ace0_core.sfm.colmap_extend import ExtendConfig, ExtendResult
+    from ace0_core.sfm.colmap_extend import ExtendResult
 
     n = 6
     given = np.array([1, 1, 1, 1, 0, 0], bool)
@@ -573,34 +573,54 @@ def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_fo
             flags.copy(),
         )
 
-    shipped = result([1, 1, 1, 1, 0, 0])
-    calls = []
+    class FakeMatches:
+        """The shipped extension's matches: grown refining the camera (the probe), then reverified for
+        COLMAP's camera over more pairs, where every image joins."""
 
-    def fake_extend(paths, c2w, posed, camera, pairs, refine, **kwargs):
-        calls.append((camera.fx, pairs, refine, posed.copy()))
-        return result([1, 1, 1, 1, 1, 1], focal_scale=1.01, joined=[0, 0, 1, 0, 1, 1])  # from COLMAP's camera
+        def __init__(self, probe, again, camera=Intrinsics(1000.0, 1000.0, 320.0, 240.0, 640, 480)):
+            self.probe, self.again, self.camera, self.calls = probe, again, camera, []
 
-    monkeypatch.setattr(reconstruct_module, "extend_reconstruction", fake_extend)
-    run = SimpleNamespace(collection=SimpleNamespace(paths=[f"{i}.jpg" for i in range(n)], masks=None), radial=0.3)
+        def grow(self, c2w, refine_focal=True, keep_posed=False):
+            self.calls.append(("grow", refine_focal))
+            return self.probe
+
+        def reverified(self, camera, radial, posed, pairs=None):
+            self.calls.append(("reverified", camera.fx, radial, pairs, posed.copy()))
+            outer = self
+
+            class Again:
+                def __enter__(self):
+                    return self
+
+                def __exit__(self, *exc):
+                    pass
+
+                def grow(self, c2w, refine_focal=True, keep_posed=False):
+                    outer.calls.append(("again", refine_focal))
+                    return outer.again
+
+            return Again()
+
+    run = SimpleNamespace(collection=[f"{i}.jpg" for i in range(n)])
     state = SimpleNamespace(poses=np.tile(np.eye(4), (n, 1, 1)), registered=given)
-    camera = Intrinsics(1000.0, 1000.0, 320.0, 240.0, 640, 480)
+    shipped = result([1, 1, 1, 1, 0, 0])
+    everyone = result([1, 1, 1, 1, 1, 1], focal_scale=1.01, joined=[0, 0, 1, 0, 1, 1])
+    # The probe: image 2 refused, not posed anew.
+    matches = FakeMatches(result([1, 1, 0, 1, 0, 0], focal_scale=1.05), everyone)  # COLMAP agrees: shipped stands
+    assert reconstruct_module._extend_at_colmaps_camera(run, state, matches, shipped) is shipped
+    assert matches.calls == [("grow", True)]  # the probe refines the camera
 
-    # The probe: the shipped extension's matches grown refining the camera (image 2 refused, not posed anew).
-    probe = result([1, 1, 0, 1, 0, 0], focal_scale=1.05)  # COLMAP agrees with the polish's focal
-    assert reconstruct_module._extend_at_colmaps_camera(run, state, camera, probe, ExtendConfig(), shipped) is shipped
-    assert not calls
-
-    probe = result([1, 1, 0, 1, 0, 0], focal_scale=0.776)  # lund: COLMAP rejects the polish's focal
-    grown = reconstruct_module._extend_at_colmaps_camera(run, state, camera, probe, ExtendConfig(), shipped)
-    assert len(calls) == 1
-    fx, pairs, refine, posed = calls[0]
-    assert fx == pytest.approx(776.0) and pairs is None and refine  # every pair of a small collection
+    matches = FakeMatches(result([1, 1, 0, 1, 0, 0], focal_scale=0.776), everyone)  # lund: COLMAP rejects it
+    grown = reconstruct_module._extend_at_colmaps_camera(run, state, matches, shipped)
+    assert [c[0] for c in matches.calls] == ["grow", "reverified", "again"] and matches.calls[2][1]
+    _, fx, radial, pairs, posed = matches.calls[1]
+    assert fx == pytest.approx(776.0) and radial == 0.01 and pairs is None  # every pair of a small collection
     assert posed.tolist() == [True, True, False, True, False, False]  # from the probe's model
     assert grown.joined.tolist() == [False] * 4 + [True, True]  # joined: relative to the images given posed
     assert grown.reposed.tolist() == [False, False, True, False, False, False]  # image 2: posed anew
     assert not (grown.unconfirmed & ~grown.reposed).any()
     assert grown.focal_scale == pytest.approx(0.776 * 1.01)
 
-    calls.clear()
     fewer = result([1, 1, 1, 1, 1, 1])  # the shipped run already posed as many: it stands
-    assert reconstruct_module._extend_at_colmaps_camera(run, state, camera, probe, ExtendConfig(), fewer) is fewer
+    matches = FakeMatches(result([1, 1, 0, 1, 0, 0], focal_scale=0.776), everyone)
+    assert reconstruct_module._extend_at_colmaps_camera(run, state, matches, fewer) is fewer

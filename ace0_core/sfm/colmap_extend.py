@@ -27,6 +27,7 @@ registered none of the 17 images the loop left out; on COLMAP's own matches it r
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -149,6 +150,7 @@ class ExtensionMatches:
         self._tmp: tempfile.TemporaryDirectory | None = None
         self.database: Path | None = None
         self.names: list[str] = []
+        self._features_from: Path | None = None  # a database with every used image's SIFT (`reverified`)
 
     def __enter__(self) -> ExtensionMatches:
         self._tmp = tempfile.TemporaryDirectory(prefix="ace0-extend-")
@@ -157,26 +159,33 @@ class ExtensionMatches:
     def __exit__(self, *exc) -> None:
         self._tmp.cleanup()
 
+    def reverified(self, camera: Intrinsics, radial: float, posed: np.ndarray, pairs=None) -> ExtensionMatches:
+        """The matches for another camera, posed images and pairs (to open while this one is): where this
+        one's images hold every image they need, its SIFT and raw matches are kept and only matched
+        further and verified anew (the two-view geometry depends on the camera), else extracted anew."""
+        again = ExtensionMatches(self.paths, posed, camera, pairs, self.config, radial, self.masks)
+        if self.database is not None and not (again.used & ~self.used).any():
+            again._features_from = self.database
+        return again
+
     def _matched(self) -> tuple[Path, Path, list[str]]:
         """(database, image folder, the images' names), extracted and matched at the first call."""
         tmp = Path(self._tmp.name)
         folder = tmp / "images"
         if self.database is None:
             folder, self.names = _linked_images(folder, self.paths, self.used)
-            masks = _linked_masks(tmp / "masks", self.masks, self.names, self.used) if self.masks is not None else None
+            database = tmp / "database.db"
             with quiet_colmap():
-                _features_and_matches(
-                    tmp / "database.db",
-                    folder,
-                    self.names,
-                    self.used,
-                    self.camera,
-                    self.radial,
-                    self.pairs,
-                    self.config,
-                    masks,
-                )
-            self.database = tmp / "database.db"
+                if self._features_from is not None:
+                    shutil.copyfile(self._features_from, database)
+                    _set_camera(database, self.camera, self.radial)
+                else:
+                    masks = (
+                        None if self.masks is None else _linked_masks(tmp / "masks", self.masks, self.names, self.used)
+                    )
+                    _extract(database, folder, self.names, self.used, self.camera, self.radial, self.config, masks)
+                _match(database, self.names, self.pairs)
+            self.database = database
         return self.database, folder, self.names
 
     def grow(self, c2w: np.ndarray, refine_focal: bool = True, keep_posed: bool = False) -> ExtendResult:
@@ -288,31 +297,30 @@ def _linked_masks(folder: Path, masks, names: list[str], used: np.ndarray) -> Pa
     return folder
 
 
-def _features_and_matches(
+def _camera_model(camera: Intrinsics, radial: float) -> tuple[str, list[float]]:
+    """COLMAP's camera for ACE0's pinhole `camera` with the radial term: SIMPLE_RADIAL (f, cx, cy, k) or
+    OPENCV (fx, fy, cx, cy, k1, k2, p1, p2), one radial term either way."""
+    if abs(camera.fx - camera.fy) <= 1e-9 * camera.fx:
+        return "SIMPLE_RADIAL", [camera.fx, camera.cx, camera.cy, radial]
+    return "OPENCV", [camera.fx, camera.fy, camera.cx, camera.cy, radial, 0, 0, 0]
+
+
+def _extract(
     database: Path,
     folder: Path,
     names,
     used: np.ndarray,
     camera: Intrinsics,
     radial: float,
-    pairs,
     config: ExtendConfig,
     mask_folder: Path | None = None,
 ) -> None:
     """COLMAP's SIFT of the `used` images into `database` with ACE0's camera (no features where
-    `mask_folder`'s masks are black), then its matching and verification of every pair or of `pairs`
-    (indices into `names`)."""
+    `mask_folder`'s masks are black)."""
     reader = pycolmap.ImageReaderOptions()
     if mask_folder is not None:
         reader.mask_path = str(mask_folder)
-    simple = abs(camera.fx - camera.fy) <= 1e-9 * camera.fx
-    # SIMPLE_RADIAL (f, cx, cy, k) or OPENCV (fx, fy, cx, cy, k1, k2, p1, p2): one radial term either way.
-    reader.camera_model = "SIMPLE_RADIAL" if simple else "OPENCV"
-    params = (
-        [camera.fx, camera.cx, camera.cy, radial]
-        if simple
-        else [camera.fx, camera.fy, camera.cx, camera.cy, radial, 0, 0, 0]
-    )
+    reader.camera_model, params = _camera_model(camera, radial)
     reader.camera_params = ",".join(f"{v:.10g}" for v in params)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = config.max_image_size
@@ -325,6 +333,26 @@ def _features_and_matches(
         reader_options=reader,
         extraction_options=extraction,
     )
+
+
+def _set_camera(database: Path, camera: Intrinsics, radial: float) -> None:
+    """The database's one camera set to `camera` and `radial`, its two-view geometries (which rest on the
+    camera) removed: matching verifies its pairs anew from their raw matches, which it keeps."""
+    db = pycolmap.Database.open(database)
+    try:
+        stored = db.read_all_cameras()[0]
+        model, params = _camera_model(camera, radial)
+        assert stored.model_name == model, (stored.model_name, model)
+        stored.params = np.array(params, dtype=np.float64)
+        db.update_camera(stored)
+        db.clear_two_view_geometries()
+    finally:
+        db.close()
+
+
+def _match(database: Path, names, pairs) -> None:
+    """COLMAP's matching and verification of every pair of `database`'s images or of `pairs` (indices
+    into `names`); pairs with raw matches already are only verified."""
     verification = pycolmap.TwoViewGeometryOptions()
     verification.compute_relative_pose = True  # the rotations `_agreeing_groups` checks ACE0's poses against
     verification.ransac.random_seed = SEED

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
 
 from ace0_core.common.evaluation import evaluate_poses
@@ -52,30 +53,67 @@ def test_kept_poses_stay_exactly_where_they_were(orbit):
     np.testing.assert_allclose(result.poses[posed], scene.c2w[posed], atol=1e-9)
 
 
-def test_growths_on_one_set_of_matches_extract_and_match_once(orbit, monkeypatch):
-    """The shipped extension and the probe that refines the camera share COLMAP's SIFT and matches:
-    extracted once, each growth what its own `extend_reconstruction` gives."""
+def _counted(monkeypatch, name: str) -> list[int]:
+    """Counts the calls of colmap_extend's function `name`."""
+    calls, function = [], getattr(colmap_extend, name)
+    monkeypatch.setattr(colmap_extend, name, lambda *a, **k: calls.append(1) or function(*a, **k))
+    return calls
+
+
+def _database_focal(matches: ExtensionMatches) -> float:
+    db = pycolmap.Database.open(matches.database)
+    try:
+        return float(db.read_all_cameras()[0].params[0])
+    finally:
+        db.close()
+
+
+def test_growths_on_one_set_of_matches_extract_once_and_a_new_camera_only_verifies_again(orbit, monkeypatch):
+    """The shipped extension, the probe that refines the camera and the run from COLMAP's camera share
+    COLMAP's SIFT (and raw matches): extracted once, each growth what its own `extend_reconstruction`
+    gives."""
     scene, folder = orbit
     posed = _neighbours_on_the_path(scene, 3)
     start = np.where(posed[:, None, None], scene.c2w, np.eye(4))
     paths = [folder / "images" / name for name in scene.names]
     camera = scene.intrinsics.with_focal_scale(1.1)  # a camera that COLMAP's adjustment moves back
     alone = extend_reconstruction(paths, start, posed, camera, refine_focal=True)
-    extractions, extract = [], colmap_extend._features_and_matches
-    monkeypatch.setattr(
-        colmap_extend, "_features_and_matches", lambda *a, **k: extractions.append(1) or extract(*a, **k)
-    )
+    extractions = _counted(monkeypatch, "_extract")
     with ExtensionMatches(paths, posed, camera) as matches:
         held, refined = matches.grow(start, refine_focal=False), matches.grow(start, refine_focal=True)
         used = Path(matches.database).parent
+        corrected = camera.with_focal_scale(refined.focal_scale)
+        with matches.reverified(corrected, refined.radial, posed) as again:
+            regrown = again.grow(start, refine_focal=True)
+            assert _database_focal(again) == pytest.approx(corrected.fx) and _database_focal(matches) == camera.fx
     assert len(extractions) == 1 and not used.exists()  # one extraction; its folder gone after
     assert held.focal_scale == 1.0 and held.registered.all()
     assert refined.focal_scale == pytest.approx(1 / 1.1, rel=0.02) and refined.registered.all()
     metrics = evaluate_poses(dict(zip(scene.names, refined.poses)), dict(zip(scene.names, scene.c2w)))
     assert metrics.median_rotation_deg < 0.5 and metrics.share_5deg_5pct == 1.0, metrics.summary()
+    # From the corrected camera COLMAP's adjustment keeps it, and the poses are as good.
+    assert regrown.focal_scale == pytest.approx(1.0, abs=0.01) and regrown.registered.all(), regrown.message
+    metrics = evaluate_poses(dict(zip(scene.names, regrown.poses)), dict(zip(scene.names, scene.c2w)))
+    assert metrics.median_rotation_deg < 0.5 and metrics.share_5deg_5pct == 1.0, metrics.summary()
     # Its own run extracts again (COLMAP's threads make the matches differ slightly): the same outcome.
     np.testing.assert_array_equal(alone.registered, refined.registered)
     assert alone.focal_scale == pytest.approx(refined.focal_scale, rel=0.01)
+
+
+def test_matches_for_images_not_extracted_are_extracted_anew(orbit, monkeypatch):
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 3)
+    unposed, (a, b, c) = np.flatnonzero(~posed), np.flatnonzero(posed)
+    pairs = [(a, b)] + [(min(u, v), max(u, v)) for u in unposed for v in (a, b)]  # the third posed: not seen
+    paths = [folder / "images" / name for name in scene.names]
+    extractions = _counted(monkeypatch, "_extract")
+    with ExtensionMatches(paths, posed, scene.intrinsics, pairs) as matches:
+        assert not matches.used[c] and matches.used.sum() == len(paths) - 1
+        first = matches.grow(scene.c2w)
+        with matches.reverified(scene.intrinsics, 0.0, posed) as every:  # every pair: image c too
+            again = every.grow(scene.c2w)
+    # Its few pairs leave part of the orbit out; every pair, with image c extracted too, reaches it all.
+    assert len(extractions) == 2 and not first.registered.all() and again.registered.all(), again.message
 
 
 def test_too_few_posed_images_leave_everything_as_it_was(orbit):
