@@ -15,6 +15,8 @@ The choices a user makes for large collections:
 - `colmap-global`: exhaustive matching, then COLMAP's global mapper (formerly GLOMAP,
   `pycolmap.global_mapping`: rotation averaging and global positioning, then bundle adjustment).
 - `colmap-sequential-global`: sequential matching, then the global mapper.
+- `colmap-masks`: pycolmap's defaults with the scene's `masks/` (COLMAP's image reader extracts no
+  features where a mask is black), the baseline of `ace0-masks`.
 
 Only the largest model counts. A pose's confidence is the number of 3D points its image
 observes; every registered image is reliable.
@@ -32,6 +34,7 @@ import numpy as np
 import pycolmap
 
 from ace0_core.common.errors import Ace0Error
+from ace0_core.io.images import mask_files
 from ace0_core.io.poses import read_colmap_model
 from ace0_core.sfm.colmap_extend import quiet_colmap
 from benchmark.methods import MethodResult, reconstruction_result, sparse_depth
@@ -55,6 +58,8 @@ class ColmapMethod:
     """"exhaustive" (every pair) or "sequential" (neighbours by sorted name)."""
     mapper: str = "incremental"
     """"incremental" or "global"."""
+    masks: bool = False
+    """Extract no SIFT features where the scene's masks/ are black."""
 
     def settings(self) -> dict:
         extra = {}  # only what differs from the first variant, so earlier caches stay valid
@@ -62,6 +67,8 @@ class ColmapMethod:
             extra["matching"] = self.matching
         if self.mapper != "incremental":
             extra["mapper"] = self.mapper
+        if self.masks:
+            extra["masks"] = True
         return {"fast": self.fast, "pycolmap": pycolmap.__version__, "camera": CAMERA_MODEL, **extra}
 
     def run(self, scene: Scene, workdir: Path) -> MethodResult:
@@ -74,6 +81,8 @@ class ColmapMethod:
 
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = CAMERA_MODEL
+        if self.masks:
+            reader.mask_path = str(_colmap_masks(scene, colmap_dir / "masks"))
         extraction = pycolmap.FeatureExtractionOptions()
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.random_seed = SEED
@@ -136,6 +145,16 @@ class ColmapMethod:
             },
             radial=frames[0].radial,
         )
+
+
+def _colmap_masks(scene: Scene, folder: Path) -> Path:
+    """`folder` of links to the scene's masks under COLMAP's names (`<image name>.png`)."""
+    if not (scene.folder / "masks").is_dir():
+        raise Ace0Error(f"scene {scene.name} has no masks/ folder: leave colmap-masks out for it")
+    folder.mkdir()
+    for name, mask in zip(scene.names, mask_files(scene.folder / "masks", scene.images)):
+        (folder / f"{name}.png").symlink_to(mask.resolve())
+    return folder
 
 
 @dataclass

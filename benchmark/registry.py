@@ -50,6 +50,7 @@ _ENTRIES: dict[str, tuple[str, Factory]] = {
     ),
     "colmap": ("pycolmap defaults", _colmap()),
     "colmap-fast": ("COLMAP's low-quality settings", _colmap(fast=True)),
+    "colmap-masks": ("pycolmap defaults, no features where the scene's masks/ are black", _colmap(masks=True)),
     "colmap-sequential": (
         "sequential matching of the next 10 images by name, for video",
         _colmap(matching="sequential"),

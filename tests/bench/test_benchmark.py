@@ -25,6 +25,7 @@ from ace0_core.common.geometry import c2w_to_nerfstudio, make_pose, quaternion_t
 from ace0_core.io.poses import PosedFrame, write_transforms
 from benchmark import cli, registry, report
 from benchmark.accuracy import pose_accuracy
+from benchmark.colmap import ColmapMethod
 from benchmark.methods import MethodResult, ReferenceMethod, run_method, sparse_depth
 from benchmark.nerf import (
     FAR_MARGIN,
@@ -395,6 +396,21 @@ def test_colmap_poses_the_scene(scene, tmp_path):
     assert {k.fx for k in result.intrinsics.values()} == {next(iter(result.intrinsics.values())).fx}  # one camera
     metrics, _ = pose_accuracy(result.poses, scene.reference_poses, metric=False)
     assert metrics.share_5deg_5pct >= (NUM_IMAGES - 2) / NUM_IMAGES
+
+
+def test_colmap_with_masks_follows_the_turning_object(synthetic_scene, scene, tmp_path):
+    # An object turning before a still camera in a textured room: on the whole images COLMAP sees a
+    # camera that does not move and builds no model; on the object's pixels it follows the orbit.
+    subject, folder = synthetic_scene(16, 320, 240, name="turntable", trajectory="turntable", seed=0, arc_deg=120)
+    turning = load_scene(folder)
+    plain, _ = run_method(ColmapMethod("colmap-fast", fast=True), turning, tmp_path / "plain")
+    masked, _ = run_method(ColmapMethod("colmap-fast-masks", fast=True, masks=True), turning, tmp_path / "masked")
+    assert len(plain.poses) < len(subject.names) // 2
+    assert len(masked.poses) == len(subject.names)
+    metrics, _ = pose_accuracy(masked.poses, turning.reference_poses, metric=False)
+    assert metrics.share_5deg_5pct == 1.0, metrics
+    with pytest.raises(Ace0Error, match="no masks/ folder"):  # the module's scene has none
+        ColmapMethod("colmap-masks", masks=True).run(scene, tmp_path / "none")
 
 
 # --- the command ------------------------------------------------------------------------------
