@@ -222,8 +222,8 @@ def _pass(run: _Run, state: LoopState, buffers: TrainingBufferCache) -> _Pass:
     focal_scale = head_focal_scale
     if run.config.polish:
         focal_scale, reliable = _polish(run, state, head_focal_scale, refine_focal, reliable)
-    if run.config.extend and not run.refine_only and not state.registered.all():
-        focal_scale, reliable = _extend(run, state, focal_scale, refine_focal, reliable)
+    if run.config.extend and not run.refine_only:
+        focal_scale, reliable = _extension(run, state, focal_scale, refine_focal, reliable)
     return _Pass(
         state,
         head,
@@ -657,8 +657,35 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
     return polished.focal_scale, reliable | joined | polished.confirmed
 
 
-def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool, reliable: np.ndarray):
-    """Continue the model with COLMAP's incremental registration for the images still without a pose
+def _extension(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool, reliable: np.ndarray):
+    """The extension for the images still without a pose; then, where the view graph's matches contradict
+    reliably posed images (the export's check: a group posed from the wrong side of an object, linked to
+    the rest only through images the extension posed), once more with those images taken as unposed.
+    Those COLMAP cannot pose keep their poses (and the check takes their reliable mark) -> (focal scale, reliable)."""
+    if not state.registered.all():
+        focal_scale, reliable = _extend(run, state, state.registered, focal_scale, refine_focal, reliable)
+    suspect = _contradicted(run, state, reliable, focal_scale)
+    if suspect.any():
+        CONSOLE.print(
+            f"extension: {int(suspect.sum())} posed images contradict their keypoint matches with the rest: "
+            "COLMAP's loop once more, with them taken as unposed"
+        )
+        focal_scale, reliable = _extend(run, state, state.registered & ~suspect, focal_scale, refine_focal, reliable)
+    return focal_scale, reliable
+
+
+def _contradicted(run: _Run, state: LoopState, reliable: np.ndarray, focal_scale: float) -> np.ndarray:
+    """(N,) bool: the reliable images, not given posed, whose poses the view graph's matches contradict."""
+    if reliable.sum() < 3:
+        return np.zeros(len(reliable), bool)
+    graph = run.view_graph()  # built once: the export's checks use it too
+    return contradicted_poses(graph, run.encoded, run.matcher, state.poses, reliable, focal_scale) & ~state.anchored
+
+
+def _extend(
+    run: _Run, state: LoopState, posed: np.ndarray, focal_scale: float, refine_focal: bool, reliable: np.ndarray
+):
+    """Continue the model of the `posed` images with COLMAP's incremental registration for the others
     -> (focal scale, reliable)."""
     start = time.perf_counter()
     collection, n = run.collection, len(run.collection)
@@ -668,14 +695,12 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         return focal_scale, reliable
     camera = collection.intrinsics(0).with_focal_scale(focal_scale)
     config = ExtendConfig()
-    pairs = _extension_pairs(run.encoded, state.registered)
-    anchored = state.anchored is not None and bool(np.asarray(state.anchored).any())
-    CONSOLE.print(f"extension: {int((~state.registered).sum())} images without a pose; COLMAP's SIFT and matching")
-    with ExtensionMatches(
-        collection.paths, state.registered, camera, pairs, config, run.radial, collection.masks
-    ) as matches:
+    pairs = _extension_pairs(run.encoded, posed)
+    anchored = bool(state.anchored.any())
+    CONSOLE.print(f"extension: {int((~posed).sum())} images without a pose; COLMAP's SIFT and matching")
+    with ExtensionMatches(collection.paths, posed, camera, pairs, config, run.radial, collection.masks) as matches:
         extended = matches.grow(state.poses, refine_focal and not run.camera_adjusted, keep_posed=anchored)
-        if refine_focal and run.camera_adjusted and not anchored and not (state.registered | extended.joined).all():
+        if refine_focal and run.camera_adjusted and not anchored and not (posed | extended.joined).all():
             extended = _extend_at_colmaps_camera(run, state, matches, extended)
     CONSOLE.print(extended.message)
     joined = extended.joined
@@ -695,10 +720,16 @@ def _extend(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
         )
     )
     run.radial = extended.radial
-    run.unconfirmed = extended.unconfirmed & ~extended.reposed
+    unconfirmed = extended.unconfirmed & ~extended.reposed
+    if run.unconfirmed is not None:  # an earlier growth's, where this one did not pose them anew
+        unconfirmed |= run.unconfirmed & ~extended.registered
+    run.unconfirmed = unconfirmed
     run.timed("extend", start)
     if joined.any():
-        run.extra_points = (extended.points, extended.colors)
+        points = (extended.points, extended.colors)
+        if run.extra_points is not None:
+            points = tuple(np.concatenate(both) for both in zip(run.extra_points, points))
+        run.extra_points = points
     return focal_scale * extended.focal_scale, reliable | joined
 
 
@@ -720,19 +751,18 @@ def _extend_at_colmaps_camera(run: _Run, state: LoopState, matches: ExtensionMat
     refining the camera (a probe), and where that moves the focal beyond `CAMERA_RETRY_CHANGE`, from its
     poses and camera over more image pairs. That result where it poses more images than `shipped`, else
     `shipped`."""
-    n = len(run.collection)
+    n, given = len(run.collection), matches.posed
     probe = matches.grow(state.poses, True)
     if abs(np.log(probe.focal_scale)) <= np.log(CAMERA_RETRY_CHANGE):
         return shipped
     CONSOLE.print(
-        f"extension: {int((~(state.registered | shipped.joined)).sum())} images left without a pose, and COLMAP's "
+        f"extension: {int((~(given | shipped.joined)).sum())} images left without a pose, and COLMAP's "
         f"adjustment would move the focal x{probe.focal_scale:.3f}: again from that camera"
     )
     pairs = None if n * (n - 1) // 2 <= RETRY_EVERY_PAIR_UP_TO else _extension_pairs(run.encoded, np.zeros(n, bool), 40)
     camera = matches.camera.with_focal_scale(probe.focal_scale)
     with matches.reverified(camera, probe.radial, probe.registered, pairs) as more:
         again = more.grow(probe.poses, True)
-    given = state.registered
     if int((again.registered | given).sum()) <= int((shipped.registered | given).sum()):
         return shipped
     reposed = given & again.registered & (probe.reposed | again.reposed | again.joined)
@@ -776,7 +806,7 @@ def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
     parts = _report_parts(run, state, graph) if (~state.registered).sum() >= 2 and not run.init_frames else []
     export_start = time.perf_counter()
     points, colors = _cloud(run, final)
-    checks, flagged = _check(run, final, reliable, points, parts, graph)
+    checks, flagged = _check(run, final, reliable, points, parts)
     rec = Reconstruction(
         names=collection.names,
         paths=list(collection.paths),
@@ -855,7 +885,7 @@ def _loop_motion(done: _Pass, points: np.ndarray):
 
 
 def _check(
-    run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, parts, graph: ViewGraph
+    run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, parts
 ) -> tuple[list[str], dict]:
     """The whole-reconstruction checks (`diagnosis`): what they found, and the reason of every image
     they take the reliable mark from (by index). `reliable` is updated in place."""
@@ -876,7 +906,7 @@ def _check(
         flagged.update(
             {int(i): "its pose contradicts its pairs' two-view geometry" for i in np.flatnonzero(contradicted)}
         )
-    against = contradicted_poses(graph, run.encoded, run.matcher, state.poses, reliable, final.focal_scale) & free
+    against = _contradicted(run, state, reliable, final.focal_scale) & free
     if against.any():
         checks.append(
             f"{int(against.sum())} posed images contradict the keypoint matches they share with the rest (a group "

@@ -546,6 +546,38 @@ def test_resume_with_other_images_is_refused_in_one_line(scene, reconstruction, 
         run_reconstruction(fewer, copy, QUICK, resume=True)
 
 
+@pytest.mark.slow
+def test_a_group_its_matches_contradict_is_posed_anew_by_the_extension(synthetic_scene, tmp_path):
+    """Every image posed, three neighbouring views turned 40 deg as a group (a group posed from the wrong
+    side of an object): the view graph's matches contradict them, and COLMAP's loop poses them anew from
+    the others."""
+    from scipy.spatial.transform import Rotation
+
+    from ace0_core.common.geometry import Similarity, camera_centers, rotation_angle_deg
+    from ace0_core.scr.head import seeded_head
+
+    scene, folder = synthetic_scene(10, 320, 240, name="pose_check", trajectory="orbit", seed=1, arc_deg=120)
+    config = dataclasses.replace(QUICK, focal=scene.intrinsics.fx, device="cpu")
+    run = reconstruct_module._start(folder / "images", tmp_path / "out", config, None, False, False, False)
+    order = [scene.names.index(name) for name in run.collection.names]
+    truth = scene.c2w[order]
+    wrong = np.isin(np.asarray(scene.trajectory_index)[order], [6, 7, 8])
+    centre = camera_centers(truth[wrong]).mean(0)
+    turn = Similarity(1.0, Rotation.from_euler("y", 40, degrees=True).as_matrix(), np.zeros(3))
+    poses = truth.copy()
+    poses[wrong] = turn.apply_to_poses(truth[wrong])
+    poses[wrong, :3, 3] += centre - turn.apply_to_points(centre)
+    n = len(poses)
+    state = LoopState(
+        3, seeded_head(config.engine.head, 0, np.zeros(3)), poses, np.full(n, 900), np.ones(n, bool), np.zeros(n, int)
+    )
+    focal_scale, reliable = reconstruct_module._extension(run, state, 1.0, False, np.ones(n, bool))
+    assert reliable.all() and state.registered.all() and focal_scale == pytest.approx(1.0)
+    assert (state.joined_round == np.where(wrong, state.round + 3, 0)).all()  # the turned ones: the extension's
+    errors = np.array([rotation_angle_deg(a[:3, :3], b[:3, :3]) for a, b in zip(state.poses, truth)])
+    assert errors.max() < 1.0, errors  # the turned ones were 40 deg off
+
+
 def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_focal_and_poses_more():
     from types import SimpleNamespace
 
@@ -579,6 +611,7 @@ def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_fo
 
         def __init__(self, probe, again, camera=Intrinsics(1000.0, 1000.0, 320.0, 240.0, 640, 480)):
             self.probe, self.again, self.camera, self.calls = probe, again, camera, []
+            self.posed = given  # the images the extension was given posed
 
         def grow(self, c2w, refine_focal=True, keep_posed=False):
             self.calls.append(("grow", refine_focal))
