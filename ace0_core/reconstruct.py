@@ -884,9 +884,7 @@ def _loop_motion(done: _Pass, points: np.ndarray):
     return camera_motion(done.head_poses[done.cloud_images], points)
 
 
-def _check(
-    run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, parts
-) -> tuple[list[str], dict]:
+def _check(run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, parts) -> tuple[list[str], dict]:
     """The whole-reconstruction checks (`diagnosis`): what they found, and the reason of every image
     they take the reliable mark from (by index). `reliable` is updated in place."""
     state, checks, flagged = final.state, [], {}
