@@ -904,7 +904,7 @@ def _check(run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, pa
         flagged.update(
             {int(i): "its pose contradicts its pairs' two-view geometry" for i in np.flatnonzero(contradicted)}
         )
-    against = _contradicted(run, state, reliable, final.focal_scale) & free
+    against = _contradicted(run, state, reliable, final.focal_scale)
     if against.any():
         checks.append(
             f"{int(against.sum())} posed images contradict the keypoint matches they share with the rest (a group "

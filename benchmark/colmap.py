@@ -36,7 +36,7 @@ import pycolmap
 from ace0_core.common.errors import Ace0Error
 from ace0_core.io.images import mask_files
 from ace0_core.io.poses import read_colmap_model
-from ace0_core.sfm.colmap_extend import quiet_colmap
+from ace0_core.sfm.colmap_extend import linked_masks, quiet_colmap
 from benchmark.methods import MethodResult, reconstruction_result, sparse_depth
 from benchmark.scenes import Scene
 
@@ -148,13 +148,10 @@ class ColmapMethod:
 
 
 def _colmap_masks(scene: Scene, folder: Path) -> Path:
-    """`folder` of links to the scene's masks under COLMAP's names (`<image name>.png`)."""
+    """`folder` of links to the scene's masks under COLMAP's names (`linked_masks`)."""
     if not (scene.folder / "masks").is_dir():
         raise Ace0Error(f"scene {scene.name} has no masks/ folder: leave colmap-masks out for it")
-    folder.mkdir()
-    for name, mask in zip(scene.names, mask_files(scene.folder / "masks", scene.images)):
-        (folder / f"{name}.png").symlink_to(mask.resolve())
-    return folder
+    return linked_masks(folder, mask_files(scene.folder / "masks", scene.images), scene.names)
 
 
 @dataclass

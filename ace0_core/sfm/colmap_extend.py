@@ -181,7 +181,7 @@ class ExtensionMatches:
                     _set_camera(database, self.camera, self.radial)
                 else:
                     masks = (
-                        None if self.masks is None else _linked_masks(tmp / "masks", self.masks, self.names, self.used)
+                        None if self.masks is None else linked_masks(tmp / "masks", self.masks, self.names, self.used)
                     )
                     _extract(database, folder, self.names, self.used, self.camera, self.radial, self.config, masks)
                 _match(database, self.names, self.pairs)
@@ -289,10 +289,11 @@ def _linked_images(folder: Path, paths, used: np.ndarray) -> tuple[Path, list[st
     return folder, names
 
 
-def _linked_masks(folder: Path, masks, names: list[str], used: np.ndarray) -> Path:
-    """A folder of links to the `used` images' masks under COLMAP's names (`<image name>.png`)."""
+def linked_masks(folder: Path, masks, names: list[str], used: np.ndarray | None = None) -> Path:
+    """A new folder of links to the (`used`) images' masks under COLMAP's names (`<image name>.png`), for its
+    image reader's `mask_path`."""
     folder.mkdir()
-    for i in np.flatnonzero(used):
+    for i in np.flatnonzero(np.ones(len(names), bool) if used is None else used):
         os.symlink(Path(masks[i]).resolve(), folder / f"{names[i]}.png")
     return folder
 
