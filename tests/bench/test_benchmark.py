@@ -398,7 +398,7 @@ def test_colmap_poses_the_scene(scene, tmp_path):
     assert metrics.share_5deg_5pct >= (NUM_IMAGES - 2) / NUM_IMAGES
 
 
-def test_colmap_with_masks_follows_the_turning_object(synthetic_scene, scene, tmp_path):
+def test_colmap_with_masks_follows_the_turning_object(synthetic_scene, tmp_path):
     # An object turning before a still camera in a textured room: on the whole images COLMAP sees a
     # camera that does not move and builds no model; on the object's pixels it follows the orbit.
     subject, folder = synthetic_scene(16, 320, 240, name="turntable", trajectory="turntable", seed=0, arc_deg=120)
@@ -409,8 +409,11 @@ def test_colmap_with_masks_follows_the_turning_object(synthetic_scene, scene, tm
     assert len(masked.poses) == len(subject.names)
     metrics, _ = pose_accuracy(masked.poses, turning.reference_poses, metric=False)
     assert metrics.share_5deg_5pct == 1.0, metrics
-    with pytest.raises(Ace0Error, match="no masks/ folder"):  # the module's scene has none
-        ColmapMethod("colmap-masks", masks=True).run(scene, tmp_path / "none")
+    unmasked = tmp_path / "unmasked"  # the same images, no masks/ folder
+    unmasked.mkdir()
+    (unmasked / "images").symlink_to(folder / "images")
+    with pytest.raises(Ace0Error, match="no masks/ folder"):
+        ColmapMethod("colmap-masks", masks=True).run(load_scene(unmasked), tmp_path / "none")
 
 
 # --- the command ------------------------------------------------------------------------------
