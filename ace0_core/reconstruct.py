@@ -662,6 +662,11 @@ def _extension(run: _Run, state: LoopState, focal_scale: float, refine_focal: bo
     reliably posed images (the export's check: a group posed from the wrong side of an object, linked to
     the rest only through images the extension posed), once more with those images taken as unposed.
     Those COLMAP cannot pose keep their poses (and the check takes their reliable mark) -> (focal scale, reliable)."""
+    collection = run.collection
+    if len({(tuple(collection.intrinsics(i).vector), collection.sizes[i]) for i in range(len(collection))}) > 1:
+        if not state.registered.all():
+            CONSOLE.print("extension skipped: the images have different cameras (COLMAP's loop here shares one)")
+        return focal_scale, reliable
     if not state.registered.all():
         focal_scale, reliable = _extend(run, state, state.registered, focal_scale, refine_focal, reliable)
     suspect = _contradicted(run, state, reliable, focal_scale)
@@ -685,15 +690,11 @@ def _contradicted(run: _Run, state: LoopState, reliable: np.ndarray, focal_scale
 def _extend(
     run: _Run, state: LoopState, posed: np.ndarray, focal_scale: float, refine_focal: bool, reliable: np.ndarray
 ):
-    """Continue the model of the `posed` images with COLMAP's incremental registration for the others
-    -> (focal scale, reliable)."""
+    """Continue the model of the `posed` images with COLMAP's incremental registration for the others (the
+    images share one camera) -> (focal scale, reliable)."""
     start = time.perf_counter()
-    collection, n = run.collection, len(run.collection)
-    cameras = {(tuple(collection.intrinsics(i).vector), collection.sizes[i]) for i in range(n)}
-    if len(cameras) > 1:
-        CONSOLE.print("extension skipped: the images have different cameras (COLMAP's loop here shares one)")
-        return focal_scale, reliable
-    camera = collection.intrinsics(0).with_focal_scale(focal_scale)
+    collection = run.collection
+    camera = collection.intrinsics(0).with_focal_scale(focal_scale)  # one camera (`_extension`)
     config = ExtendConfig()
     pairs = _extension_pairs(run.encoded, posed)
     anchored = bool(state.anchored.any())

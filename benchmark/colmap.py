@@ -38,7 +38,7 @@ from ace0_core.io.images import mask_files
 from ace0_core.io.poses import read_colmap_model
 from ace0_core.sfm.colmap_extend import linked_masks, quiet_colmap
 from benchmark.methods import MethodResult, reconstruction_result, sparse_depth
-from benchmark.scenes import Scene
+from benchmark.scenes import Scene, scene_masks
 
 SEED = 0
 """COLMAP's random seed, so that a rerun gives the same model."""
@@ -82,7 +82,8 @@ class ColmapMethod:
         reader = pycolmap.ImageReaderOptions()
         reader.camera_model = CAMERA_MODEL
         if self.masks:
-            reader.mask_path = str(_colmap_masks(scene, colmap_dir / "masks"))
+            masks = mask_files(scene_masks(scene, self.name), scene.images)
+            reader.mask_path = str(linked_masks(colmap_dir / "masks", masks, scene.names))
         extraction = pycolmap.FeatureExtractionOptions()
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.random_seed = SEED
@@ -145,13 +146,6 @@ class ColmapMethod:
             },
             radial=frames[0].radial,
         )
-
-
-def _colmap_masks(scene: Scene, folder: Path) -> Path:
-    """`folder` of links to the scene's masks under COLMAP's names (`linked_masks`)."""
-    if not (scene.folder / "masks").is_dir():
-        raise Ace0Error(f"scene {scene.name} has no masks/ folder: leave colmap-masks out for it")
-    return linked_masks(folder, mask_files(scene.folder / "masks", scene.images), scene.names)
 
 
 @dataclass

@@ -33,7 +33,7 @@ from ace0_core.common.errors import Ace0Error
 from ace0_core.common.geometry import Intrinsics
 from ace0_core.io.files import atomic_write_text
 from benchmark.report import code_commit
-from benchmark.scenes import Scene
+from benchmark.scenes import Scene, scene_masks
 
 RESULT_FILE = "result.json"
 OVER_BUDGET_FILE = "over_budget.json"
@@ -426,9 +426,7 @@ class Ace0Method:
 
         output = workdir / "reconstruction"
         resumed = (output / STATE_DIR).is_dir()
-        masks = scene.folder / "masks" if self.masks else None
-        if masks is not None and not masks.is_dir():
-            raise Ace0Error(f"{self.name}: scene {scene.name} has no masks/ folder: leave the method out for it")
+        masks = scene_masks(scene, self.name) if self.masks else None
         config = ReconstructionConfig(
             device=self.device,
             depth_prior=self.depth_prior,

@@ -63,6 +63,14 @@ class Scene:
         return {frame.name: frame.c2w for frame in self.reference or []}
 
 
+def scene_masks(scene: Scene, method: str) -> Path:
+    """The scene's masks/ folder, for a method that uses it; a one-line error where the scene has none."""
+    folder = scene.folder / "masks"
+    if not folder.is_dir():
+        raise Ace0Error(f"{method}: scene {scene.name} has no masks/ folder: leave the method out for it")
+    return folder
+
+
 def load_scene(folder: Path | str, test_interval: int = 8, max_test_views: int = 2000) -> Scene:
     """Read a scene folder (see the module docstring) and make its split."""
     folder = Path(folder)
