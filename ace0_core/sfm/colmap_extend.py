@@ -225,6 +225,9 @@ class ExtensionMatches:
                 grown.extract_colors_for_all_images(str(folder))
         if grown is None:
             return unchanged("extension skipped: the posed images triangulate no point from COLMAP's matches")
+        bogus = _bogus_camera(grown)
+        if bogus:
+            return unchanged(f"extension: COLMAP's model is not used, its adjustment {bogus}; ACE0's poses stay")
         new, registered = _model_poses(grown, names)
         kept = np.flatnonzero(anchors & registered)
         if len(kept) < 2:
@@ -495,6 +498,22 @@ def _continue(
         )
     mapper.end_reconstruction(False)
     return rec
+
+
+def _bogus_camera(grown: pycolmap.Reconstruction) -> str:
+    """Why COLMAP's grown model cannot be used, or "": its adjustment kept no point, or its camera is one COLMAP's
+    own mapper calls bogus (focal beyond 0.1-10x the longer side, a distortion term above 1). Both happen where
+    the loop's few posed images are all the model holds: a global refinement of two views, focal and radial term
+    free, runs off (x5 focal, k +38 on a wide-baseline object scan), then drops every point."""
+    if grown.num_points3D() == 0:
+        return "kept no 3D point"
+    camera = next(iter(grown.cameras.values()))
+    defaults = pycolmap.IncrementalPipelineOptions()
+    if camera.has_bogus_params(
+        defaults.min_focal_length_ratio, defaults.max_focal_length_ratio, defaults.max_extra_param
+    ):
+        return f"gave a bogus camera (params {', '.join(f'{v:.4g}' for v in camera.params)})"
+    return ""
 
 
 def _options(

@@ -125,6 +125,37 @@ def test_too_few_posed_images_leave_everything_as_it_was(orbit):
     np.testing.assert_array_equal(result.poses, scene.c2w)
 
 
+@pytest.mark.parametrize("spoil", ["camera", "points"])
+def test_a_model_whose_adjustment_ran_off_is_not_used(orbit, monkeypatch, spoil):
+    # On a wide-baseline object scan (every third view of britishmuseum_mold_cape) the loop posed two
+    # images, COLMAP joined none to them, and its global refinement of the two, focal and radial term
+    # free, ended at x5.2 focal, k +38.5 and no 3D point: that camera reached the export.
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 2)
+    start = np.where(posed[:, None, None], scene.c2w, np.eye(4))
+    paths = [folder / "images" / name for name in scene.names]
+    grow = colmap_extend._continue
+
+    def spoiled(*args, **kwargs):
+        rec = grow(*args, **kwargs)
+        if spoil == "camera":
+            camera = next(iter(rec.cameras.values()))
+            params = camera.params.copy()
+            params[0] *= 5.2
+            params[camera.extra_params_idxs()[0]] = 38.5
+            camera.params = params  # a reference into the reconstruction
+        else:
+            for point_id in list(rec.point3D_ids()):
+                rec.delete_point3D(point_id)
+        return rec
+
+    monkeypatch.setattr(colmap_extend, "_continue", spoiled)
+    result = extend_reconstruction(paths, start, posed, scene.intrinsics, radial=0.01)
+    assert "not used" in result.message and ("bogus" if spoil == "camera" else "no 3D point") in result.message
+    assert not result.joined.any() and result.focal_scale == 1.0 and result.radial == 0.01
+    np.testing.assert_array_equal(result.poses, start)
+
+
 def test_a_large_collection_matches_only_around_the_images_without_a_pose():
     from ace0_core.reconstruct import _extension_pairs
 
