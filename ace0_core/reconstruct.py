@@ -110,6 +110,9 @@ class _Run:
     """The factor the polish's tracks would move the loop's focal by, at a lower error (1: not refined)."""
     focal_kept: bool = True
     """The polish kept the loop's focal (it did not take the tracks' focal)."""
+    camera_from_colmap: bool = False
+    """The extension re-posed from COLMAP's own camera (`_extend_at_colmaps_camera`): its adjustment, the
+    camera free, posed more images than from the polish's camera, so its camera is the pass's evidence."""
     unconfirmed: np.ndarray | None = None
     """(N,) bool: posed images the extension found contradicted by their pairs' two-view geometry and
     could not pose anew (None: the extension did not run)."""
@@ -148,7 +151,7 @@ def run_reconstruction(
     corrected = _second_start(run, final)
     if corrected is not None:
         CONSOLE.print(
-            f"[yellow]second pass[/yellow]: the SIFT tracks would move the focal x{final.tracks_focal_scale:.2f}; "
+            f"[yellow]second pass[/yellow]: the SIFT tracks would move the focal x{final.focal_evidence():.2f}; "
             f"the loop starts again from {corrected.per_diagonal * _working_diagonal(run):.1f} px"
         )
         first = final
@@ -164,7 +167,15 @@ def run_reconstruction(
             if second is not None:
                 CONSOLE.print("second pass: its own tracks reject its focal too and it posed fewer; the first stands")
             run.collection, run.encoded = first.collection, first.encoded
-        for name in ("extra_points", "camera_adjusted", "radial", "tracks_focal_scale", "focal_kept", "unconfirmed"):
+        for name in (
+            "extra_points",
+            "camera_adjusted",
+            "radial",
+            "tracks_focal_scale",
+            "focal_kept",
+            "camera_from_colmap",
+            "unconfirmed",
+        ):
             setattr(run, name, getattr(final, name))
     return _export(run, final, start)
 
@@ -188,14 +199,20 @@ class _Pass:
     radial: float
     tracks_focal_scale: float
     focal_kept: bool
+    camera_from_colmap: bool
     unconfirmed: np.ndarray | None
     first_pass: dict | None = None
     """The first pass, where this is the second (`summary`)."""
     cloud: tuple[np.ndarray, np.ndarray] | None = None
     """Its point cloud, once `_cloud` computed it."""
 
+    def focal_evidence(self) -> float:
+        """The factor the pass's SIFT tracks would move the loop's focal by: the final camera's where the
+        extension re-posed from COLMAP's own camera (more images, the camera free), else the polish's."""
+        return self.focal_scale / self.head_focal_scale if self.camera_from_colmap else self.tracks_focal_scale
+
     def tracks_reject(self) -> bool:
-        return focal_rejected(self.tracks_focal_scale) is not None
+        return focal_rejected(self.focal_evidence()) is not None
 
     def summary(self) -> dict:
         k = self.collection.intrinsics(0).with_focal_scale(self.focal_scale)
@@ -211,7 +228,7 @@ class _Pass:
 def _pass(run: _Run, state: LoopState, buffers: TrainingBufferCache) -> _Pass:
     """Grow, refit, polish and extend from a seeded (or resumed) state."""
     run.extra_points, run.camera_adjusted, run.radial = None, False, run.given_radial
-    run.tracks_focal_scale, run.focal_kept, run.unconfirmed = 1.0, True, None
+    run.tracks_focal_scale, run.focal_kept, run.camera_from_colmap, run.unconfirmed = 1.0, True, False, None
     focal = FocalRefiner(state.focal_alpha)
     mapping, refine_focal, refine_in_mapping = _mapping_settings(run, state)
     _grow(run, state, buffers, focal, mapping, refine_in_mapping)
@@ -239,6 +256,7 @@ def _pass(run: _Run, state: LoopState, buffers: TrainingBufferCache) -> _Pass:
         run.radial,
         run.tracks_focal_scale,
         run.focal_kept,
+        run.camera_from_colmap,
         run.unconfirmed,
     )
 
@@ -256,13 +274,15 @@ def _second_start(run: _Run, done: _Pass) -> FocalStart | None:
     if state.focal_pass > 1 or run.init_frames or config.fixed_focal or config.focal is not None:
         return None
     limit = SECOND_PASS_CHANGE_UNSURE if state.focal_uncertain else SECOND_PASS_CHANGE
-    if max(done.tracks_focal_scale, 1 / done.tracks_focal_scale) <= limit:
+    move = done.focal_evidence()
+    if max(move, 1 / move) <= limit:
         return None
     if still_cameras(_loop_motion(done, _cloud(run, done)[0]), False) is not None:
         return None  # cameras without a baseline observe no focal: the check says what is wrong
     k = run.encoded.intrinsics(0)
-    focal = k.fx * done.head_focal_scale * done.tracks_focal_scale
-    return FocalStart(focal / _working_diagonal(run), f"the first pass's polish (x{done.tracks_focal_scale:.2f})")
+    focal = k.fx * done.head_focal_scale * move
+    stage = "extension" if done.camera_from_colmap else "polish"
+    return FocalStart(focal / _working_diagonal(run), f"the first pass's {stage} (x{move:.2f})")
 
 
 SECOND_PASS_CHANGE = FOCAL_REJECTED
@@ -702,7 +722,9 @@ def _extend(
     with ExtensionMatches(collection.paths, posed, camera, pairs, config, run.radial, collection.masks) as matches:
         extended = matches.grow(state.poses, refine_focal and not run.camera_adjusted, keep_posed=anchored)
         if refine_focal and run.camera_adjusted and not anchored and not (posed | extended.joined).all():
-            extended = _extend_at_colmaps_camera(run, state, matches, extended)
+            retried = _extend_at_colmaps_camera(run, state, matches, extended)
+            run.camera_from_colmap |= retried is not extended
+            extended = retried
     CONSOLE.print(extended.message)
     joined = extended.joined
     state.poses = extended.poses
@@ -892,8 +914,8 @@ def _check(run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, pa
     free = reliable & ~state.anchored
     motion = _loop_motion(final, points) if free.sum() >= 3 else None
     problem = still_cameras(motion, run.collection.masks is not None)
-    if problem is None and not state.anchored.any() and final.focal_kept:
-        problem = focal_rejected(final.tracks_focal_scale)
+    if problem is None and not state.anchored.any() and final.focal_kept and not final.camera_from_colmap:
+        problem = focal_rejected(final.tracks_focal_scale)  # the polish kept a focal its tracks reject
     if problem is not None:
         checks.append(problem)
         flagged.update({int(i): problem.split(";")[0] for i in np.flatnonzero(free)})

@@ -657,3 +657,41 @@ def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_fo
     fewer = result([1, 1, 1, 1, 1, 1])  # the shipped run already posed as many: it stands
     matches = FakeMatches(result([1, 1, 0, 1, 0, 0], focal_scale=0.776), everyone)
     assert reconstruct_module._extend_at_colmaps_camera(run, state, matches, fewer) is fewer
+
+
+def test_a_second_pass_follows_colmaps_camera_where_the_extension_reposed_from_it(monkeypatch):
+    from types import SimpleNamespace
+
+    # opensfm_lund from --seed 1: the polish's tracks on the loop's 19 images would move the EXIF focal
+    # x0.49 (a weakly observed focal: 0.181 against 0.200 px); the extension, from COLMAP's own camera
+    # (x0.76, near the reference), posed 27 of 29. The second pass restarted from x0.49 and ended with four
+    # wrong poses called reliable: the camera of the larger adjustment is the evidence.
+    monkeypatch.setattr(reconstruct_module, "_cloud", lambda run, done: (None, None))
+    monkeypatch.setattr(reconstruct_module, "_loop_motion", lambda done, points: None)
+    monkeypatch.setattr(reconstruct_module, "still_cameras", lambda motion, masked: None)
+    k = SimpleNamespace(fx=640.0, width=640, height=480)
+    run = SimpleNamespace(
+        init_frames=[],
+        config=SimpleNamespace(fixed_focal=False, focal=None),
+        encoded=SimpleNamespace(intrinsics=lambda i: k),
+    )
+
+    def done(final_scale, from_colmap, uncertain=False):
+        fields = dict(
+            state=SimpleNamespace(focal_pass=1, focal_uncertain=uncertain),
+            head_focal_scale=1.0,
+            tracks_focal_scale=0.49,
+            focal_scale=final_scale,
+            camera_from_colmap=from_colmap,
+        )
+        return reconstruct_module._Pass(
+            **{f.name: fields.get(f.name) for f in dataclasses.fields(reconstruct_module._Pass)}
+        )
+
+    lund = done(0.76, True)
+    assert lund.focal_evidence() == pytest.approx(0.76) and not lund.tracks_reject()
+    assert reconstruct_module._second_start(run, lund) is None  # x0.76 from EXIF: within FOCAL_REJECTED
+    unsure = reconstruct_module._second_start(run, done(0.76, True, uncertain=True))
+    assert unsure.per_diagonal * 800.0 == pytest.approx(0.76 * 640.0) and "extension" in unsure.source
+    polish_only = reconstruct_module._second_start(run, done(1.0, False))  # the extension kept the camera
+    assert polish_only.per_diagonal * 800.0 == pytest.approx(0.49 * 640.0) and "polish" in polish_only.source
