@@ -225,9 +225,9 @@ class ExtensionMatches:
                 grown.extract_colors_for_all_images(str(folder))
         if grown is None:
             return unchanged("extension skipped: the posed images triangulate no point from COLMAP's matches")
-        bogus = _bogus_camera(grown)
-        if bogus:
-            return unchanged(f"extension: COLMAP's model is not used, its adjustment {bogus}; ACE0's poses stay")
+        unusable = _why_unusable(grown)
+        if unusable:
+            return unchanged(f"extension: COLMAP's model is not used, its adjustment {unusable}; ACE0's poses stay")
         new, registered = _model_poses(grown, names)
         kept = np.flatnonzero(anchors & registered)
         if len(kept) < 2:
@@ -500,11 +500,11 @@ def _continue(
     return rec
 
 
-def _bogus_camera(grown: pycolmap.Reconstruction) -> str:
+def _why_unusable(grown: pycolmap.Reconstruction) -> str:
     """Why COLMAP's grown model cannot be used, or "": its adjustment kept no point, or its camera is one COLMAP's
-    own mapper calls bogus (focal beyond 0.1-10x the longer side, a distortion term above 1). Both happen where
-    the loop's few posed images are all the model holds: a global refinement of two views, focal and radial term
-    free, runs off (x5 focal, k +38 on a wide-baseline object scan), then drops every point."""
+    own mapper calls bogus (focal beyond 0.1-10x the longer side, a distortion term above 1). Both can happen
+    where the loop's few posed images are all the model holds: a global refinement of two views with the focal
+    and the radial term free can run off and then drop every point."""
     if grown.num_points3D() == 0:
         return "kept no 3D point"
     camera = next(iter(grown.cameras.values()))
