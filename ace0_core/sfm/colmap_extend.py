@@ -221,13 +221,13 @@ class ExtensionMatches:
                 if dropped.any():
                     recheck, anchors = int(dropped.sum()), anchors & ~dropped
                     grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
-            if grown is not None:
-                grown.extract_colors_for_all_images(str(folder))
         if grown is None:
             return unchanged("extension skipped: the posed images triangulate no point from COLMAP's matches")
         unusable = _why_unusable(grown)
         if unusable:
             return unchanged(f"extension: COLMAP's model is not used, its adjustment {unusable}; ACE0's poses stay")
+        with quiet_colmap():
+            grown.extract_colors_for_all_images(str(folder))  # read every image: only for a model that is used
         new, registered = _model_poses(grown, names)
         kept = np.flatnonzero(anchors & registered)
         if len(kept) < 2:
