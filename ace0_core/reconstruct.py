@@ -116,6 +116,9 @@ class _Run:
     unconfirmed: np.ndarray | None = None
     """(N,) bool: posed images the extension found contradicted by their pairs' two-view geometry and
     could not pose anew (None: the extension did not run)."""
+    from_scratch: bool = False
+    """The extension's COLMAP mapper posed the collection from its own initial pair (the loop posed too few
+    images to grow from): the head is mapped anew at its poses (`_head_at_poses`)."""
 
     def timed(self, stage: str, start: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - start
@@ -229,6 +232,7 @@ def _pass(run: _Run, state: LoopState, buffers: TrainingBufferCache) -> _Pass:
     """Grow, refit, polish and extend from a seeded (or resumed) state."""
     run.extra_points, run.camera_adjusted, run.radial = None, False, run.given_radial
     run.tracks_focal_scale, run.focal_kept, run.camera_from_colmap, run.unconfirmed = 1.0, True, False, None
+    run.from_scratch = False
     focal = FocalRefiner(state.focal_alpha)
     mapping, refine_focal, refine_in_mapping = _mapping_settings(run, state)
     _grow(run, state, buffers, focal, mapping, refine_in_mapping)
@@ -241,6 +245,13 @@ def _pass(run: _Run, state: LoopState, buffers: TrainingBufferCache) -> _Pass:
         focal_scale, reliable = _polish(run, state, head_focal_scale, refine_focal, reliable)
     if run.config.extend and not run.refine_only:
         focal_scale, reliable = _extension(run, state, focal_scale, refine_focal, reliable)
+    if run.from_scratch:
+        head, head_poses, head_focal_scale = (
+            _head_at_poses(run, state, buffers, focal_scale),
+            state.poses.copy(),
+            focal_scale,
+        )
+        cloud_images = np.flatnonzero(reliable)
     return _Pass(
         state,
         head,
@@ -259,6 +270,25 @@ def _pass(run: _Run, state: LoopState, buffers: TrainingBufferCache) -> _Pass:
         run.camera_from_colmap,
         run.unconfirmed,
     )
+
+
+def _head_at_poses(run: _Run, state: LoopState, buffers: TrainingBufferCache, focal_scale: float):
+    """A new head mapped at the registered images' poses and the focal scale `focal_scale`, where COLMAP's
+    mapper posed the collection from scratch: the point cloud and the relocalizer then agree with the poses."""
+    start, seed, mapped = time.perf_counter(), run.config.seed + 2000, np.flatnonzero(state.registered)
+    poses = state.poses[mapped]
+    result = train_scene_model(
+        buffers.build(list(mapped)),
+        poses,
+        np.stack([run.encoded.intrinsics(int(i)).with_focal_scale(focal_scale).vector for i in mapped]),
+        replace(run.engine.mapping, refine_focal=False, refine_poses=False, seed=seed),
+        head=seeded_head(run.engine.head, seed, poses[:, :3, 3].mean(0)),
+        prior_depth=mapping_prior_depth(poses),  # COLMAP's frame can have another scale than the seed's
+        device=run.config.device,
+        description=f"mapping {len(mapped)} images at COLMAP's poses",
+    )
+    run.timed("refit", start)
+    return result.head.round_to_fp16()
 
 
 def _working_diagonal(run: _Run) -> float:
@@ -721,14 +751,19 @@ def _extend(
     CONSOLE.print(f"extension: {int((~posed).sum())} images without a pose; COLMAP's SIFT and matching")
     with ExtensionMatches(collection.paths, posed, camera, pairs, config, run.radial, collection.masks) as matches:
         extended = matches.grow(state.poses, refine_focal and not run.camera_adjusted, keep_posed=anchored)
-        if refine_focal and run.camera_adjusted and not anchored and not (posed | extended.joined).all():
+        retry = not anchored and not extended.from_scratch and not (posed | extended.joined).all()
+        if refine_focal and run.camera_adjusted and retry:
             retried = _extend_at_colmaps_camera(run, state, matches, extended)
             run.camera_from_colmap |= retried is not extended
             extended = retried
     CONSOLE.print(extended.message)
     joined = extended.joined
     state.poses = extended.poses
+    if extended.own_frame:  # the posed images outside COLMAP's model have no pose in its frame
+        state.registered &= extended.registered
+        reliable = reliable & extended.registered
     state.registered |= joined
+    run.from_scratch |= extended.from_scratch
     state.joined_round[joined] = state.round + 3
     kept = int((extended.registered & ~joined & ~extended.reposed).sum())
     state.stats.append(

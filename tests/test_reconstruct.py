@@ -520,6 +520,41 @@ def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene,
         run_reconstruction(folder / "images", tmp_path / "without", dataclasses.replace(QUICK, extend=False))
 
 
+@pytest.mark.slow
+def test_where_the_loops_pair_grows_into_nothing_colmaps_mapper_poses_all_and_the_head_follows(
+    synthetic_scene, tmp_path, monkeypatch
+):
+    """The wide orbit again, but COLMAP's loop joins nothing to the loop's two-view seed (every third view
+    of britishmuseum_mold_cape: 2 of 40 posed): COLMAP's own mapper poses the collection, and the head is
+    mapped anew at those poses, so that the scene model relocalizes the images where they were written."""
+    from ace0_core.io.images import load_image_collection, with_cameras
+    from ace0_core.scr.relocalizer import SceneModel, relocalize
+    from ace0_core.sfm import colmap_extend
+
+    scene, folder = synthetic_scene(
+        12, 320, 240, name="wide_orbit", trajectory="orbit", seed=1, arc_deg=360, shuffle=True
+    )
+    monkeypatch.setattr(colmap_extend, "_continue", lambda *args, **kwargs: None)
+    rec = run_reconstruction(folder / "images", tmp_path / "out", QUICK)
+    assert rec.registered.all() and rec.reliable.all()
+    metrics = evaluate_poses(dict(zip(rec.names, rec.poses)), dict(zip(scene.names, scene.c2w)))
+    assert metrics.share_5deg_5pct >= 0.9 and metrics.median_rotation_deg < 1.0, metrics.summary()
+    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
+    assert stats["stage_posed"]["extension"] == 10
+    model = SceneModel.load(tmp_path / "out")
+    collection = load_image_collection(folder / "images", short_side=model.short_side)
+    found = relocalize(model, with_cameras(collection, dict(zip(rec.names, rec.intrinsics))))
+    index = {name: i for i, name in enumerate(rec.names)}
+    ours = np.flatnonzero(found.registered)
+    # A head of the seed pair alone registers none of the other views (its seed trial: 0%); this one,
+    # on this host, 9 of 12 at a median 2.2 deg from the written poses.
+    assert len(ours) >= 7
+    apart = evaluate_poses(
+        {collection.names[i]: found.poses[i] for i in ours}, {n: rec.poses[index[n]] for n in collection.names}
+    )
+    assert apart.median_rotation_deg < 4.0, apart.summary()
+
+
 @pytest.mark.xdist_group("reconstruction")
 @pytest.mark.slow
 def test_resume_with_other_images_is_refused_in_one_line(scene, reconstruction, tmp_path):

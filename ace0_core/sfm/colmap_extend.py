@@ -38,11 +38,18 @@ import numpy as np
 import pycolmap
 
 from ace0_core.common.console import CONSOLE
-from ace0_core.common.geometry import Intrinsics, fit_similarity, invert_pose
+from ace0_core.common.geometry import Intrinsics, Similarity, fit_similarity, invert_pose, rotation_angle_deg
 from ace0_core.sfm.viewgraph import groups_taken
 
 SEED = 0
 """COLMAP's random seed (its RANSACs); its threads can still make a rerun differ slightly."""
+
+
+FROM_SCRATCH_BELOW = 0.25
+"""Where fewer than this share of the images are posed and COLMAP's loop joins none to them, COLMAP's own
+mapper runs from the initial pair it chooses (`_map_from_scratch`); its model is taken where it holds two
+of the posed images and poses more. Above it, the posed images are taken to be right and the others
+out of reach: no shared scene's extension meets the rule (docs/method.md, the extension)."""
 
 
 @dataclass(frozen=True)
@@ -97,6 +104,11 @@ class ExtendResult:
     unconfirmed: np.ndarray | None = None
     """(N,) bool, posed images whose pairs' two-view geometry disagreed with their pose (or none could
     be checked): outside the agreeing groups; None: all confirmed."""
+    from_scratch: bool = False
+    """COLMAP's mapper posed the images from its own initial pair (`FROM_SCRATCH_BELOW`), the posed ones anew."""
+    own_frame: bool = False
+    """... in its own frame, where its model contradicted the posed images' poses: the posed images outside
+    its model (not in `registered`) have no pose in that frame."""
 
     def __post_init__(self):
         if self.unconfirmed is None:
@@ -151,6 +163,7 @@ class ExtensionMatches:
         self.database: Path | None = None
         self.names: list[str] = []
         self._features_from: Path | None = None  # a database with every used image's SIFT (`reverified`)
+        self._scratch: dict[bool, pycolmap.Reconstruction | None] = {}  # `_map_from_scratch`'s, by refine_focal
 
     def __enter__(self) -> ExtensionMatches:
         self._tmp = tempfile.TemporaryDirectory(prefix="ace0-extend-")
@@ -221,6 +234,18 @@ class ExtensionMatches:
                 if dropped.any():
                     recheck, anchors = int(dropped.sum()), anchors & ~dropped
                     grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
+            scratch = None
+            grew = grown is not None and not _why_unusable(grown) and (_model_poses(grown, names)[1] & ~posed).any()
+            if not keep_posed and not grew and posed.sum() < FROM_SCRATCH_BELOW * n:
+                # Nothing joined the few posed images (views far apart): COLMAP's own mapper, from the
+                # initial pair it chooses, may still pose the collection.
+                if refine_focal not in self._scratch:
+                    self._scratch[refine_focal] = _map_from_scratch(
+                        database, folder, names, config, refine_focal, matched, int(posed.sum())
+                    )
+                scratch = self._scratch[refine_focal]
+                if scratch is not None:
+                    grown, anchors = scratch, matched
         if grown is None:
             return unchanged("extension skipped: the posed images triangulate no point from COLMAP's matches")
         unusable = _why_unusable(grown)
@@ -230,23 +255,38 @@ class ExtensionMatches:
             grown.extract_colors_for_all_images(str(folder))  # read every image: only for a model that is used
         new, registered = _model_poses(grown, names)
         kept = np.flatnonzero(anchors & registered)
-        if len(kept) < 2:
+        sim = fit_similarity(new[kept], c2w[kept]) if len(kept) >= 2 else None
+        own_frame = scratch is not None and not _frame_holds(sim, new[kept], c2w[kept], config)
+        if own_frame:
+            # The posed images contradict COLMAP's model, or it holds too few of them: its own frame.
+            sim = Similarity(1.0, np.eye(3), np.zeros(3))
+        elif len(kept) < 2:
             return unchanged(f"extension: COLMAP's model kept {len(kept)} of the posed images, too few to map it back")
-        sim = fit_similarity(new[kept], c2w[kept])
-        if sim is None:
+        elif sim is None:
             return unchanged("extension: the grown model's cameras collapsed")
         poses = c2w.copy()
         poses[registered] = sim.apply_to_poses(new[registered])
         joined = registered & ~posed
-        unconfirmed = matched & ~anchors
+        # From scratch, every posed image COLMAP's model holds is posed anew, the others are not confirmed.
+        unconfirmed = matched if scratch is not None else matched & ~anchors
         reposed = registered & unconfirmed  # a posed image COLMAP did not match is not in its model
         grown_camera = next(iter(grown.cameras.values()))
         factor = float(grown_camera.params[0] / self.camera.fx)
         radial = float(grown_camera.params[grown_camera.extra_params_idxs()[0]])  # k (SIMPLE_RADIAL) or k1 (OPENCV)
+        loop = "incremental loop" if scratch is None else "incremental mapper from its own initial pair"
+        if scratch is None:
+            held = f"{len(kept)} of the {int(matched.sum())} posed images it matched kept"
+        elif own_frame:
+            held = (
+                f"{len(kept)} of the {int(matched.sum())} posed images in its model, which contradicts their poses: "
+                "its own frame, the posed images outside it without a pose"
+            )
+        else:
+            held = f"{len(kept)} of the {int(matched.sum())} posed images posed anew, mapping it into their frame"
         message = (
-            f"extension (COLMAP's features, matching and incremental loop): {int(joined.sum())} of "
-            f"{int((~posed).sum())} images without a pose joined; {len(kept)} of the {int(matched.sum())} posed "
-            f"images it matched kept, {grown.num_points3D()} points, focal x{factor:.4f}, radial distortion k {radial:+.4f}"
+            f"extension (COLMAP's features, matching and {loop}): {int(joined.sum())} of "
+            f"{int((~posed).sum())} images without a pose joined; {held}, "
+            f"{grown.num_points3D()} points, focal x{factor:.4f}, radial distortion k {radial:+.4f}"
             + (
                 f"; {int(unconfirmed.sum())} of them not confirmed by the two-view geometry of their pairs "
                 "(a pair disagreed, or none could be checked), "
@@ -263,7 +303,29 @@ class ExtensionMatches:
         points = grown.points3D.values()
         xyz = sim.apply_to_points(np.array([p.xyz for p in points]).reshape(-1, 3))
         rgb = np.array([p.color for p in points], dtype=np.uint8).reshape(-1, 3)
-        return ExtendResult(poses, registered, joined, reposed, factor, radial, xyz, rgb, message, unconfirmed)
+        return ExtendResult(
+            poses,
+            registered,
+            joined,
+            reposed,
+            factor,
+            radial,
+            xyz,
+            rgb,
+            message,
+            unconfirmed,
+            scratch is not None,
+            own_frame,
+        )
+
+
+def _frame_holds(sim: Similarity | None, colmaps: np.ndarray, given: np.ndarray, config: ExtendConfig) -> bool:
+    """Whether the similarity `sim` maps COLMAP's poses (K, 4, 4) of posed images onto their `given` poses: every
+    camera within `check_max_deg` of its given rotation (K >= 2)."""
+    if sim is None or len(given) < 2:
+        return False
+    mapped = sim.apply_to_poses(colmaps)
+    return bool((rotation_angle_deg(mapped[:, :3, :3], given[:, :3, :3]) <= config.check_max_deg).all())
 
 
 def _model_poses(rec, names) -> tuple[np.ndarray, np.ndarray]:
@@ -498,6 +560,33 @@ def _continue(
         )
     mapper.end_reconstruction(False)
     return rec
+
+
+def _map_from_scratch(
+    database: Path, folder: Path, names, config: ExtendConfig, refine_focal: bool, matched: np.ndarray, posed: int
+) -> pycolmap.Reconstruction | None:
+    """COLMAP's own incremental mapper on the database's matches, from the initial pair it chooses: its model
+    that poses the most images, where that poses more than the `posed` count and is usable (`_why_unusable`),
+    else None. Among models of one size, the one holding the most `matched` posed images (which can map it into
+    ACE0's frame)."""
+    index = {name: i for i, name in enumerate(names)}
+    db = pycolmap.Database.open(database)
+    try:
+        radial = db.read_all_cameras()[0].model_name == "SIMPLE_RADIAL"
+    finally:
+        db.close()
+    options = _options(config, refine_focal, refine_focal and radial, False)
+    output = database.parent / "scratch"
+    output.mkdir(exist_ok=True)
+    with CONSOLE.status("extension: COLMAP's incremental mapper from its own initial pair"):
+        models = pycolmap.incremental_mapping(database, folder, output, options)
+
+    def size(model) -> tuple[int, int]:
+        held = sum(bool(matched[index[image.name]]) for image in model.images.values() if image.has_pose)
+        return model.num_reg_images(), held
+
+    usable = [model for model in models.values() if model.num_reg_images() > posed and not _why_unusable(model)]
+    return max(usable, key=size, default=None)
 
 
 def _why_unusable(grown: pycolmap.Reconstruction) -> str:

@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 import pytest
+from scipy.spatial.transform import Rotation
 
 from ace0_core.common.evaluation import evaluate_poses
 from ace0_core.common.geometry import camera_centers
@@ -150,10 +151,60 @@ def test_a_model_whose_adjustment_ran_off_is_not_used(orbit, monkeypatch, spoil)
         return rec
 
     monkeypatch.setattr(colmap_extend, "_continue", spoiled)
+    monkeypatch.setattr(colmap_extend, "FROM_SCRATCH_BELOW", 0.0)  # no mapping from scratch either (below)
     result = extend_reconstruction(paths, start, posed, scene.intrinsics, radial=0.01)
     assert "not used" in result.message and ("bogus" if spoil == "camera" else "no 3D point") in result.message
     assert not result.joined.any() and result.focal_scale == 1.0 and result.radial == 0.01
     np.testing.assert_array_equal(result.poses, start)
+
+
+def test_where_nothing_joins_the_few_posed_images_colmaps_own_mapper_poses_the_collection(orbit, monkeypatch):
+    # Every third view of britishmuseum_mold_cape (views about 40 deg apart): the loop posed 2 of 40 and
+    # COLMAP's loop joined none to them, where pycolmap from its own initial pair posed 23.
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 2)
+    start = np.where(posed[:, None, None], scene.c2w, np.eye(4))
+    paths = [folder / "images" / name for name in scene.names]
+    monkeypatch.setattr(colmap_extend, "_continue", lambda *args, **kwargs: None)  # nothing grows from the pair
+    result = extend_reconstruction(paths, start, posed, scene.intrinsics)
+    assert "its own initial pair" in result.message and result.registered.all(), result.message
+    assert result.from_scratch and not result.own_frame
+    assert result.joined.sum() == (~posed).sum() and result.reposed[posed].all() and not result.reposed[~posed].any()
+    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
+    assert metrics.median_rotation_deg < 0.5 and metrics.share_5deg_5pct == 1.0, metrics.summary()
+    # Mapped into the frame of the posed pair, which COLMAP's model holds.
+    baseline = np.linalg.norm(np.diff(camera_centers(scene.c2w[posed]), axis=0))
+    error = np.linalg.norm(camera_centers(result.poses) - camera_centers(scene.c2w), axis=1)
+    assert np.median(error) < 0.1 * baseline
+    assert len(result.points) > 300 and 0.97 < result.focal_scale < 1.03
+
+
+def test_a_model_from_scratch_that_contradicts_the_posed_images_keeps_its_own_frame(orbit, monkeypatch):
+    # On that subset ACE0's seed pair was 30 deg off in relative rotation (a weak pair, 107 inliers):
+    # COLMAP's model of it cannot be mapped into the pair's frame.
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 2)
+    start = np.where(posed[:, None, None], scene.c2w, np.eye(4))
+    turned = np.flatnonzero(posed)[1]
+    start[turned, :3, :3] = start[turned, :3, :3] @ Rotation.from_euler("y", 30, degrees=True).as_matrix()
+    paths = [folder / "images" / name for name in scene.names]
+    monkeypatch.setattr(colmap_extend, "_continue", lambda *args, **kwargs: None)
+    result = extend_reconstruction(paths, start, posed, scene.intrinsics)
+    assert result.from_scratch and result.own_frame and "its own frame" in result.message, result.message
+    assert result.registered.all() and result.reposed[posed].all()
+    metrics = evaluate_poses(dict(zip(scene.names, result.poses)), dict(zip(scene.names, scene.c2w)))
+    assert metrics.median_rotation_deg < 0.5 and metrics.share_5deg_5pct == 1.0, metrics.summary()
+
+
+def test_no_mapping_from_scratch_where_a_quarter_of_the_images_are_posed(orbit, monkeypatch):
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 3)  # 3 of 12
+    paths = [folder / "images" / name for name in scene.names]
+    monkeypatch.setattr(colmap_extend, "_continue", lambda *args, **kwargs: None)
+    calls = _counted(monkeypatch, "_map_from_scratch")
+    result = extend_reconstruction(paths, scene.c2w, posed, scene.intrinsics)
+    assert not calls and not result.joined.any() and "no point" in result.message
+    np.testing.assert_array_equal(result.poses, scene.c2w)
 
 
 def test_a_large_collection_matches_only_around_the_images_without_a_pose():
