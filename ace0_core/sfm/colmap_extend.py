@@ -291,7 +291,7 @@ class ExtensionMatches:
                 f"; {int(unconfirmed.sum())} of them not confirmed by the two-view geometry of their pairs "
                 "(a pair disagreed, or none could be checked), "
                 f"{int(reposed.sum())} of those posed anew"
-                if unconfirmed.any()
+                if unconfirmed.any() and scratch is None
                 else ""
             )
             + (
