@@ -55,7 +55,7 @@ from ace0_core.scr.mapping import MappingConfig, MappingResult, scaled_schedule,
 from ace0_core.scr.point_cloud import scene_point_cloud
 from ace0_core.scr.refiners import FocalRefiner
 from ace0_core.scr.registration import RegistrationResult, register_images
-from ace0_core.scr.relocalizer import SceneModel, mapping_prior_depth
+from ace0_core.scr.relocalizer import SceneModel, map_at_poses, mapping_prior_depth
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
 from ace0_core.sfm.calibration import FocalStart, choose_start, self_calibrate
 from ace0_core.sfm.colmap_extend import ExtendConfig, ExtensionMatches
@@ -275,17 +275,15 @@ def _pass(run: _Run, state: LoopState, buffers: TrainingBufferCache) -> _Pass:
 def _head_at_poses(run: _Run, state: LoopState, buffers: TrainingBufferCache, focal_scale: float):
     """A new head mapped at the registered images' poses and the focal scale `focal_scale`, where COLMAP's
     mapper posed the collection from scratch: the point cloud and the relocalizer then agree with the poses."""
-    start, seed, mapped = time.perf_counter(), run.config.seed + 2000, np.flatnonzero(state.registered)
-    poses = state.poses[mapped]
-    result = train_scene_model(
+    start, mapped = time.perf_counter(), np.flatnonzero(state.registered)
+    result = map_at_poses(
         buffers.build(list(mapped)),
-        poses,
+        state.poses[mapped],
         np.stack([run.encoded.intrinsics(int(i)).with_focal_scale(focal_scale).vector for i in mapped]),
-        replace(run.engine.mapping, refine_focal=False, refine_poses=False, seed=seed),
-        head=seeded_head(run.engine.head, seed, poses[:, :3, 3].mean(0)),
-        prior_depth=mapping_prior_depth(poses),  # COLMAP's frame can have another scale than the seed's
-        device=run.config.device,
-        description=f"mapping {len(mapped)} images at COLMAP's poses",
+        run.engine,
+        run.config.seed + 2000,
+        run.config.device,
+        f"mapping {len(mapped)} images at COLMAP's poses",
     )
     run.timed("refit", start)
     return result.head.round_to_fp16()
@@ -775,6 +773,7 @@ def _extend(
             time.perf_counter() - start,
             focal_scale * extended.focal_scale,
             extended.radial,
+            "continued" if not extended.from_scratch else "from scratch" + (", its own frame" * extended.own_frame),
         )
     )
     run.radial = extended.radial

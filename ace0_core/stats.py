@@ -98,6 +98,9 @@ class ExtendStats:
     focal_scale: float
     radial: float = 0.0
     """Radial distortion term k after COLMAP's adjustment."""
+    model: Literal["continued", "from scratch", "from scratch, its own frame"] = "continued"
+    """COLMAP's loop continued ACE0's model, or its mapper posed the collection from its own initial pair
+    (in the posed images' frame, or in its own where its model contradicted them)."""
     round: Literal["extend"] = "extend"
 
 

@@ -541,6 +541,7 @@ def test_where_the_loops_pair_grows_into_nothing_colmaps_mapper_poses_all_and_th
     assert metrics.share_5deg_5pct >= 0.9 and metrics.median_rotation_deg < 1.0, metrics.summary()
     stats = json.loads((tmp_path / "out" / "stats.json").read_text())
     assert stats["stage_posed"]["extension"] == 10
+    assert [r["model"] for r in stats["rounds"] if r["round"] == "extend"][0].startswith("from scratch")
     model = SceneModel.load(tmp_path / "out")
     collection = load_image_collection(folder / "images", short_side=model.short_side)
     found = relocalize(model, with_cameras(collection, dict(zip(rec.names, rec.intrinsics))))

@@ -72,6 +72,24 @@ def mapping_prior_depth(poses: np.ndarray) -> float:
     return 2.0 * spread if spread > 0 else 1.0
 
 
+def map_at_poses(
+    buffer, c2w: np.ndarray, intrinsics: np.ndarray, preset: ScrConfig, seed: int, device="cpu", description="mapping"
+) -> MappingResult:
+    """A new head trained on `buffer` at the given poses (M, 4, 4) and intrinsics (M, 4), neither refined."""
+    head = seeded_head(preset.head, seed, c2w[:, :3, 3].mean(0))
+    config = replace(preset.mapping, refine_poses=False, refine_focal=False, seed=seed)
+    return train_scene_model(
+        buffer,
+        c2w,
+        intrinsics,
+        config,
+        head=head,
+        prior_depth=mapping_prior_depth(c2w),
+        device=device,
+        description=description,
+    )
+
+
 def map_scene(
     collection: ImageCollection,
     poses: Mapping[str, np.ndarray],
@@ -94,11 +112,7 @@ def map_scene(
     buffer = build_training_buffer(images, indices, preset.buffer, seed)
     c2w = np.stack([poses[n] for n in collection.names])
     intrinsics = np.stack([images.intrinsics(i).vector for i in indices])
-    head = seeded_head(preset.head, seed, c2w[:, :3, 3].mean(0))
-    config = replace(preset.mapping, refine_poses=False, refine_focal=False, seed=seed)
-    result = train_scene_model(
-        buffer, c2w, intrinsics, config, head=head, prior_depth=mapping_prior_depth(c2w), device=device
-    )
+    result = map_at_poses(buffer, c2w, intrinsics, preset, seed, device)
     result.head.round_to_fp16()
     k = images.intrinsics(0)
     model = SceneModel(result.head, images.encoder.name, collection.short_side, k.fy / k.height, preset.registration)

@@ -47,9 +47,10 @@ SEED = 0
 
 FROM_SCRATCH_BELOW = 0.25
 """Where fewer than this share of the images are posed and COLMAP's loop joins none to them, COLMAP's own
-mapper runs from the initial pair it chooses (`_map_from_scratch`); its model is taken where it holds two
-of the posed images and poses more. Above it, the posed images are taken to be right and the others
-out of reach: no shared scene's extension meets the rule (docs/method.md, the extension)."""
+mapper runs from the initial pair it chooses (`_map_from_scratch`); its largest usable model is taken where
+it poses more images, in the posed images' frame where it agrees with them, else in its own. Above it, the
+posed images are taken to be right and the others out of reach: no shared scene's extension meets the
+rule (docs/method.md, the extension)."""
 
 
 @dataclass(frozen=True)
