@@ -58,7 +58,7 @@ from ace0_core.scr.registration import RegistrationResult, register_images
 from ace0_core.scr.relocalizer import SceneModel, map_at_poses, mapping_prior_depth
 from ace0_core.seed import DEPTH_PRIORS, DepthPrior, TwoViewPrior
 from ace0_core.sfm.calibration import FocalStart, choose_start, self_calibrate
-from ace0_core.sfm.colmap_extend import ExtendConfig, ExtensionMatches
+from ace0_core.sfm.colmap_extend import EVERY_PAIR_UP_TO, ExtendConfig, ExtensionMatches
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from ace0_core.sfm.polish import PolishConfig, polish_poses
 from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph, contradicted_poses
@@ -796,12 +796,6 @@ would move the focal by more than this factor, the extension runs again from tha
 (`_extend_at_colmaps_camera`)."""
 
 
-RETRY_EVERY_PAIR_UP_TO = 2000
-"""That second extension matches every image pair up to this many pairs (64 images), else each image
-with its 40 most similar: the pairs the first one leaves out are the ones that link the images it
-could not reach (docs/method.md, the extension)."""
-
-
 def _extend_at_colmaps_camera(run: _Run, state: LoopState, matches: ExtensionMatches, shipped):
     """The extension again where the polish's camera may be what stops COLMAP's loop (its few tracks can
     hold a focal that COLMAP's many matches reject): COLMAP's loop on the shipped extension's `matches`
@@ -816,7 +810,7 @@ def _extend_at_colmaps_camera(run: _Run, state: LoopState, matches: ExtensionMat
         f"extension: {int((~(given | shipped.joined)).sum())} images left without a pose, and COLMAP's "
         f"adjustment would move the focal x{probe.focal_scale:.3f}: again from that camera"
     )
-    pairs = None if n * (n - 1) // 2 <= RETRY_EVERY_PAIR_UP_TO else _extension_pairs(run.encoded, np.zeros(n, bool), 40)
+    pairs = None if n * (n - 1) // 2 <= EVERY_PAIR_UP_TO else _extension_pairs(run.encoded, np.zeros(n, bool), 40)
     camera = matches.camera.with_focal_scale(probe.focal_scale)
     with matches.reverified(camera, probe.radial, probe.registered, pairs) as more:
         again = more.grow(probe.poses, True)

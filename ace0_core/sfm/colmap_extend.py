@@ -53,6 +53,13 @@ posed images are taken to be right and the others out of reach: no shared scene'
 rule (docs/method.md, the extension)."""
 
 
+EVERY_PAIR_UP_TO = 2000
+"""COLMAP's mapper from scratch, and the extension's run from COLMAP's camera, match every image pair up to this
+many pairs (64 images): the pairs the first growth leaves out are the ones that link the images it could not
+reach. Above it, the mapper keeps the pairs it is given and that run takes each image's 40 most similar
+(docs/method.md, the extension)."""
+
+
 @dataclass(frozen=True)
 class ExtendConfig:
     """COLMAP's features, matching and incremental loop, continuing ACE0's reconstruction."""
@@ -202,6 +209,18 @@ class ExtensionMatches:
             self.database = database
         return self.database, folder, self.names
 
+    def _match_every_pair(self, database: Path, names: list[str]) -> None:
+        """Match the pairs of the used images that `pairs` left out, up to `EVERY_PAIR_UP_TO` pairs in all: COLMAP's
+        own mapper chooses its initial pair and grows over every pair it has."""
+        used = np.flatnonzero(self.used)
+        if self.pairs is None or len(used) * (len(used) - 1) // 2 > EVERY_PAIR_UP_TO:
+            return
+        given = {(int(a), int(b)) for a, b in self.pairs}
+        missing = [(int(a), int(b)) for i, a in enumerate(used) for b in used[i + 1 :] if (a, b) not in given]
+        if missing:
+            _match(database, names, missing)
+            self.pairs = sorted(given | set(missing))
+
     def grow(self, c2w: np.ndarray, refine_focal: bool = True, keep_posed: bool = False) -> ExtendResult:
         """COLMAP's loop from the posed images at `c2w` (N, 4, 4): `extend_reconstruction`'s result."""
         c2w, posed, config, n = np.asarray(c2w, dtype=np.float64), self.posed, self.config, len(self.posed)
@@ -241,6 +260,7 @@ class ExtensionMatches:
                 # Nothing joined the few posed images (views far apart): COLMAP's own mapper, from the
                 # initial pair it chooses, may still pose the collection.
                 if refine_focal not in self._scratch:
+                    self._match_every_pair(database, names)
                     self._scratch[refine_focal] = _map_from_scratch(
                         database, folder, names, config, refine_focal, matched, int(posed.sum())
                     )

@@ -179,6 +179,24 @@ def test_where_nothing_joins_the_few_posed_images_colmaps_own_mapper_poses_the_c
     assert len(result.points) > 300 and 0.97 < result.focal_scale < 1.03
 
 
+def test_colmaps_mapper_from_scratch_matches_every_pair_the_extension_left_out(orbit, monkeypatch):
+    scene, folder = orbit
+    posed = _neighbours_on_the_path(scene, 2)
+    start = np.where(posed[:, None, None], scene.c2w, np.eye(4))
+    paths = [folder / "images" / name for name in scene.names]
+    order = np.argsort(scene.trajectory_index)
+    chain = sorted((int(min(a, b)), int(max(a, b))) for a, b in zip(order[:-1], order[1:]))  # neighbours only
+    monkeypatch.setattr(colmap_extend, "_continue", lambda *args, **kwargs: None)
+    matched = []
+    match = colmap_extend._match
+    monkeypatch.setattr(
+        colmap_extend, "_match", lambda db, names, pairs: matched.append(pairs) or match(db, names, pairs)
+    )
+    result = extend_reconstruction(paths, start, posed, scene.intrinsics, pairs=chain)
+    assert len(matched) == 2 and matched[0] == chain and len(chain) + len(matched[1]) == 12 * 11 // 2
+    assert not set(chain) & set(matched[1]) and result.from_scratch and result.registered.all(), result.message
+
+
 def test_a_model_from_scratch_that_contradicts_the_posed_images_keeps_its_own_frame(orbit, monkeypatch):
     # On that subset ACE0's seed pair was 30 deg off in relative rotation (a weak pair, 107 inliers):
     # COLMAP's model of it cannot be mapped into the pair's frame.
