@@ -171,7 +171,6 @@ class ExtensionMatches:
         self.database: Path | None = None
         self.names: list[str] = []
         self._features_from: Path | None = None  # a database with every used image's SIFT (`reverified`)
-        self._scratch: dict[bool, pycolmap.Reconstruction | None] = {}  # `_map_from_scratch`'s, by refine_focal
 
     def __enter__(self) -> ExtensionMatches:
         self._tmp = tempfile.TemporaryDirectory(prefix="ace0-extend-")
@@ -254,22 +253,17 @@ class ExtensionMatches:
                 if dropped.any():
                     recheck, anchors = int(dropped.sum()), anchors & ~dropped
                     grown = _continue(database, names, c2w, anchors, config, refine_focal, keep_posed)
-            scratch = None
-            grew = grown is not None and not _why_unusable(grown) and (_model_poses(grown, names)[1] & ~posed).any()
+            scratch, unusable = None, "" if grown is None else _why_unusable(grown)
+            grew = grown is not None and not unusable and (_model_poses(grown, names)[1] & ~posed).any()
             if not keep_posed and not grew and posed.sum() < FROM_SCRATCH_BELOW * n:
                 # Nothing joined the few posed images (views far apart): COLMAP's own mapper, from the
-                # initial pair it chooses, may still pose the collection.
-                if refine_focal not in self._scratch:
-                    self._match_every_pair(database, names)
-                    self._scratch[refine_focal] = _map_from_scratch(
-                        database, folder, names, config, refine_focal, matched, int(posed.sum())
-                    )
-                scratch = self._scratch[refine_focal]
+                # initial pair it chooses, may still pose the collection (a usable model, or None).
+                self._match_every_pair(database, names)
+                scratch = _map_from_scratch(database, folder, names, config, refine_focal, matched, int(posed.sum()))
                 if scratch is not None:
-                    grown, anchors = scratch, matched
+                    grown, anchors, unusable = scratch, matched, ""
         if grown is None:
             return unchanged("extension skipped: the posed images triangulate no point from COLMAP's matches")
-        unusable = _why_unusable(grown)
         if unusable:
             return unchanged(f"extension: COLMAP's model is not used, its adjustment {unusable}; ACE0's poses stay")
         with quiet_colmap():
