@@ -179,10 +179,10 @@ def results_markdown(results: dict) -> str:
     lines = ["# ACE0 benchmark", "", f"Methods: {', '.join(methods)}. View synthesis: {settings['nerf']}.", ""]
     if machine := settings.get("machine"):
         lines += [
-            f"Run {settings.get('started', '')} at commit {machine['commit']} on {machine['hardware']} "
-            f"({machine['device']}, {machine['threads']} threads, torch {machine['torch']}"
+            f"Run {settings.get('started', '')} at commit {machine['commit']} on {machine['hardware']}; "
+            f"{machine['device']}, {machine['threads']} threads, torch {machine['torch']}"
             + (f", CPU kernels {machine['cpu_kernels']}" if machine.get("cpu_kernels") else "")
-            + ").",
+            + ".",
             "",
         ]
         if runs := _run_commits(results, machine["commit"]):

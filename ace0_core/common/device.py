@@ -24,21 +24,35 @@ def check_device(device: str) -> str:
 
 
 def device_name(device: str | torch.device) -> str:
-    """A name for the hardware behind `device`: the GPU's name, else the CPU model."""
+    """A name for the hardware behind `device`: the GPU's name, else the CPU model with its family and
+    model numbers where /proc/cpuinfo has them: one model name covers several generations ("AMD EPYC"
+    is Zen 3 as family 25 model 1, Zen 4 as family 25 model 17, Zen 5 as family 26), whose speeds differ."""
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    return _cpuinfo("model name") or platform.processor() or platform.machine()
+    return cpu_name(_cpuinfo_text())
 
 
-def _cpuinfo(key: str) -> str | None:
-    """The value of the first `key` line of /proc/cpuinfo, or None (no such line, or not Linux)."""
+def cpu_name(cpuinfo: str) -> str:
+    """The CPU's model name, with "(family F, model M)" where `cpuinfo` (/proc/cpuinfo's text) gives them."""
+    name = _cpuinfo(cpuinfo, "model name") or platform.processor() or platform.machine()
+    family, model = _cpuinfo(cpuinfo, "cpu family"), _cpuinfo(cpuinfo, "model")
+    return f"{name} (family {family}, model {model})" if family and model else name
+
+
+def _cpuinfo_text() -> str:
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(key):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:  # not Linux
+        return ""
+
+
+def _cpuinfo(text: str, key: str) -> str | None:
+    """The value of the first line of /proc/cpuinfo's `text` whose key is `key`, or None."""
+    for line in text.splitlines():
+        name, sep, value = line.partition(":")
+        if sep and name.strip() == key:
+            return value.strip()
     return None
 
 
@@ -50,7 +64,7 @@ def cpu_kernels() -> str:
     or emulated, which the model name alone does not tell.
     """
     parts = [torch.backends.cpu.get_cpu_capability()]
-    parts += sorted(set((_cpuinfo("flags") or "").split()) & {"amx_bf16", "avx512_bf16"})
+    parts += sorted(set((_cpuinfo(_cpuinfo_text(), "flags") or "").split()) & {"amx_bf16", "avx512_bf16"})
     if os.environ.get("ONEDNN_MAX_CPU_ISA"):
         parts.append(f"(oneDNN capped at {os.environ['ONEDNN_MAX_CPU_ISA']})")
     return " ".join(parts)
