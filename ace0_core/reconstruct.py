@@ -755,6 +755,9 @@ def _extend(
             run.camera_from_colmap |= retried is not extended
             extended = retried
     CONSOLE.print(extended.message)
+    seconds = time.perf_counter() - start
+    parts = {name: matches.seconds[name] for name in ("SIFT", "matching")}
+    parts["COLMAP's loop and checks"] = seconds - sum(parts.values())
     joined = extended.joined
     state.poses = extended.poses
     if extended.own_frame:  # the posed images outside COLMAP's model have no pose in its frame
@@ -770,10 +773,11 @@ def _extend(
             kept,
             int(extended.reposed.sum()),
             len(extended.points),
-            time.perf_counter() - start,
+            seconds,
             focal_scale * extended.focal_scale,
             extended.radial,
             "continued" if not extended.from_scratch else "from scratch" + (", its own frame" * extended.own_frame),
+            parts,
         )
     )
     run.radial = extended.radial

@@ -101,6 +101,9 @@ class ExtendStats:
     model: Literal["continued", "from scratch", "from scratch, its own frame"] = "continued"
     """COLMAP's loop continued ACE0's model, or its mapper posed the collection from its own initial pair
     (in the posed images' frame, or in its own where its model contradicted them)."""
+    parts: dict[str, float] = field(default_factory=dict)
+    """Where `seconds` went: COLMAP's SIFT, its matching and verification, and the rest (its loop, its
+    adjustment and the checks of the posed images)."""
     round: Literal["extend"] = "extend"
 
 

@@ -442,6 +442,16 @@ class Ace0Method:
         return reconstruction_result(self.name, rec, {"resumed": resumed})
 
 
+def extension_parts(rounds: list[dict]) -> dict[str, float]:
+    """Where the extension's seconds went (`ExtendStats.parts`), summed over its growths."""
+    parts: dict[str, float] = {}
+    for entry in rounds:
+        if entry.get("round") == "extend":
+            for part, seconds in (entry.get("parts") or {}).items():
+                parts[part] = parts.get(part, 0.0) + seconds
+    return parts
+
+
 def reconstruction_result(name: str, rec, details: dict) -> MethodResult:
     """An ACE0 `Reconstruction` as a method result."""
     posed = [i for i in range(len(rec)) if rec.registered[i]]
@@ -463,6 +473,7 @@ def reconstruction_result(name: str, rec, details: dict) -> MethodResult:
             "focal_source": rec.focal_source,
             "checks": rec.checks,
             "stage_seconds": {k: v for k, v in rec.run.get("seconds", {}).items() if k != "total"},
+            "extend_seconds": extension_parts(rec.rounds),
             **details,
         },
         radial=rec.radial,

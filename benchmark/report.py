@@ -336,7 +336,12 @@ def stages_markdown(results: dict) -> list[str]:
         if "stage_posed" not in details:
             continue
         posed = details["stage_posed"]
-        seconds = ", ".join(f"{stage} {s:.0f}" for stage, s in details.get("stage_seconds", {}).items())
+        parts = details.get("extend_seconds") or {}
+        seconds = ", ".join(
+            f"{stage} {s:.0f}"
+            + (f" ({', '.join(f'{part} {t:.0f}' for part, t in parts.items())})" if stage == "extend" and parts else "")
+            for stage, s in details.get("stage_seconds", {}).items()
+        )
         rows.append(
             [
                 name,
@@ -355,7 +360,8 @@ def stages_markdown(results: dict) -> list[str]:
         "## ACE0's stages",
         "",
         "Images posed by ACE0's loop (seed, rounds and refit), by the polish (PnP on its SIFT tracks) and by the "
-        "extension (COLMAP's incremental registration); where the loop's focal started; seconds per stage.",
+        "extension (COLMAP's incremental registration); where the loop's focal started; seconds per stage "
+        "(the extension's split into COLMAP's SIFT, its matching and verification, and its loop, adjustment and checks).",
         "",
     ]
     lines += _table(["Scene", "Method", "Loop", "Polish", "Extension", "Reliable", "Focal from", "Seconds"], rows)

@@ -515,6 +515,10 @@ def test_a_wide_orbit_is_posed_completely_through_the_extension(synthetic_scene,
         r for r in json.loads((tmp_path / "out" / "stats.json").read_text())["rounds"] if r["round"] == "extend"
     ]
     assert extension and extension[0]["joined"] >= 6
+    # Where the extension's time went: COLMAP's SIFT, its matching, and the rest, adding up to its seconds.
+    parts = extension[0]["parts"]
+    assert set(parts) == {"SIFT", "matching", "COLMAP's loop and checks"} and min(parts.values()) > 0
+    assert sum(parts.values()) == pytest.approx(extension[0]["seconds"])
 
     with pytest.raises(Ace0Error, match="no seed image could be initialised"):
         run_reconstruction(folder / "images", tmp_path / "without", dataclasses.replace(QUICK, extend=False))

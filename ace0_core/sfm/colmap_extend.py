@@ -29,6 +29,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -171,6 +172,9 @@ class ExtensionMatches:
         self.database: Path | None = None
         self.names: list[str] = []
         self._features_from: Path | None = None  # a database with every used image's SIFT (`reverified`)
+        self.seconds: dict[str, float] = {"SIFT": 0.0, "matching": 0.0}
+        """Seconds spent on COLMAP's SIFT and on its matching and verification (shared with `reverified`'s
+        matches): the rest of an extension's time is COLMAP's loop, its adjustment and the checks."""
 
     def __enter__(self) -> ExtensionMatches:
         self._tmp = tempfile.TemporaryDirectory(prefix="ace0-extend-")
@@ -186,6 +190,7 @@ class ExtensionMatches:
         again = ExtensionMatches(self.paths, posed, camera, pairs, self.config, radial, self.masks)
         if self.database is not None and not (again.used & ~self.used).any():
             again._features_from = self.database
+        again.seconds = self.seconds
         return again
 
     def _matched(self) -> tuple[Path, Path, list[str]]:
@@ -196,6 +201,7 @@ class ExtensionMatches:
             folder, self.names = _linked_images(folder, self.paths, self.used)
             database = tmp / "database.db"
             with quiet_colmap():
+                start = time.perf_counter()
                 if self._features_from is not None:
                     shutil.copyfile(self._features_from, database)
                     _set_camera(database, self.camera, self.radial)
@@ -204,7 +210,10 @@ class ExtensionMatches:
                         None if self.masks is None else linked_masks(tmp / "masks", self.masks, self.names, self.used)
                     )
                     _extract(database, folder, self.names, self.used, self.camera, self.radial, self.config, masks)
+                    self.seconds["SIFT"] += time.perf_counter() - start
+                    start = time.perf_counter()
                 _match(database, self.names, self.pairs)
+                self.seconds["matching"] += time.perf_counter() - start
             self.database = database
         return self.database, folder, self.names
 
@@ -217,7 +226,9 @@ class ExtensionMatches:
         given = {(int(a), int(b)) for a, b in self.pairs}
         missing = [(int(a), int(b)) for i, a in enumerate(used) for b in used[i + 1 :] if (a, b) not in given]
         if missing:
+            start = time.perf_counter()
             _match(database, names, missing)
+            self.seconds["matching"] += time.perf_counter() - start
             self.pairs = sorted(given | set(missing))
 
     def grow(self, c2w: np.ndarray, refine_focal: bool = True, keep_posed: bool = False) -> ExtendResult:

@@ -26,7 +26,7 @@ from ace0_core.io.poses import PosedFrame, write_transforms
 from benchmark import cli, registry, report
 from benchmark.accuracy import pose_accuracy
 from benchmark.colmap import ColmapMethod
-from benchmark.methods import MethodResult, ReferenceMethod, run_method, sparse_depth
+from benchmark.methods import MethodResult, ReferenceMethod, extension_parts, run_method, sparse_depth
 from benchmark.nerf import (
     FAR_MARGIN,
     PRESETS,
@@ -351,6 +351,16 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     lines = report.stages_markdown({"scenes": {"s": {"methods": {"ace0": entry}}}})
     assert "| s | ace0 | 5 | 2 | 1 | 3 | EXIF (8 of 8 images) | seed 12, grow 30 |" in lines
     assert "- s / ace0: the cameras barely move" in lines
+    # The extension's seconds are split into COLMAP's SIFT, matching and loop, summed over its growths.
+    rounds = [
+        {"round": "polish", "seconds": 3.0},
+        {"round": "extend", "seconds": 60.0, "parts": {"SIFT": 20.0, "matching": 30.0, "loop": 10.0}},
+        {"round": "extend", "seconds": 14.0, "parts": {"SIFT": 0.0, "matching": 4.0, "loop": 10.0}},
+    ]
+    entry["details"]["stage_seconds"] = {"grow": 30.4, "extend": 74.0}
+    entry["details"]["extend_seconds"] = extension_parts(rounds)
+    lines = report.stages_markdown({"scenes": {"s": {"methods": {"ace0": entry}}}})
+    assert any("| grow 30, extend 74 (SIFT 20, matching 34, loop 20) |" in line for line in lines), lines
 
 
 def test_sparse_colmap_ace0_starts_ace0_from_colmap_on_every_third_image(scene, tmp_path, monkeypatch):
