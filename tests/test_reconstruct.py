@@ -271,7 +271,11 @@ def test_the_mapping_refines_the_focal_only_without_the_polish(scene, tmp_path, 
 @pytest.mark.slow
 def test_a_run_killed_in_the_final_refit_resumes_with_the_refit(scene, tmp_path, monkeypatch):
     _, folder = scene
-    config = ReconstructionConfig(short_side=240, schedule_scale=0.25, buffer_passes=2, num_seeds=1, max_rounds=8)
+    # fp32 on every CPU: at this quarter schedule a bf16 seed model (a Zen 5 host) did not re-register
+    # its own pair, and this test is about resuming, not about the seed.
+    config = ReconstructionConfig(
+        short_side=240, schedule_scale=0.25, buffer_passes=2, num_seeds=1, max_rounds=8, precision="fp32"
+    )
 
     def crash_in_refit(*args, **kwargs):
         raise KeyboardInterrupt("simulated crash")
