@@ -286,7 +286,7 @@ def _head_at_poses(run: _Run, state: LoopState, buffers: TrainingBufferCache, fo
         f"mapping {len(mapped)} images at COLMAP's poses",
     )
     run.timed("refit", start)
-    return result.head.round_to_fp16()
+    return result.head
 
 
 def _working_diagonal(run: _Run) -> float:

@@ -75,10 +75,11 @@ def mapping_prior_depth(poses: np.ndarray) -> float:
 def map_at_poses(
     buffer, c2w: np.ndarray, intrinsics: np.ndarray, preset: ScrConfig, seed: int, device="cpu", description="mapping"
 ) -> MappingResult:
-    """A new head trained on `buffer` at the given poses (M, 4, 4) and intrinsics (M, 4), neither refined."""
+    """A new head trained on `buffer` at the given poses (M, 4, 4) and intrinsics (M, 4), neither refined; its
+    weights rounded to fp16 (`round_to_fp16`), so that its predictions are those of the saved scene model."""
     head = seeded_head(preset.head, seed, c2w[:, :3, 3].mean(0))
     config = replace(preset.mapping, refine_poses=False, refine_focal=False, seed=seed)
-    return train_scene_model(
+    result = train_scene_model(
         buffer,
         c2w,
         intrinsics,
@@ -88,6 +89,8 @@ def map_at_poses(
         device=device,
         description=description,
     )
+    result.head.round_to_fp16()
+    return result
 
 
 def map_scene(
@@ -113,7 +116,6 @@ def map_scene(
     c2w = np.stack([poses[n] for n in collection.names])
     intrinsics = np.stack([images.intrinsics(i).vector for i in indices])
     result = map_at_poses(buffer, c2w, intrinsics, preset, seed, device)
-    result.head.round_to_fp16()
     k = images.intrinsics(0)
     model = SceneModel(result.head, images.encoder.name, collection.short_side, k.fy / k.height, preset.registration)
     images.cache.close()

@@ -193,6 +193,15 @@ class ExtensionMatches:
         again.seconds = self.seconds
         return again
 
+    @contextmanager
+    def _timed(self, part: str) -> Iterator[None]:
+        """Adds the seconds of its block to `seconds[part]`."""
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[part] += time.perf_counter() - start
+
     def _matched(self) -> tuple[Path, Path, list[str]]:
         """(database, image folder, the images' names), extracted and matched at the first call."""
         tmp = Path(self._tmp.name)
@@ -201,19 +210,18 @@ class ExtensionMatches:
             folder, self.names = _linked_images(folder, self.paths, self.used)
             database = tmp / "database.db"
             with quiet_colmap():
-                start = time.perf_counter()
                 if self._features_from is not None:
-                    shutil.copyfile(self._features_from, database)
-                    _set_camera(database, self.camera, self.radial)
+                    with self._timed("matching"):  # the kept SIFT and raw matches, verified anew
+                        shutil.copyfile(self._features_from, database)
+                        _set_camera(database, self.camera, self.radial)
                 else:
                     masks = (
                         None if self.masks is None else linked_masks(tmp / "masks", self.masks, self.names, self.used)
                     )
-                    _extract(database, folder, self.names, self.used, self.camera, self.radial, self.config, masks)
-                    self.seconds["SIFT"] += time.perf_counter() - start
-                    start = time.perf_counter()
-                _match(database, self.names, self.pairs)
-                self.seconds["matching"] += time.perf_counter() - start
+                    with self._timed("SIFT"):
+                        _extract(database, folder, self.names, self.used, self.camera, self.radial, self.config, masks)
+                with self._timed("matching"):
+                    _match(database, self.names, self.pairs)
             self.database = database
         return self.database, folder, self.names
 
@@ -226,9 +234,8 @@ class ExtensionMatches:
         given = {(int(a), int(b)) for a, b in self.pairs}
         missing = [(int(a), int(b)) for i, a in enumerate(used) for b in used[i + 1 :] if (a, b) not in given]
         if missing:
-            start = time.perf_counter()
-            _match(database, names, missing)
-            self.seconds["matching"] += time.perf_counter() - start
+            with self._timed("matching"):
+                _match(database, names, missing)
             self.pairs = sorted(given | set(missing))
 
     def grow(self, c2w: np.ndarray, refine_focal: bool = True, keep_posed: bool = False) -> ExtendResult:
