@@ -87,7 +87,7 @@ class AdvancedOptions:
     min_new_share: float = 0.0
     """Also end the loop after a round that registers fewer new images than this share of all images, e.g. 0.05: fewer rounds, the polish poses the rest, less accurate poses (not in the paper; 0: only the paper's rule, under 1% growth)."""
     short_rounds: bool = True
-    """A round that maps few images the last round did not runs a shorter schedule from the warm head: 4x its share of new images, at least half; when the seed model registers every image, no round: the final refit maps them (not in the paper; --no-short-rounds: every round in full, as in the paper)."""
+    """A round that maps few images the last round did not runs a shorter schedule from the warm head: 4x its share of new images, at least half; when the seed model registers 90% of the images or more, no round: the final refit maps them (not in the paper; --no-short-rounds: every round in full, as in the paper)."""
     schedule_scale: float = 1.0
     """Multiply every mapping iteration count (below 1: a quicker, rougher result)."""
     batch_size: Annotated[Optional[int], help_default("the preset's, 2560 for cpu, 5120 for paper")] = None

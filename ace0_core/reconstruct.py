@@ -493,7 +493,10 @@ def _grow(
     )
     start = time.perf_counter()
     if not first_round_needed(state, config.short_rounds, bool(run.init_frames)):
-        CONSOLE.print("the seed model registered every image: no round; the final refit maps them all")
+        CONSOLE.print(
+            f"the seed model registered {int(state.registered.sum())} of {n} images: no round; "
+            "the final refit maps them" + ("" if state.registered.all() else " and registers the others")
+        )
         state.loop_done = True
     while not state.loop_done and state.round < config.max_rounds and not (run.refine_only and state.round >= 1):
         round_ = state.round + 1
@@ -559,11 +562,17 @@ SHORT_ROUND_FLOOR = 0.5
 """... and at least this share of the preset's (`round_schedule_factor`)."""
 
 
+SEED_COVERS = 0.9
+"""With short rounds, a seed model that registers this share of the images starts no round (`first_round_needed`)."""
+
+
 def first_round_needed(state: LoopState, short_rounds: bool, given_poses: bool) -> bool:
     """Whether the loop maps a first round after the seed. Not with short rounds when the seed model
-    registered every image: that round would map the very images the final refit maps, so the refit
-    (warm and half a round with the cpu preset) is the only mapping. Given poses always start a round."""
-    return not (short_rounds and state.round == 0 and bool(state.registered.all()) and not given_poses)
+    registered `SEED_COVERS` of the images or more: that round would map nearly the very images the
+    final refit maps, so the refit (warm and half a round with the cpu preset) is the only mapping, its
+    registration and the polish's PnP on tracks pose the few left. Given poses always start a round."""
+    covers = state.registered.mean() >= SEED_COVERS
+    return not (short_rounds and state.round == 0 and bool(covers) and not given_poses)
 
 
 def round_schedule_factor(state: LoopState, round_: int) -> float:

@@ -166,9 +166,10 @@ def test_a_round_that_maps_few_new_images_runs_a_shorter_schedule():
     assert round_schedule_factor(more, 3) == pytest.approx(0.8)
 
 
-def test_no_first_round_when_the_seed_model_registered_every_image():
+def test_no_first_round_when_the_seed_model_registered_nearly_every_image():
     seeded = _loop_state([0] * 6, round_=0)  # the seed model registered all six
     assert not first_round_needed(seeded, short_rounds=True, given_poses=False)
+    assert not first_round_needed(_loop_state([0] * 9 + [-1], round_=0), short_rounds=True, given_poses=False)
     assert first_round_needed(seeded, short_rounds=False, given_poses=False)  # the paper's loop
     assert first_round_needed(seeded, short_rounds=True, given_poses=True)  # given poses
     assert first_round_needed(_loop_state([0] * 5 + [-1], round_=0), short_rounds=True, given_poses=False)
