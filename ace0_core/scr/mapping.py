@@ -21,7 +21,7 @@ import torch
 from ace0_core.common.console import progress_bar
 from ace0_core.scr.buffer import TrainingBuffer
 from ace0_core.scr.head import SceneCoordinateHead
-from ace0_core.scr.precision import Precision, adamw, autocast
+from ace0_core.scr.precision import Precision, autocast
 from ace0_core.scr.refiners import FocalRefiner, PoseRefiner
 
 
@@ -184,9 +184,9 @@ def train_scene_model(
 
     k = torch.as_tensor(intrinsics, dtype=torch.float32, device=device)
 
-    opt = adamw(head.parameters(), device, config.lr_min, config.weight_decay)
-    pose_opt = adamw(pose_refiner.parameters(), device, config.pose_lr, config.pose_weight_decay)
-    focal_opt = adamw(focal_refiner.parameters(), device, config.focal_lr, config.pose_weight_decay)
+    opt = torch.optim.AdamW(head.parameters(), lr=config.lr_min, weight_decay=config.weight_decay, foreach=True)
+    pose_opt = torch.optim.AdamW(pose_refiner.parameters(), lr=config.pose_lr, weight_decay=config.pose_weight_decay)
+    focal_opt = torch.optim.AdamW(focal_refiner.parameters(), lr=config.focal_lr, weight_decay=config.pose_weight_decay)
     head_precision = autocast(device, config.precision)
 
     feats_all = buffer.features.to(device)

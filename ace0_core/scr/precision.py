@@ -41,13 +41,6 @@ def _cache_file() -> Path:
     return Path(root) / "precision.json"
 
 
-def adamw(params, device: str | torch.device, lr: float, weight_decay: float) -> torch.optim.AdamW:
-    """AdamW with torch's fused kernel on a CPU or CUDA device: one call per step instead of a dozen
-    per tensor (on a CPU core a third of the for-each step's time); for-each elsewhere."""
-    fused = torch.device(device).type in ("cpu", "cuda")
-    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused, foreach=None if fused else True)
-
-
 def time_head_steps(
     device: str | torch.device,
     precision: Precision,
@@ -57,7 +50,7 @@ def time_head_steps(
 ) -> float:
     """Seconds per step of a scene coordinate head (forward + backward + AdamW, then one inference pass)."""
     head = seeded_head(config, 0).to(device)
-    opt = adamw(head.parameters(), device, 1e-3, 0.01)
+    opt = torch.optim.AdamW(head.parameters(), 1e-3)
     x = torch.randn(batch, config.in_dim, device=device)
     spent = 0.0
     for step in range(steps + 1):  # the first step warms up kernels and allocations

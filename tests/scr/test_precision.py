@@ -98,23 +98,3 @@ def test_the_timer_measures_both_precisions():
         "cpu", "bf16", steps=1, batch=64, config=HeadConfig(width=16, num_blocks=1)
     )
 
-
-def test_the_fused_adamw_steps_as_torchs_reference_adamw():
-    """`adamw` (fused on a CPU) moves a head's weights as the per-tensor AdamW does, to rounding."""
-    from ace0_core.scr.precision import adamw
-
-    heads = [seeded_head(HeadConfig(in_dim=8, width=16, num_blocks=1), seed=0) for _ in range(2)]
-    fused = adamw(heads[0].parameters(), "cpu", lr=1e-2, weight_decay=0.01)
-    reference = torch.optim.AdamW(heads[1].parameters(), lr=1e-2, weight_decay=0.01, foreach=False)
-    assert fused.defaults["fused"]
-    x = torch.randn(64, 8, generator=torch.Generator().manual_seed(1))
-    for _ in range(20):
-        for head, opt in zip(heads, (fused, reference)):
-            loss = head(x).square().mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    start = seeded_head(HeadConfig(in_dim=8, width=16, num_blocks=1), seed=0)
-    for a, b, s in zip(heads[0].parameters(), heads[1].parameters(), start.parameters()):
-        assert not torch.equal(a, s)  # the weights moved
-        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
