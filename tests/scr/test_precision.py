@@ -97,4 +97,3 @@ def test_the_timer_measures_both_precisions():
     assert 0 < precision_module.time_head_steps(
         "cpu", "bf16", steps=1, batch=64, config=HeadConfig(width=16, num_blocks=1)
     )
-
