@@ -806,15 +806,20 @@ def _extend(
 CAMERA_RETRY_CHANGE = 1.1
 """Where the extension leaves images without a pose and COLMAP's adjustment, given the camera to refine,
 would move the focal by more than this factor, the extension runs again from that camera
-(`_extend_at_colmaps_camera`)."""
+(`_extend_at_colmaps_camera`) ..."""
+CAMERA_RETRY_RUNS = 3
+"""... and again from the camera each such run refined, while that still moves the focal by more than
+`CAMERA_RETRY_CHANGE` and leaves images without a pose, at most this many runs."""
 
 
 def _extend_at_colmaps_camera(run: _Run, state: LoopState, matches: ExtensionMatches, shipped):
     """The extension again where the polish's camera may be what stops COLMAP's loop (its few tracks can
     hold a focal that COLMAP's many matches reject): COLMAP's loop on the shipped extension's `matches`
     refining the camera (a probe), and where that moves the focal beyond `CAMERA_RETRY_CHANGE`, from its
-    poses and camera over more image pairs. That result where it poses more images than `shipped`, else
-    `shipped`."""
+    poses and camera over more image pairs, then from each run's refined camera while it still moves
+    (`CAMERA_RETRY_RUNS`): a start far from the focal is refined only part of the way, and COLMAP's loop
+    crosses a weakly linked part of a collection only from near it. The run that poses the most images
+    where it poses more than `shipped`, else `shipped`."""
     n, given = len(run.collection), matches.posed
     probe = matches.grow(state.poses, True)
     if abs(np.log(probe.focal_scale)) <= np.log(CAMERA_RETRY_CHANGE):
@@ -824,20 +829,33 @@ def _extend_at_colmaps_camera(run: _Run, state: LoopState, matches: ExtensionMat
         f"adjustment would move the focal x{probe.focal_scale:.3f}: again from that camera"
     )
     pairs = None if n * (n - 1) // 2 <= EVERY_PAIR_UP_TO else _extension_pairs(run.encoded, np.zeros(n, bool), 40)
-    camera = matches.camera.with_focal_scale(probe.focal_scale)
-    with matches.reverified(camera, probe.radial, probe.registered, pairs) as more:
-        again = more.grow(probe.poses, True)
-    if int((again.registered | given).sum()) <= int((shipped.registered | given).sum()):
-        return shipped
-    reposed = given & again.registered & (probe.reposed | again.reposed | again.joined)
-    return replace(
-        again,
-        joined=again.registered & ~given,
-        reposed=reposed,
-        unconfirmed=(given & ~again.registered) | reposed,
-        focal_scale=probe.focal_scale * again.focal_scale,
-        message=f"{again.message} (from COLMAP's camera, x{probe.focal_scale:.3f} on the polish's)",
-    )
+    best, start, scale, moved = shipped, probe, probe.focal_scale, probe.reposed.copy()
+    for attempt in range(1, CAMERA_RETRY_RUNS + 1):
+        camera = matches.camera.with_focal_scale(scale)
+        with matches.reverified(camera, start.radial, start.registered, pairs) as more:
+            again = more.grow(start.poses, True)
+        moved |= again.reposed | again.joined
+        if int((again.registered | given).sum()) > int((best.registered | given).sum()):
+            reposed = given & again.registered & moved
+            best = replace(
+                again,
+                joined=again.registered & ~given,
+                reposed=reposed,
+                unconfirmed=(given & ~again.registered) | reposed,
+                focal_scale=scale * again.focal_scale,
+                message=f"{again.message} (from COLMAP's camera, x{scale:.3f} on the polish's"
+                + (f", run {attempt}" if attempt > 1 else "")
+                + ")",
+            )
+        settled = abs(np.log(again.focal_scale)) <= np.log(CAMERA_RETRY_CHANGE)
+        if settled or (again.registered | given).all() or attempt == CAMERA_RETRY_RUNS:
+            break
+        CONSOLE.print(
+            f"extension: {int((~(given | again.registered)).sum())} images left without a pose, and COLMAP's "
+            f"adjustment moved the focal x{again.focal_scale:.3f} further: again from that camera"
+        )
+        start, scale = again, scale * again.focal_scale
+    return best
 
 
 def _extension_pairs(images: EncodedImages, registered: np.ndarray, count: int = 20, posed_count: int = 5):

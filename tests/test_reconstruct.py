@@ -655,7 +655,8 @@ def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_fo
         COLMAP's camera over more pairs, where every image joins."""
 
         def __init__(self, probe, again, camera=Intrinsics(1000.0, 1000.0, 320.0, 240.0, 640, 480)):
-            self.probe, self.again, self.camera, self.calls = probe, again, camera, []
+            self.probe, self.camera, self.calls = probe, camera, []
+            self.again = list(again) if isinstance(again, list) else [again]  # one per run, the last repeated
             self.posed = given  # the images the extension was given posed
 
         def grow(self, c2w, refine_focal=True, keep_posed=False):
@@ -675,7 +676,7 @@ def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_fo
 
                 def grow(self, c2w, refine_focal=True, keep_posed=False):
                     outer.calls.append(("again", refine_focal))
-                    return outer.again
+                    return outer.again.pop(0) if len(outer.again) > 1 else outer.again[0]
 
             return Again()
 
@@ -702,6 +703,27 @@ def test_the_extension_runs_again_from_colmaps_camera_only_where_it_moves_the_fo
     fewer = result([1, 1, 1, 1, 1, 1])  # the shipped run already posed as many: it stands
     matches = FakeMatches(result([1, 1, 0, 1, 0, 0], focal_scale=0.776), everyone)
     assert reconstruct_module._extend_at_colmaps_camera(run, state, matches, fewer) is fewer
+
+    # A start far from the focal is refined part of the way: the run from COLMAP's camera poses one more
+    # image and moves the focal x0.86 further (lund at another rounding); the next run, from that camera,
+    # poses them all and settles, and is the one kept.
+    part_way = result([1, 1, 1, 1, 1, 0], focal_scale=0.86, reposed=[2])
+    matches = FakeMatches(result([1, 1, 0, 1, 0, 0], focal_scale=0.776), [part_way, everyone])
+    grown = reconstruct_module._extend_at_colmaps_camera(run, state, matches, shipped)
+    assert [c[0] for c in matches.calls] == ["grow", "reverified", "again", "reverified", "again"]
+    assert matches.calls[3][1] == pytest.approx(776.0 * 0.86)  # from the first run's camera
+    assert matches.calls[3][4].tolist() == [True] * 5 + [False]  # and its model
+    assert grown.joined.tolist() == [False] * 4 + [True, True]
+    assert grown.reposed.tolist() == [False, False, True, False, False, False]  # posed anew in the first run
+    assert grown.focal_scale == pytest.approx(0.776 * 0.86 * 1.01)
+    assert "run 2" in grown.message
+
+    # COLMAP's focal keeps moving: at most CAMERA_RETRY_RUNS runs, the one posing most kept.
+    drifting = result([1, 1, 1, 1, 1, 0], focal_scale=0.8)
+    matches = FakeMatches(result([1, 1, 0, 1, 0, 0], focal_scale=0.776), drifting)
+    grown = reconstruct_module._extend_at_colmaps_camera(run, state, matches, shipped)
+    assert [c[0] for c in matches.calls].count("again") == reconstruct_module.CAMERA_RETRY_RUNS
+    assert grown.focal_scale == pytest.approx(0.776 * 0.8) and "run" not in grown.message.split("polish's")[1]
 
 
 def test_a_second_pass_follows_colmaps_camera_where_the_extension_reposed_from_it(monkeypatch):
