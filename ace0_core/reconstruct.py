@@ -830,12 +830,15 @@ def _extend_at_colmaps_camera(run: _Run, state: LoopState, matches: ExtensionMat
     )
     pairs = None if n * (n - 1) // 2 <= EVERY_PAIR_UP_TO else _extension_pairs(run.encoded, np.zeros(n, bool), 40)
     best, start, scale, moved = shipped, probe, probe.focal_scale, probe.reposed.copy()
+    most = int((shipped.registered | given).sum())
     for attempt in range(1, CAMERA_RETRY_RUNS + 1):
         camera = matches.camera.with_focal_scale(scale)
         with matches.reverified(camera, start.radial, start.registered, pairs) as more:
             again = more.grow(start.poses, True)
         moved |= again.reposed | again.joined
-        if int((again.registered | given).sum()) > int((best.registered | given).sum()):
+        posed = again.registered | given
+        if int(posed.sum()) > most:
+            most = int(posed.sum())
             reposed = given & again.registered & moved
             best = replace(
                 again,
@@ -848,10 +851,10 @@ def _extend_at_colmaps_camera(run: _Run, state: LoopState, matches: ExtensionMat
                 + ")",
             )
         settled = abs(np.log(again.focal_scale)) <= np.log(CAMERA_RETRY_CHANGE)
-        if settled or (again.registered | given).all() or attempt == CAMERA_RETRY_RUNS:
+        if settled or posed.all() or attempt == CAMERA_RETRY_RUNS:
             break
         CONSOLE.print(
-            f"extension: {int((~(given | again.registered)).sum())} images left without a pose, and COLMAP's "
+            f"extension: {int((~posed).sum())} images left without a pose, and COLMAP's "
             f"adjustment moved the focal x{again.focal_scale:.3f} further: again from that camera"
         )
         start, scale = again, scale * again.focal_scale

@@ -327,6 +327,16 @@ def results_markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _seconds(parts: dict[str, float]) -> str:
+    return ", ".join(f"{name} {s:.0f}" for name, s in parts.items())
+
+
+def _stage_seconds(stages: dict[str, float], extend_parts: dict[str, float]) -> str:
+    """ "calibrate 9, ..., extend 94 (SIFT 28, matching 63, ...), ...": seconds per stage, the extension's split."""
+    split = f" ({_seconds(extend_parts)})" if extend_parts else ""
+    return ", ".join(f"{stage} {s:.0f}" + (split if stage == "extend" else "") for stage, s in stages.items())
+
+
 def stages_markdown(results: dict) -> list[str]:
     """What each of ACE0's stages posed, where its focal started, what its checks found, and its
     seconds per stage (`benchmark.methods.reconstruction_result`'s details)."""
@@ -336,12 +346,7 @@ def stages_markdown(results: dict) -> list[str]:
         if "stage_posed" not in details:
             continue
         posed = details["stage_posed"]
-        parts = details.get("extend_seconds") or {}
-        seconds = ", ".join(
-            f"{stage} {s:.0f}"
-            + (f" ({', '.join(f'{part} {t:.0f}' for part, t in parts.items())})" if stage == "extend" and parts else "")
-            for stage, s in details.get("stage_seconds", {}).items()
-        )
+        seconds = _stage_seconds(details.get("stage_seconds", {}), details.get("extend_seconds") or {})
         rows.append(
             [
                 name,
