@@ -61,7 +61,7 @@ from ace0_core.sfm.calibration import FocalStart, choose_start, self_calibrate
 from ace0_core.sfm.colmap_extend import EVERY_PAIR_UP_TO, ExtendConfig, ExtensionMatches
 from ace0_core.sfm.matching import KeypointMatcher, SiftMatcher
 from ace0_core.sfm.polish import PolishConfig, polish_poses
-from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph, contradicted_poses
+from ace0_core.sfm.viewgraph import ViewGraph, build_view_graph, contradicted_poses, edge_shares, strained_joiners
 from ace0_core.stats import (
     ExtendStats,
     PolishStats,
@@ -716,8 +716,9 @@ def _polish(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool,
 
 def _extension(run: _Run, state: LoopState, focal_scale: float, refine_focal: bool, reliable: np.ndarray):
     """The extension for the images still without a pose; then, where the view graph's matches contradict
-    reliably posed images (the export's check: a group posed from the wrong side of an object, linked to
-    the rest only through images the extension posed), once more with those images taken as unposed.
+    reliably posed images (the export's check, `_contradicted`: a group posed from the wrong side of an
+    object, linked to the rest only through images the extension posed; a chain of images the polish or
+    the extension posed that bent), once more with those images taken as unposed.
     Those COLMAP cannot pose keep their poses (and the check takes their reliable mark) -> (focal scale, reliable)."""
     collection = run.collection
     if len({(tuple(collection.intrinsics(i).vector), collection.sizes[i]) for i in range(len(collection))}) > 1:
@@ -729,19 +730,25 @@ def _extension(run: _Run, state: LoopState, focal_scale: float, refine_focal: bo
     suspect = _contradicted(run, state, reliable, focal_scale)
     if suspect.any():
         CONSOLE.print(
-            f"extension: {int(suspect.sum())} posed images contradict their keypoint matches with the rest: "
-            "COLMAP's loop once more, with them taken as unposed"
+            f"extension: {int(suspect.sum())} posed images contradict their keypoint matches with the rest (a group "
+            "posed from the wrong side, or a chain posed after the loop that bent): COLMAP's loop once more, "
+            "with them taken as unposed"
         )
         focal_scale, reliable = _extend(run, state, state.registered & ~suspect, focal_scale, refine_focal, reliable)
     return focal_scale, reliable
 
 
 def _contradicted(run: _Run, state: LoopState, reliable: np.ndarray, focal_scale: float) -> np.ndarray:
-    """(N,) bool: the reliable images, not given posed, whose poses the view graph's matches contradict."""
+    """(N,) bool: the reliable images, not given posed, whose poses the view graph's matches contradict:
+    a group posed from the wrong side (`contradicted_poses`), or a chain of images posed after the loop
+    that bent (`strained_joiners`)."""
     if reliable.sum() < 3:
         return np.zeros(len(reliable), bool)
     graph = run.view_graph()  # built once: the export's checks use it too
-    return contradicted_poses(graph, run.encoded, run.matcher, state.poses, reliable, focal_scale) & ~state.anchored
+    shares = edge_shares(graph, run.encoded, run.matcher, state.poses, reliable, focal_scale)
+    against = contradicted_poses(shares, reliable)
+    bent = strained_joiners(graph, shares, reliable & (state.joined_round > state.round + 1))  # after the refit
+    return (against | bent) & ~state.anchored
 
 
 def _extend(
@@ -993,7 +1000,8 @@ def _check(run: _Run, final: _Pass, reliable: np.ndarray, points: np.ndarray, pa
     if against.any():
         checks.append(
             f"{int(against.sum())} posed images contradict the keypoint matches they share with the rest (a group "
-            "posed from the wrong side of the object, or turned): they are not marked reliable"
+            "posed from the wrong side of the object or turned, or a chain posed after the loop that bent): they "
+            "are not marked reliable"
         )
         flagged.update(
             {int(i): "its pose contradicts its keypoint matches with the rest" for i in np.flatnonzero(against)}

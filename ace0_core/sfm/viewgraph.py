@@ -55,6 +55,14 @@ class PoseCheckConfig:
     """A group is refused on at least this many contradicting edges: one edge can be a false match on
     repeated or symmetric structure (on britishmuseum_mold_cape one correct image's only edge matched
     the object's other side: 1% explained)."""
+    strain_matches: int = 300
+    """`strained_joiners`: an edge with this many verified matches is strong: its images see the same
+    surface, so poses that explain under `agree_share` of its matches are wrong (on the final poses of
+    every shared scene but a hand-held video, no strong edge of two images the loop posed explained
+    under 50%) ..."""
+    strain_noise: float = 0.02
+    """... unless more than this share of the strong edges among the loop's own images explain as little
+    (tum_fr1_rpy@300, poses a degree or two off: 7.6%); then such an edge says nothing."""
 
 
 @dataclass
@@ -139,6 +147,26 @@ def build_view_graph(
 
 
 def contradicted_poses(
+    shares: dict[tuple[int, int], float], posed: np.ndarray, config: PoseCheckConfig = PoseCheckConfig()
+) -> np.ndarray:
+    """(N,) bool: posed images whose poses the view graph's matches contradict.
+
+    Each edge of two posed images agrees or contradicts by the share of its matches their poses
+    explain (`edge_shares`, `PoseCheckConfig`); posed images linked by agreeing edges form groups
+    (`groups_taken`), and the images of a group that contradicts a larger one are returned. An image
+    without edges to check is not.
+    """
+    agree, contradict, between = [], [], []
+    for pair, share in shares.items():
+        (agree if share >= config.agree_share else contradict if share < config.contradict_share else between).append(
+            pair
+        )
+    return posed & ~groups_taken(
+        len(posed), agree, contradict, between, alone=True, min_against=config.min_contradicting
+    )
+
+
+def edge_shares(
     graph: ViewGraph,
     images: EncodedImages,
     matcher: KeypointMatcher,
@@ -146,16 +174,11 @@ def contradicted_poses(
     posed: np.ndarray,
     focal_scale: float,
     config: PoseCheckConfig = PoseCheckConfig(),
-) -> np.ndarray:
-    """(N,) bool: posed images whose poses the view graph's matches contradict.
-
-    Each edge of two posed images agrees or contradicts by the share of its matches their poses
-    explain (`PoseCheckConfig`); posed images linked by agreeing edges form groups (`groups_taken`),
-    and the images of a group that contradicts a larger one are returned. An image without edges to
-    check is not.
-    """
+) -> dict[tuple[int, int], float]:
+    """The share of each edge's matches that the poses of its two images explain (`_explained`), for the
+    edges of two `posed` images."""
     w2c = invert_pose(np.asarray(c2w, np.float64))
-    agree, contradict, between = [], [], []
+    shares = {}
     for (i, j), found in graph.matches.items():
         if not (posed[i] and posed[j]):
             continue
@@ -163,11 +186,41 @@ def contradicted_poses(
         x_i = np.c_[matcher.pixels(images, i, found[:, 0]), np.ones(len(found))] @ np.linalg.inv(k_i).T
         x_j = matcher.pixels(images, j, found[:, 1])
         relative = w2c[j] @ np.linalg.inv(w2c[i])
-        share = float(np.mean(_explained(x_i, x_j, relative, k_j, config.explained_px)))
-        (agree if share >= config.agree_share else contradict if share < config.contradict_share else between).append(
-            (i, j)
-        )
-    return posed & ~groups_taken(len(w2c), agree, contradict, between, alone=True, min_against=config.min_contradicting)
+        shares[(i, j)] = float(np.mean(_explained(x_i, x_j, relative, k_j, config.explained_px)))
+    return shares
+
+
+def strained_joiners(
+    graph: ViewGraph,
+    shares: dict[tuple[int, int], float],
+    joiners: np.ndarray,
+    config: PoseCheckConfig = PoseCheckConfig(),
+) -> np.ndarray:
+    """(N,) bool: images posed after the loop (`joiners`: by PnP on tracks, each from the ones before)
+    where that chain bent: a joiner in a strong edge (`PoseCheckConfig.strain_matches`) whose poses explain
+    under `agree_share` of its matches, and the joiners linked to it by edges among joiners (a chain is
+    bent as a whole, each link agreeing with the next). `shares`: `edge_shares` of the posed images.
+    None are where the strong edges among the other images explain as little too often (`strain_noise`).
+
+    Where the two ends of such a chain meet, or it closes on the loop's images, the last edge shows the
+    drift that every edge along it hides, as a group posed from the wrong side shows it on all its edges
+    with the rest (`contradicted_poses`)."""
+    strong = {pair: share for pair, share in shares.items() if len(graph.matches[pair]) >= config.strain_matches}
+    joined = lambda pair: bool(joiners[pair[0]] or joiners[pair[1]])  # noqa: E731
+    settled = [share for pair, share in strong.items() if not joined(pair)]
+    out = np.zeros(len(joiners), bool)
+    if not settled or np.mean(np.array(settled) < config.agree_share) > config.strain_noise:
+        return out
+    for pair, share in strong.items():
+        if joined(pair) and share < config.agree_share:
+            out[list(pair)] = True
+    out &= joiners
+    if not out.any():
+        return out
+    for chain in graph.components(among=joiners):
+        if out[chain].any():
+            out[chain] = True
+    return out
 
 
 def _explained(rays_i: np.ndarray, x_j: np.ndarray, relative: np.ndarray, k_j: np.ndarray, px: float) -> np.ndarray:

@@ -58,7 +58,7 @@ def test_a_group_posed_turned_contradicts_its_matches_with_the_rest(synthetic_sc
     from scipy.spatial.transform import Rotation
 
     from ace0_core.common.geometry import Similarity, camera_centers
-    from ace0_core.sfm.viewgraph import contradicted_poses
+    from ace0_core.sfm.viewgraph import contradicted_poses, edge_shares
 
     scene, folder = synthetic_scene(10, 320, 240, name="pose_check", trajectory="orbit", seed=1, arc_deg=120)
     images = encode(folder, scene=scene)
@@ -68,16 +68,20 @@ def test_a_group_posed_turned_contradicts_its_matches_with_the_rest(synthetic_sc
     c2w = np.stack([scene.c2w[scene.names.index(name)] for name in images.names])
     step = np.array([scene.trajectory_index[scene.names.index(name)] for name in order])
     posed = np.ones(len(c2w), bool)
-    assert not contradicted_poses(graph, images, matcher, c2w, posed, 1.0).any()
+
+    def check(poses, focal_scale):
+        return contradicted_poses(edge_shares(graph, images, matcher, poses, posed, focal_scale), posed)
+
+    assert not check(c2w, 1.0).any()
     wrong = np.isin(step, [6, 7, 8])
     centre = camera_centers(c2w[wrong]).mean(0)
     turn = Similarity(1.0, Rotation.from_euler("y", 40, degrees=True).as_matrix(), np.zeros(3))
     turned = c2w.copy()
     turned[wrong] = turn.apply_to_poses(c2w[wrong])
     turned[wrong, :3, 3] += centre - turn.apply_to_points(centre)
-    np.testing.assert_array_equal(contradicted_poses(graph, images, matcher, turned, posed, 1.0), wrong)
+    np.testing.assert_array_equal(check(turned, 1.0), wrong)
     # A focal 10% off still explains the true poses' matches (a polished focal is closer than that).
-    assert not contradicted_poses(graph, images, matcher, c2w, posed, 1.1).any()
+    assert not check(c2w, 1.1).any()
 
 
 def test_a_group_is_refused_where_its_contradictions_outnumber_the_rest_of_its_evidence():
@@ -101,3 +105,30 @@ def test_a_group_is_refused_where_its_contradictions_outnumber_the_rest_of_its_e
     # ... strong ones refuse as before.
     refused = [True, True, True, False, False, False]
     assert groups_taken(6, agree, [(2, 3), (0, 4)], weights=[150, 59], min_weight=200).tolist() == refused
+
+
+def test_a_chain_posed_after_the_loop_is_strained_where_it_closes_on_a_strong_edge_it_does_not_explain():
+    """Images 0-3 the loop posed, 4-7 a chain posed after it (each agreeing with the next), 8-9 two more
+    joiners of their own: the chain's closing edge to image 0 explains a third of its matches, so the
+    chain is strained as a whole, not the other joiners; a weak closing edge, or the loop's own strong
+    edges explaining as little (poses a degree or two off), say nothing."""
+    from ace0_core.sfm.viewgraph import PoseCheckConfig, strained_joiners
+
+    config = PoseCheckConfig()
+    strong, weak = config.strain_matches, config.strain_matches - 1
+    counts = {(0, 1): strong, (1, 2): strong, (2, 3): strong, (0, 2): strong, (3, 4): strong, (4, 5): strong}
+    counts.update({(5, 6): strong, (6, 7): strong, (0, 7): strong, (8, 9): strong, (2, 8): strong})
+    shares = {pair: 0.95 for pair in counts}
+    shares[(0, 7)] = 0.33
+
+    def graph(counts):
+        return ViewGraph(10, dict(counts), {pair: np.zeros((n, 2), int) for pair, n in counts.items()})
+
+    joiners = np.arange(10) >= 4
+    bent = strained_joiners(graph(counts), shares, joiners, config)
+    assert bent.tolist() == [False] * 4 + [True] * 4 + [False] * 2
+    assert not strained_joiners(graph({**counts, (0, 7): weak}), shares, joiners, config).any()
+    noisy = {**shares, (1, 2): 0.1}  # one of the loop's four strong edges explains little: 25% > strain_noise
+    assert not strained_joiners(graph(counts), noisy, joiners, config).any()
+    # A poorly explained edge of two images the loop posed is the noise gate's business, not a strain.
+    assert not strained_joiners(graph(counts), {**shares, (0, 7): 0.95}, joiners, config).any()
