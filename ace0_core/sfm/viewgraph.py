@@ -200,26 +200,24 @@ def strained_joiners(
     where that chain bent: a joiner in a strong edge (`PoseCheckConfig.strain_matches`) whose poses explain
     under `agree_share` of its matches, and the joiners linked to it by edges among joiners (a chain is
     bent as a whole, each link agreeing with the next). `shares`: `edge_shares` of the posed images.
-    None are where the strong edges among the other images explain as little too often (`strain_noise`).
+    Nothing is strained where the strong edges among the other images explain as little too often
+    (`strain_noise`).
 
     Where the two ends of such a chain meet, or it closes on the loop's images, the last edge shows the
     drift that every edge along it hides, as a group posed from the wrong side shows it on all its edges
     with the rest (`contradicted_poses`)."""
     strong = {pair: share for pair, share in shares.items() if len(graph.matches[pair]) >= config.strain_matches}
-    joined = lambda pair: bool(joiners[pair[0]] or joiners[pair[1]])  # noqa: E731
-    settled = [share for pair, share in strong.items() if not joined(pair)]
+    involved = {pair: bool(joiners[pair[0]] or joiners[pair[1]]) for pair in strong}
+    settled = np.array([share for pair, share in strong.items() if not involved[pair]])
     out = np.zeros(len(joiners), bool)
-    if not settled or np.mean(np.array(settled) < config.agree_share) > config.strain_noise:
+    if not len(settled) or np.mean(settled < config.agree_share) > config.strain_noise:
         return out
     for pair, share in strong.items():
-        if joined(pair) and share < config.agree_share:
+        if involved[pair] and share < config.agree_share:
             out[list(pair)] = True
     out &= joiners
-    if not out.any():
-        return out
     for chain in graph.components(among=joiners):
-        if out[chain].any():
-            out[chain] = True
+        out[chain] = out[chain].any()
     return out
 
 
