@@ -747,7 +747,7 @@ def _contradicted(run: _Run, state: LoopState, reliable: np.ndarray, focal_scale
     graph = run.view_graph()  # built once: the export's checks use it too
     shares = edge_shares(graph, run.encoded, run.matcher, state.poses, reliable, focal_scale)
     against = contradicted_poses(shares, reliable)
-    bent = strained_joiners(graph, shares, reliable & (state.joined_round > state.round + 1))  # after the refit
+    bent = strained_joiners(graph, shares, reliable & _posed_after_loop(state))
     return (against | bent) & ~state.anchored
 
 
@@ -1043,6 +1043,11 @@ def _failures(run: _Run, state: LoopState, reliable: np.ndarray, flagged: dict, 
         )
         for i in failed
     }
+
+
+def _posed_after_loop(state: LoopState) -> np.ndarray:
+    """(N,) bool: the images the polish or the extension posed (`_stage_posed`: the refit's are the loop's)."""
+    return state.registered & (state.joined_round > state.round + 1)
 
 
 def _stage_posed(state: LoopState) -> dict[str, int]:
