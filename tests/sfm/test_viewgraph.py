@@ -130,5 +130,5 @@ def test_a_chain_posed_after_the_loop_is_strained_where_it_closes_on_a_strong_ed
     assert not strained_joiners(graph({**counts, (0, 7): weak}), shares, joiners, config).any()
     noisy = {**shares, (1, 2): 0.1}  # one of the loop's four strong edges explains little: 25% > strain_noise
     assert not strained_joiners(graph(counts), noisy, joiners, config).any()
-    # A poorly explained edge of two images the loop posed is the noise gate's business, not a strain.
+    # With the closing edge explained, no joiner is strained.
     assert not strained_joiners(graph(counts), {**shares, (0, 7): 0.95}, joiners, config).any()
