@@ -1053,7 +1053,7 @@ def _posed_after_loop(state: LoopState) -> np.ndarray:
 def _stage_posed(state: LoopState) -> dict[str, int]:
     """How many images ACE0's loop (the seed, the rounds and the refit), the polish and the extension posed."""
     joined = state.joined_round[state.registered]
-    loop = int(((joined >= 0) & (joined <= state.round + 1)).sum())
+    loop = int((state.registered & (state.joined_round >= 0) & ~_posed_after_loop(state)).sum())
     return {
         "loop": loop,
         "polish": int((joined == state.round + 2).sum()),

@@ -327,13 +327,9 @@ def results_markdown(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _seconds(parts: dict[str, float]) -> str:
-    return ", ".join(f"{name} {s:.0f}" for name, s in parts.items())
-
-
 def _stage_seconds(stages: dict[str, float], extend_parts: dict[str, float]) -> str:
     """ "calibrate 9, ..., extend 94 (SIFT 28, matching 63, ...), ...": seconds per stage, the extension's split."""
-    split = f" ({_seconds(extend_parts)})" if extend_parts else ""
+    split = " (" + ", ".join(f"{part} {s:.0f}" for part, s in extend_parts.items()) + ")" if extend_parts else ""
     return ", ".join(f"{stage} {s:.0f}" + (split if stage == "extend" else "") for stage, s in stages.items())
 
 
