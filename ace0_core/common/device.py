@@ -1,4 +1,5 @@
-"""Torch devices: the default one, a clear error for one the machine lacks, and the hardware's name."""
+"""Torch devices: the default one, a clear error for one the machine lacks, the hardware's name, and the
+CPU threads the libraries beside torch may use."""
 
 from __future__ import annotations
 
@@ -21,6 +22,13 @@ def check_device(device: str) -> str:
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise Ace0Error(f"--device {device} asked for, but no CUDA GPU is available: pass --device cpu")
     return device
+
+
+def cpu_threads() -> int:
+    """The threads COLMAP and Ceres (pycolmap) run on: torch's CPU threads (OMP_NUM_THREADS, else the
+    cores this process may run on). Their own default, every core of the machine, oversubscribes a
+    process pinned to fewer (taskset, a container's cpuset); and with one thread a solve is repeatable."""
+    return torch.get_num_threads()
 
 
 def device_name(device: str | torch.device) -> str:

@@ -4,15 +4,18 @@ The problem is the one `polish.bundle_adjust` sets up: world-to-camera poses, tr
 points, their observations, one camera whose focal length and radial distortion may be refined. It becomes a
 `pycolmap.Reconstruction` (one camera on a trivial rig, every observing image on its own frame,
 one 3D point per track) and `pycolmap.create_default_bundle_adjuster(...).solve()` refines it
-with a soft-L1 loss; images that are not free keep their pose (constant rig-from-world). Ceres
-solves the reduced camera system sparsely (or iteratively for thousands of images), so the cost
-of a step grows with the number of observations, not with the cube of the images.
+with a soft-L1 loss on `cpu_threads()` threads; images that are not free keep their pose (constant
+rig-from-world). Ceres solves the reduced camera system sparsely (iteratively above
+`MAX_IMAGES_DIRECT` images), so the cost of a step grows with the number of observations, not with
+the cube of the images.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import pycolmap
+
+from ace0_core.common.device import cpu_threads
 
 FUNCTION_TOLERANCE = 1e-6
 """Stop when an iteration lowers the cost by less than this share (Ceres' own default; COLMAP's
@@ -86,6 +89,7 @@ def colmap_bundle_adjust(
     options.ceres.loss_function_scale = robust_px
     options.ceres.solver_options.max_num_iterations = max_iterations
     options.ceres.solver_options.function_tolerance = FUNCTION_TOLERANCE
+    options.ceres.solver_options.num_threads = cpu_threads()
     options.ceres.max_num_images_direct_sparse_cpu_solver = MAX_IMAGES_DIRECT
     config = pycolmap.BundleAdjustmentConfig()
     free_set = set(int(i) for i in free)

@@ -39,11 +39,12 @@ import numpy as np
 import pycolmap
 
 from ace0_core.common.console import CONSOLE
+from ace0_core.common.device import cpu_threads
 from ace0_core.common.geometry import Intrinsics, Similarity, fit_similarity, invert_pose, rotation_angle_deg
 from ace0_core.sfm.viewgraph import groups_taken
 
 SEED = 0
-"""COLMAP's random seed (its RANSACs); its threads can still make a rerun differ slightly."""
+"""COLMAP's random seed (its RANSACs); on more than one thread (`cpu_threads`) a rerun can still differ slightly."""
 
 
 FROM_SCRATCH_BELOW = 0.25
@@ -422,6 +423,7 @@ def _extract(
     reader.camera_model, params = _camera_model(camera, radial)
     reader.camera_params = ",".join(f"{v:.10g}" for v in params)
     extraction = pycolmap.FeatureExtractionOptions()
+    extraction.num_threads = cpu_threads()
     extraction.max_image_size = config.max_image_size
     extraction.sift.max_num_features = config.max_num_features
     pycolmap.extract_features(
@@ -455,14 +457,18 @@ def _match(database: Path, names, pairs) -> None:
     verification = pycolmap.TwoViewGeometryOptions()
     verification.compute_relative_pose = True  # the rotations `_agreeing_groups` checks ACE0's poses against
     verification.ransac.random_seed = SEED
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = cpu_threads()
     if pairs is None:
-        pycolmap.match_exhaustive(database, verification_options=verification)
+        pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification)
         return
     listing = database.parent / "pairs.txt"
     listing.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in pairs))
     pairing = pycolmap.ImportedPairingOptions()
     pairing.match_list_path = listing
-    pycolmap.match_image_pairs(database, pairing_options=pairing, verification_options=verification)
+    pycolmap.match_image_pairs(
+        database, matching_options=matching, pairing_options=pairing, verification_options=verification
+    )
 
 
 def _agreeing_groups(database: Path, names, c2w: np.ndarray, posed: np.ndarray, config: ExtendConfig) -> np.ndarray:
@@ -643,6 +649,7 @@ def _options(
 ) -> pycolmap.IncrementalPipelineOptions:
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = SEED
+    options.num_threads = cpu_threads()  # its mapper's and adjustments' too
     options.fix_existing_frames = keep_posed
     options.min_num_matches = config.min_num_matches
     options.ba_refine_focal_length = refine_focal

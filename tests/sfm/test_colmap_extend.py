@@ -337,3 +337,34 @@ def test_a_group_posed_from_the_wrong_side_is_caught_once_the_images_between_joi
     assert result.joined[unposed].all()
     worst = max(metrics.per_frame[name][0] for name in np.array(scene.names)[wrong | unposed])
     assert worst < 1.0, metrics.summary()
+
+
+def test_colmaps_stages_run_on_torchs_cpu_threads_and_repeat_on_one(orbit, monkeypatch):
+    """COLMAP's SIFT, matching and loop take torch's thread count (`cpu_threads`), not COLMAP's
+    default of every core, which oversubscribes a process pinned to fewer; on one thread the
+    extension gives the same poses twice."""
+    scene, folder = orbit
+    monkeypatch.setattr("torch.get_num_threads", lambda: 1)
+    seen = {}
+
+    def spy(name, keyword):
+        real = getattr(pycolmap, name)
+
+        def call(*args, **kwargs):
+            seen[name] = kwargs[keyword].num_threads
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(pycolmap, name, call)
+
+    spy("extract_features", "extraction_options")
+    spy("match_exhaustive", "matching_options")
+    spy("match_image_pairs", "matching_options")
+    posed = _neighbours_on_the_path(scene, 3)
+    start = np.where(posed[:, None, None], scene.c2w, np.eye(4))
+    paths = [folder / "images" / name for name in scene.names]
+    first = extend_reconstruction(paths, start, posed, scene.intrinsics, refine_focal=True)
+    again = extend_reconstruction(paths, start, posed, scene.intrinsics, refine_focal=True)
+    assert first.registered.all(), first.message
+    np.testing.assert_array_equal(first.poses, again.poses)
+    assert seen["extract_features"] == 1 and 1 == seen.get("match_exhaustive", seen.get("match_image_pairs"))
+    assert colmap_extend._options(colmap_extend.ExtendConfig(), True, True, True).num_threads == 1

@@ -342,3 +342,28 @@ def test_an_image_of_another_scene_does_not_join(orbit, tmp_path):
     print(result.message)
     assert not result.resected.any() and result.polished[: len(scene)].all()
     assert np.array_equal(result.poses[-1], np.eye(4))
+
+
+def test_colmaps_adjuster_runs_on_torchs_cpu_threads_and_repeats_on_one(orbit, monkeypatch):
+    """The polish's Ceres solves take torch's thread count (`cpu_threads`), not Ceres' default of every
+    core; on one thread the same adjustment gives the same poses twice."""
+    import pycolmap
+
+    scene, _ = orbit
+    monkeypatch.setattr("torch.get_num_threads", lambda: 1)
+    threads = []
+    real = pycolmap.create_default_bundle_adjuster
+
+    def adjuster(options, config, rec):
+        threads.append(options.ceres.solver_options.num_threads)
+        return real(options, config, rec)
+
+    monkeypatch.setattr(pycolmap, "create_default_bundle_adjuster", adjuster)
+    track, image, uv = _true_tracks(scene, scene.intrinsics)
+    intrinsics = np.tile(scene.intrinsics.vector, (len(scene), 1))
+    start = _distorted(scene, degrees=3.0, shift=0.04)
+    config = PolishConfig(solver="colmap")
+    first, again = (bundle_adjust(start, intrinsics, track, image, uv, 1.05, config=config) for _ in range(2))
+    assert threads and set(threads) == {1}
+    np.testing.assert_array_equal(first.poses, again.poses)
+    assert first.focal_scale == again.focal_scale
