@@ -3,6 +3,7 @@
 import dataclasses
 
 import numpy as np
+import pycolmap
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -347,8 +348,6 @@ def test_an_image_of_another_scene_does_not_join(orbit, tmp_path):
 def test_colmaps_adjuster_runs_on_torchs_cpu_threads_and_repeats_on_one(orbit, monkeypatch):
     """The polish's Ceres solves take torch's thread count (`cpu_threads`), not Ceres' default of every
     core; on one thread the same adjustment gives the same poses twice."""
-    import pycolmap
-
     scene, _ = orbit
     monkeypatch.setattr("torch.get_num_threads", lambda: 1)
     threads = []
