@@ -33,11 +33,10 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from ace0_core.common.device import cpu_threads
 from ace0_core.common.errors import Ace0Error
 from ace0_core.io.images import mask_files
 from ace0_core.io.poses import read_colmap_model
-from ace0_core.sfm.colmap_extend import linked_masks, quiet_colmap
+from ace0_core.sfm.colmap_extend import linked_masks, quiet_colmap, threaded
 from benchmark.methods import MethodResult, reconstruction_result, sparse_depth
 from benchmark.scenes import Scene, scene_masks
 
@@ -85,15 +84,11 @@ class ColmapMethod:
         if self.masks:
             masks = mask_files(scene_masks(scene, self.name), scene.images)
             reader.mask_path = str(linked_masks(colmap_dir / "masks", masks, scene.names))
-        # Every stage on the threads ACE0 gets (`cpu_threads`), not COLMAP's default of every core.
-        threads = cpu_threads()
-        extraction = pycolmap.FeatureExtractionOptions()
-        extraction.num_threads = threads
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = threads
-        mapping = pycolmap.IncrementalPipelineOptions()
+        # Every stage on the threads ACE0 gets (`threaded`), not COLMAP's default of every core.
+        extraction = threaded(pycolmap.FeatureExtractionOptions())
+        matching = threaded(pycolmap.FeatureMatchingOptions())
+        mapping = threaded(pycolmap.IncrementalPipelineOptions())
         mapping.random_seed = SEED
-        mapping.num_threads = threads
         if self.fast:
             extraction.max_image_size = 1000
             extraction.sift.max_num_features = 2048
@@ -119,9 +114,8 @@ class ColmapMethod:
             else:
                 pycolmap.match_exhaustive(database, matching_options=matching)
             if self.mapper == "global":
-                options = pycolmap.GlobalPipelineOptions()
+                options = threaded(pycolmap.GlobalPipelineOptions())
                 options.random_seed = SEED
-                options.num_threads = threads
                 models = pycolmap.global_mapping(database, image_dir, sparse, options=options)
             else:
                 models = pycolmap.incremental_mapping(database, image_dir, sparse, options=mapping)

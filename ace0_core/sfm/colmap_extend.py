@@ -33,7 +33,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, TypeVar
 
 import numpy as np
 import pycolmap
@@ -44,7 +44,16 @@ from ace0_core.common.geometry import Intrinsics, Similarity, fit_similarity, in
 from ace0_core.sfm.viewgraph import groups_taken
 
 SEED = 0
-"""COLMAP's random seed (its RANSACs); on more than one thread (`cpu_threads`) a rerun can still differ slightly."""
+"""COLMAP's random seed (its RANSACs); on more than one thread (`threaded`) a rerun can still differ slightly."""
+
+Options = TypeVar("Options")
+
+
+def threaded(options: Options) -> Options:
+    """`options` (pycolmap's extraction, matching or pipeline options) set to run on `cpu_threads()`
+    (its pipeline's mapper and adjustments follow), not COLMAP's default of every core of the machine."""
+    options.num_threads = cpu_threads()
+    return options
 
 
 FROM_SCRATCH_BELOW = 0.25
@@ -422,8 +431,7 @@ def _extract(
         reader.mask_path = str(mask_folder)
     reader.camera_model, params = _camera_model(camera, radial)
     reader.camera_params = ",".join(f"{v:.10g}" for v in params)
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = cpu_threads()
+    extraction = threaded(pycolmap.FeatureExtractionOptions())
     extraction.max_image_size = config.max_image_size
     extraction.sift.max_num_features = config.max_num_features
     pycolmap.extract_features(
@@ -457,8 +465,7 @@ def _match(database: Path, names, pairs) -> None:
     verification = pycolmap.TwoViewGeometryOptions()
     verification.compute_relative_pose = True  # the rotations `_agreeing_groups` checks ACE0's poses against
     verification.ransac.random_seed = SEED
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = cpu_threads()
+    matching = threaded(pycolmap.FeatureMatchingOptions())
     if pairs is None:
         pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification)
         return
@@ -647,9 +654,8 @@ def _why_unusable(grown: pycolmap.Reconstruction) -> str:
 def _options(
     config: ExtendConfig, refine_focal: bool, refine_radial: bool, keep_posed: bool
 ) -> pycolmap.IncrementalPipelineOptions:
-    options = pycolmap.IncrementalPipelineOptions()
+    options = threaded(pycolmap.IncrementalPipelineOptions())
     options.random_seed = SEED
-    options.num_threads = cpu_threads()  # its mapper's and adjustments' too
     options.fix_existing_frames = keep_posed
     options.min_num_matches = config.min_num_matches
     options.ba_refine_focal_length = refine_focal
