@@ -62,11 +62,11 @@ class Map:
             collection = load_image_collection(posed, skip_corrupt=self.skip_corrupt)
         collection = with_cameras(collection, {n: f.intrinsics for n, f in frames.items()})
         output = prepare_output_folder(self.output, self.overwrite)
-        precision, device = self.compute.resolve(), self.compute.device
+        precision, encoder, device = self.compute.resolve(), self.compute.resolve_encoder(), self.compute.device
         CONSOLE.print(
             f"mapping {len(collection)} images with known poses (preset {self.preset}, {device}, {precision})"
         )
-        preset = PRESETS[self.preset].for_map().with_precision(precision)
+        preset = PRESETS[self.preset].for_map().with_precision(precision, encoder)
         start = time.perf_counter()
         model, result = map_scene(collection, {n: f.c2w for n, f in frames.items()}, preset, device, self.seed)
         path = model.save(output)

@@ -19,7 +19,7 @@ from ace0_core.common.errors import Ace0Error
 from ace0_core.io.images import MIN_IMAGES
 from ace0_core.presets import PRESETS, EnginePreset
 from ace0_core.scr.mapping import scaled_schedule
-from ace0_core.scr.precision import Precision, PrecisionChoice, resolve_precision
+from ace0_core.scr.precision import Precision, PrecisionChoice, resolve_precision, time_encoder_passes
 
 
 def help_default(words: str, metavar: Optional[str] = None) -> Any:
@@ -34,12 +34,17 @@ class ComputeOptions:
     device: Annotated[str, help_default("cuda if available, else cpu")] = field(default_factory=default_device)
     """Torch device, e.g. cuda, cuda:1 or cpu."""
     precision: PrecisionChoice = "auto"
-    """Precision of the head: auto measures fp32 and bf16 on this device once and uses the faster."""
+    """Precision of the head and of the encoder passes that fill its training buffer: auto measures fp32 and bf16 for each on this device once and uses the faster."""
 
     def resolve(self) -> Precision:
-        """Check the device (a one-line error if it is unusable) and settle `auto` by measurement."""
+        """Check the device (a one-line error if it is unusable) and settle the head's `auto` by measurement."""
         check_device(self.device)
         return resolve_precision(self.precision, self.device)
+
+    def resolve_encoder(self) -> Precision:
+        """The precision of the training buffer's encoder passes: `auto` settled by measuring the encoder."""
+        check_device(self.device)
+        return resolve_precision(self.precision, self.device, time_encoder_passes, part="encoder")
 
 
 @tyro.conf.configure(tyro.conf.DisallowNone)

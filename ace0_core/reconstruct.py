@@ -333,15 +333,17 @@ def _start(images, output, config: ReconstructionConfig, init_from, refine_only,
     init_frames = read_poses(init_from) if init_from is not None else []
     collection = _collection(images, config, init_frames)
     output = prepare_output_folder(output, overwrite, resume)
+    encoder_precision = config.resolve_encoder()
     config = replace(config, precision=config.resolve())
     encoded = EncodedImages(collection, make_encoder("xfeat", config.device), config.device)
     matcher, sift = KeypointMatcher(), SiftMatcher()  # each detects an image's keypoints once
-    engine = config.engine
+    engine = config.engine.with_precision(config.precision, encoder_precision)
     check = TwoViewChecker(matcher, engine.two_view) if config.two_view_check else None
     match = (check or TwoViewChecker(matcher, engine.two_view)) if config.match_register else None
     CONSOLE.print(
         f"ACE0: {len(collection)} images, preset {config.preset_name}, {config.device} "
-        f"({device_name(config.device)}, {torch.get_num_threads()} threads), {config.precision}"
+        f"({device_name(config.device)}, {torch.get_num_threads()} threads), head {config.precision}, "
+        f"buffer's encoder {engine.buffer.precision}"
     )
     run = _Run(config, output, collection, encoded, matcher, sift, check, match, init_frames, refine_only, engine)
     if init_frames:  # the given cameras' radial distortion, where they have one: the polish starts from it
@@ -939,6 +941,7 @@ def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
             "max_iterations": engine.mapping.max_iterations,
             "num_seeds": engine.num_seeds,
             "refit_from_scratch": engine.refit_from_scratch,
+            "encoder_precision": engine.buffer.precision,
         },
     )
     rec.run = dataclasses.asdict(info)

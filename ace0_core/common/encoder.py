@@ -75,7 +75,8 @@ class XFeatEncoder(Encoder):
         size = x3.shape[-2:]
         x4 = F.interpolate(x4, size, mode="bilinear")
         x5 = F.interpolate(x5, size, mode="bilinear")
-        feats = F.normalize(net.block_fusion(x3 + x4 + x5), dim=1)
+        # Normalised in fp32 under a bf16 autocast too (a no-op cast in fp32).
+        feats = F.normalize(net.block_fusion(x3 + x4 + x5).float(), dim=1)
         return feats[:, :, : height // 8, : width // 8]
 
 

@@ -20,6 +20,7 @@ import torch
 from ace0_core.common.console import progress_bar
 from ace0_core.common.encoder import cell_centers
 from ace0_core.common.features import EncodedImages
+from ace0_core.scr.precision import Precision, autocast
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,9 @@ class BufferConfig:
     """Random in-plane rotation."""
     photometric: float = 0.1
     """Random brightness and contrast change, as a fraction."""
+    precision: Precision = "fp32"
+    """The encoder's precision in the augmented passes: bf16 autocast or fp32 (the loop sets it from
+    --precision). The un-augmented features the head registers images from stay fp32."""
 
 
 @dataclass
@@ -96,7 +100,8 @@ def _sample_image(
     for _ in range(passes):
         affine, size = _augmentation(rng, width, height, config)
         augmented = _jitter(_warp(image, affine, size), rng, config.photometric)
-        fmap = images.encode(augmented)  # (C, h, w)
+        with autocast(images.device, config.precision):
+            fmap = images.encode(augmented)  # (C, h, w) fp32
         centres = cell_centers(fmap.shape[1], fmap.shape[2], images.encoder.stride)  # augmented pixels
         inverse = cv2.invertAffineTransform(affine)
         original = centres @ inverse[:, :2].T + inverse[:, 2]

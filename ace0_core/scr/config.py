@@ -20,10 +20,12 @@ class ScrConfig:
     buffer: BufferConfig = BufferConfig()
     registration: RegistrationConfig = RegistrationConfig()
 
-    def with_precision(self, precision: Precision):
-        """The same settings with the head trained (mapping) and applied (registration) in `precision`."""
+    def with_precision(self, precision: Precision, encoder: Precision | None = None):
+        """The same settings with the head trained (mapping) and applied (registration) in `precision`,
+        and the training buffer's encoder passes in `encoder` (default: `precision`)."""
         return replace(
             self,
             mapping=replace(self.mapping, precision=precision),
             registration=replace(self.registration, precision=precision),
+            buffer=replace(self.buffer, precision=precision if encoder is None else encoder),
         )

@@ -1,9 +1,11 @@
-"""Precision of the scene coordinate head (fp32 or bf16 autocast), chosen by measuring it on this device.
+"""Precision of the scene coordinate head and of the training buffer's encoder passes (fp32 or bf16
+autocast), each chosen by measuring it on this device.
 
 bf16 is several times faster than fp32 where the hardware has it (CUDA tensor cores, AMX or
 AVX-512-BF16 on a CPU) and many times slower where it is emulated (AVX2-only CPUs, ARM), so no
-CPU feature is assumed: `auto` times a few head training and inference steps in each precision
-once per device and torch version and caches the faster under ~/.cache/ace0 (or $ACE0_CACHE_DIR).
+CPU feature is assumed: `auto` times a few head training and inference steps (and, for the
+encoder, a few encoder passes) in each precision once per device and torch version and caches the
+faster under ~/.cache/ace0 (or $ACE0_CACHE_DIR).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import torch
 
 from ace0_core.common.console import CONSOLE
 from ace0_core.common.device import cpu_kernels, device_name
+from ace0_core.common.encoder import make_encoder
 from ace0_core.io.files import atomic_write_text
 from ace0_core.scr.head import HeadConfig, seeded_head
 
@@ -69,6 +72,24 @@ def time_head_steps(
     return spent / steps
 
 
+def time_encoder_passes(
+    device: str | torch.device, precision: Precision, passes: int = 2, size: tuple[int, int] = (480, 640)
+) -> float:
+    """Seconds per pass of the frozen encoder over one image of `size` (height, width)."""
+    encoder = make_encoder("xfeat", device)
+    image = torch.rand(1, 3, *size, generator=torch.Generator().manual_seed(0)).to(device)
+    spent = 0.0
+    for step in range(passes + 1):  # the first pass warms up kernels and allocations
+        start = time.perf_counter()
+        with torch.no_grad(), autocast(device, precision):
+            encoder(image)
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize()
+        if step:
+            spent += time.perf_counter() - start
+    return spent / passes
+
+
 def _device_key(device: str | torch.device) -> str:
     """What the measurement holds for: the hardware, torch, and on a CPU the kernels' instruction sets.
 
@@ -87,14 +108,17 @@ def resolve_precision(
     device: str | torch.device,
     timer: Callable[[str | torch.device, Precision], float] = time_head_steps,
     use_cache: bool = True,
+    part: Literal["head", "encoder"] = "head",
 ) -> Precision:
-    """`choice` if fp32 or bf16; for auto the measured faster one (bf16 needs < BF16_MARGIN x fp32's time).
+    """`choice` if fp32 or bf16; for auto the measured faster one (bf16 needs < BF16_MARGIN x fp32's time)
+    for `part`: the head (`timer` default: `time_head_steps`) or the encoder (pass `time_encoder_passes`).
 
-    The measurement is cached per device (`_device_key`) and torch version; `timer` is injectable for tests.
+    The measurement is cached per device (`_device_key`), torch version and part; `timer` is injectable for tests.
     """
     if choice != "auto":
         return choice
-    key = _device_key(device)
+    key = _device_key(device) + ("" if part == "head" else f" | {part}")
+    step = "a head step" if part == "head" else "an encoder pass"
     cache = _cache_file()
     known: dict = {}
     if use_cache and cache.is_file():
@@ -104,11 +128,11 @@ def resolve_precision(
             known = {}
         if key in known and known[key].get("precision") in ("fp32", "bf16"):
             return known[key]["precision"]
-    with CONSOLE.status(f"measuring fp32 and bf16 speed on {device_name(device)} (once per device)"):
+    with CONSOLE.status(f"measuring the {part}'s fp32 and bf16 speed on {device_name(device)} (once per device)"):
         fp32, bf16 = timer(device, "fp32"), timer(device, "bf16")
     precision: Precision = "bf16" if bf16 < BF16_MARGIN * fp32 else "fp32"
     CONSOLE.print(
-        f"precision: {precision} (a head step took {1000 * fp32:.0f} ms in fp32, {1000 * bf16:.0f} ms in bf16 "
+        f"{part} precision: {precision} ({step} took {1000 * fp32:.0f} ms in fp32, {1000 * bf16:.0f} ms in bf16 "
         f"on {device_name(device)})"
     )
     if use_cache:

@@ -1,4 +1,4 @@
-"""Precision of the head: fp32 and bf16 agree, and `auto` picks the faster by measurement, cached per device."""
+"""Precision of the head and of the buffer's encoder: fp32 and bf16 agree, and `auto` picks the faster by measurement, cached per device."""
 
 from __future__ import annotations
 
@@ -97,3 +97,20 @@ def test_the_timer_measures_both_precisions():
     assert 0 < precision_module.time_head_steps(
         "cpu", "bf16", steps=1, batch=64, config=HeadConfig(width=16, num_blocks=1)
     )
+
+
+def test_the_encoder_is_measured_and_cached_apart_from_the_head(tmp_path, monkeypatch):
+    # A CPU may run the head's matrix products faster in bf16 and the encoder's convolutions not:
+    # each part gets its own measured choice, and one part's cached choice never answers for the other.
+    monkeypatch.setenv("ACE0_CACHE_DIR", str(tmp_path))
+    assert resolve_precision("auto", "cpu", timer=lambda d, p: {"fp32": 0.18, "bf16": 0.05}[p]) == "bf16"
+    slow_bf16 = {"fp32": 0.03, "bf16": 0.04}
+    assert resolve_precision("auto", "cpu", lambda d, p: slow_bf16[p], part="encoder") == "fp32"
+    assert resolve_precision("auto", "cpu", lambda d, p: pytest.fail("measured"), part="encoder") == "fp32"
+    assert resolve_precision("auto", "cpu", timer=lambda d, p: pytest.fail("measured")) == "bf16"
+    assert len(json.loads((tmp_path / "precision.json").read_text())) == 2
+
+
+def test_the_encoder_timer_measures_both_precisions():
+    assert 0 < precision_module.time_encoder_passes("cpu", "fp32", passes=1, size=(64, 96))
+    assert 0 < precision_module.time_encoder_passes("cpu", "bf16", passes=1, size=(64, 96))
