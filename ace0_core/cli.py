@@ -64,7 +64,8 @@ class Map:
         output = prepare_output_folder(self.output, self.overwrite)
         precision, encoder, device = self.compute.resolve(), self.compute.resolve_encoder(), self.compute.device
         CONSOLE.print(
-            f"mapping {len(collection)} images with known poses (preset {self.preset}, {device}, {precision})"
+            f"mapping {len(collection)} images with known poses (preset {self.preset}, {device}, head {precision}, "
+            f"buffer's encoder {encoder})"
         )
         preset = PRESETS[self.preset].for_map().with_precision(precision, encoder)
         start = time.perf_counter()

@@ -19,7 +19,7 @@ from ace0_core.common.errors import Ace0Error
 from ace0_core.io.images import MIN_IMAGES
 from ace0_core.presets import PRESETS, EnginePreset
 from ace0_core.scr.mapping import scaled_schedule
-from ace0_core.scr.precision import Precision, PrecisionChoice, resolve_precision, time_encoder_passes
+from ace0_core.scr.precision import Precision, PrecisionChoice, resolve_precision
 
 
 def help_default(words: str, metavar: Optional[str] = None) -> Any:
@@ -44,7 +44,7 @@ class ComputeOptions:
     def resolve_encoder(self) -> Precision:
         """The precision of the training buffer's encoder passes: `auto` settled by measuring the encoder."""
         check_device(self.device)
-        return resolve_precision(self.precision, self.device, time_encoder_passes, part="encoder")
+        return resolve_precision(self.precision, self.device, part="encoder")
 
 
 @tyro.conf.configure(tyro.conf.DisallowNone)

@@ -106,17 +106,19 @@ def _device_key(device: str | torch.device) -> str:
 def resolve_precision(
     choice: PrecisionChoice,
     device: str | torch.device,
-    timer: Callable[[str | torch.device, Precision], float] = time_head_steps,
+    timer: Callable[[str | torch.device, Precision], float] | None = None,
     use_cache: bool = True,
     part: Literal["head", "encoder"] = "head",
 ) -> Precision:
     """`choice` if fp32 or bf16; for auto the measured faster one (bf16 needs < BF16_MARGIN x fp32's time)
-    for `part`: the head (`timer` default: `time_head_steps`) or the encoder (pass `time_encoder_passes`).
+    for `part`: the head (timed by `time_head_steps`) or the encoder (`time_encoder_passes`).
 
-    The measurement is cached per device (`_device_key`), torch version and part; `timer` is injectable for tests.
+    The measurement is cached per device (`_device_key`), torch version and part; `timer` replaces the
+    part's timer in tests.
     """
     if choice != "auto":
         return choice
+    timer = timer or {"head": time_head_steps, "encoder": time_encoder_passes}[part]
     key = _device_key(device) + ("" if part == "head" else f" | {part}")
     step = "a head step" if part == "head" else "an encoder pass"
     cache = _cache_file()

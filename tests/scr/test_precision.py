@@ -86,7 +86,9 @@ def test_auto_measures_again_where_the_cpu_kernels_are_capped_to_another_instruc
 def test_an_explicit_precision_is_used_as_given_without_measuring(tmp_path, monkeypatch):
     monkeypatch.setenv("ACE0_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(precision_module, "time_head_steps", lambda *a: pytest.fail("measured"))
+    monkeypatch.setattr(precision_module, "time_encoder_passes", lambda *a: pytest.fail("measured"))
     assert resolve_precision("bf16", "cpu") == "bf16" and resolve_precision("fp32", "cpu") == "fp32"
+    assert resolve_precision("bf16", "cpu", part="encoder") == "bf16"
     assert not (tmp_path / "precision.json").exists()
 
 
