@@ -44,6 +44,19 @@ def _cache_file() -> Path:
     return Path(root) / "precision.json"
 
 
+def _seconds_per_call(device: str | torch.device, call: Callable[[], object], calls: int) -> float:
+    """Mean seconds of `calls` runs of `call` on `device`, after one that warms up kernels and allocations."""
+    spent = 0.0
+    for step in range(calls + 1):
+        start = time.perf_counter()
+        call()
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize()
+        if step:
+            spent += time.perf_counter() - start
+    return spent / calls
+
+
 def time_head_steps(
     device: str | torch.device,
     precision: Precision,
@@ -55,9 +68,8 @@ def time_head_steps(
     head = seeded_head(config, 0).to(device)
     opt = torch.optim.AdamW(head.parameters(), 1e-3)
     x = torch.randn(batch, config.in_dim, device=device)
-    spent = 0.0
-    for step in range(steps + 1):  # the first step warms up kernels and allocations
-        start = time.perf_counter()
+
+    def step() -> None:
         with autocast(device, precision):
             loss = head(x).float().square().mean()
         opt.zero_grad()
@@ -65,11 +77,8 @@ def time_head_steps(
         opt.step()
         with torch.no_grad(), autocast(device, precision):
             head(x)
-        if torch.device(device).type == "cuda":
-            torch.cuda.synchronize()
-        if step:
-            spent += time.perf_counter() - start
-    return spent / steps
+
+    return _seconds_per_call(device, step, steps)
 
 
 def time_encoder_passes(
@@ -78,16 +87,12 @@ def time_encoder_passes(
     """Seconds per pass of the frozen encoder over one image of `size` (height, width)."""
     encoder = make_encoder("xfeat", device)
     image = torch.rand(1, 3, *size, generator=torch.Generator().manual_seed(0)).to(device)
-    spent = 0.0
-    for step in range(passes + 1):  # the first pass warms up kernels and allocations
-        start = time.perf_counter()
+
+    def encode() -> None:
         with torch.no_grad(), autocast(device, precision):
             encoder(image)
-        if torch.device(device).type == "cuda":
-            torch.cuda.synchronize()
-        if step:
-            spent += time.perf_counter() - start
-    return spent / passes
+
+    return _seconds_per_call(device, encode, passes)
 
 
 def _device_key(device: str | torch.device) -> str:
@@ -101,6 +106,10 @@ def _device_key(device: str | torch.device) -> str:
     if torch.device(device).type == "cpu":
         key += f" | {cpu_kernels()}"
     return key
+
+
+_PARTS = {"head": (time_head_steps, "a head step"), "encoder": (time_encoder_passes, "an encoder pass")}
+"""Each part `resolve_precision` chooses for: its timer, and what one timed call is in words."""
 
 
 def resolve_precision(
@@ -118,9 +127,9 @@ def resolve_precision(
     """
     if choice != "auto":
         return choice
-    timer = timer or {"head": time_head_steps, "encoder": time_encoder_passes}[part]
-    key = _device_key(device) + ("" if part == "head" else f" | {part}")
-    step = "a head step" if part == "head" else "an encoder pass"
+    own_timer, step = _PARTS[part]
+    timer = timer or own_timer
+    key = _device_key(device) + ("" if part == "head" else f" | {part}")  # the head's key predates the parts
     cache = _cache_file()
     known: dict = {}
     if use_cache and cache.is_file():
