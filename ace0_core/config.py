@@ -89,8 +89,8 @@ class AdvancedOptions:
     """Images are resized so their shorter side has this many pixels for the network."""
     max_rounds: int = 50
     """Safety cap on mapping/registration rounds."""
-    min_new_share: float = 0.0
-    """Also end the loop after a round that registers fewer new images than this share of all images, e.g. 0.05: fewer rounds, the polish poses the rest, less accurate poses (not in the paper; 0: only the paper's rule, under 1% growth)."""
+    min_new_share: Annotated[Optional[float], help_default("the preset's, 0.1 for cpu, 0 for paper")] = None
+    """Also end the loop after a round that registers fewer new images than this share of all images: fewer rounds, the polish's PnP on its tracks poses the rest (not in the paper; 0: only the paper's rule, under 1% growth)."""
     short_rounds: bool = True
     """A round that maps few images the last round did not runs a shorter schedule from the warm head: 4x its share of new images, at least half; when the seed model registers 90% of the images or more, no round: the final refit maps them (not in the paper; --no-short-rounds: every round in full, as in the paper)."""
     schedule_scale: float = 1.0
@@ -147,7 +147,7 @@ class ReconstructionConfig(ReconstructionOptions, AdvancedOptions):
             )
         if self.focal is not None and not self.focal > 0:
             raise Ace0Error(f"--focal {self.focal} is not positive: pass a focal length in pixels, or leave it out")
-        if not 0 <= self.min_new_share < 1:
+        if self.min_new_share is not None and not 0 <= self.min_new_share < 1:
             raise Ace0Error(f"--min-new-share {self.min_new_share} is outside [0, 1): pass a share such as 0.05, or 0")
         return self
 
@@ -162,6 +162,7 @@ class ReconstructionConfig(ReconstructionOptions, AdvancedOptions):
             "num_seeds": self.num_seeds,
             "refit_scale": self.refit_scale,
             "refit_from_scratch": self.refit_from_scratch,
+            "min_new_share": self.min_new_share,
         }
         engine = replace(engine, **{name: value for name, value in given.items() if value is not None})
         if self.batch_size is not None:

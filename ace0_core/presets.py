@@ -28,6 +28,10 @@ class EnginePreset(ScrConfig):
     """Mapping batch of the seed trials (None: the rounds' batch). A seed maps one or two images."""
     map_scale: float = 1.0
     """`ace0 map`'s iteration counts relative to a round's: a map is trained once and no polish follows."""
+    min_new_share: float = 0.0
+    """The loop also ends after a round that registers fewer new images than this share of all images
+    (`loop_ends`; 0: only the paper's rule, under 1% growth): the polish's PnP on its tracks and the
+    extension pose the rest instead of a round per straggler."""
 
     @property
     def trial_batch_size(self) -> int:
@@ -46,7 +50,8 @@ PRESETS = {
     # (scr.mapping), the refit warm and half a round long
     # (at this schedule a new head ends less converged than the last round's, and the polish
     # carries the final accuracy), 3 seeds whose trials map at half the batch (a seed maps one
-    # or two images) and end at the first that registers half the others; `ace0 map`, with no
+    # or two images) and end at the first that registers half the others; the loop ends after a
+    # round that adds under a tenth of the images (the polish poses the rest); `ace0 map`, with no
     # polish after it, trains 2.5 rounds' schedule.
     # Measurements behind these choices: docs/experiments.md.
     "cpu": EnginePreset(
@@ -58,6 +63,7 @@ PRESETS = {
         refit_scale=0.5,
         seed_batch_size=1280,
         map_scale=2.5,
+        min_new_share=0.1,
     ),
     "paper": EnginePreset(head=HEAD_PRESETS["paper"], mapping=MAPPING_PRESETS["paper"]),
 }

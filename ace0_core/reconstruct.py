@@ -548,7 +548,7 @@ def _grow(
             )
         )
         # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
-        state.loop_done = run.refine_only or loop_ends(before, after, n, config.min_new_share)
+        state.loop_done = run.refine_only or loop_ends(before, after, n, run.engine.min_new_share)
         state.save(run.output)
         CONSOLE.print(
             f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}, "
@@ -941,6 +941,7 @@ def _export(run: _Run, final: _Pass, start: float) -> Reconstruction:
             "max_iterations": engine.mapping.max_iterations,
             "num_seeds": engine.num_seeds,
             "refit_from_scratch": engine.refit_from_scratch,
+            "min_new_share": engine.min_new_share,
             "encoder_precision": engine.buffer.precision,
         },
     )

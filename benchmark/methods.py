@@ -407,8 +407,9 @@ class Ace0Method:
     """Continue the model with COLMAP's incremental registration (`ace0 reconstruct --no-extend` when False)."""
     short_rounds: bool = True
     """Shorter schedules for rounds that map few new images (the engine's default; `ace0 reconstruct --no-short-rounds` when False)."""
-    min_new_share: float = 0.0
-    """End the loop after a round that registers fewer new images than this share of all (`ace0 reconstruct --min-new-share`)."""
+    min_new_share: float | None = None
+    """End the loop after a round that registers fewer new images than this share of all (`ace0 reconstruct
+    --min-new-share`; None: the preset's)."""
 
     def settings(self) -> dict:
         extra = {"match_register": True} if self.match_register else {}  # earlier caches stay valid
@@ -416,18 +417,15 @@ class Ace0Method:
         extra.update({"masks": True} if self.masks else {})
         extra.update({"extend": False} if not self.extend else {})
         extra.update({"short_rounds": True} if self.short_rounds else {})  # full rounds: no key, as before
-        extra.update({"min_new_share": self.min_new_share} if self.min_new_share else {})
+        share = self._config().engine.min_new_share  # the preset's where not given: caches of another rerun
+        extra.update({"min_new_share": share} if share else {})
         return {"device": self.device, "depth_prior": self.depth_prior, "polish": self.polish, **extra}
 
-    def run(self, scene: Scene, workdir: Path) -> MethodResult:
-        from ace0_core.checkpoint import STATE_DIR
+    def _config(self, masks: Path | None = None):
+        """The reconstruction config of this variant (`masks`: the scene's mask folder, where it uses one)."""
         from ace0_core.config import ReconstructionConfig
-        from ace0_core.reconstruct import run_reconstruction
 
-        output = workdir / "reconstruction"
-        resumed = (output / STATE_DIR).is_dir()
-        masks = scene_masks(scene, self.name) if self.masks else None
-        config = ReconstructionConfig(
+        return ReconstructionConfig(
             device=self.device,
             depth_prior=self.depth_prior,
             polish=self.polish,
@@ -438,7 +436,15 @@ class Ace0Method:
             min_new_share=self.min_new_share,
             **({"short_side": self.short_side} if self.short_side is not None else {}),
         )
-        rec = run_reconstruction(scene.images, output, config, resume=True)
+
+    def run(self, scene: Scene, workdir: Path) -> MethodResult:
+        from ace0_core.checkpoint import STATE_DIR
+        from ace0_core.reconstruct import run_reconstruction
+
+        output = workdir / "reconstruction"
+        resumed = (output / STATE_DIR).is_dir()
+        masks = scene_masks(scene, self.name) if self.masks else None
+        rec = run_reconstruction(scene.images, output, self._config(masks), resume=True)
         return reconstruction_result(self.name, rec, {"resumed": resumed})
 
 

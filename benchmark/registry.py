@@ -38,12 +38,15 @@ _ENTRIES: dict[str, tuple[str, Factory]] = {
         _ace0(polish=False, extend=False, short_rounds=False),
     ),
     "ace0-full-rounds": ("ACE0 --no-short-rounds", _ace0(short_rounds=False)),
-    "ace0-min-new-share-0.1": (
-        "ACE0 --min-new-share 0.1: the loop also ends after a round that registers under 10% of the images new, "
-        "the polish and extension pose the rest",
-        _ace0(min_new_share=0.1),
+    "ace0-min-new-share-0": (
+        "ACE0 --min-new-share 0: the loop ends only by the paper's rule (under 1% growth), not after the cpu "
+        "preset's round that registers under 10% of the images new",
+        _ace0(min_new_share=0.0),
     ),
-    "ace0-min-new-share-0.05": ("ACE0 --min-new-share 0.05: the same with 5%", _ace0(min_new_share=0.05)),
+    "ace0-min-new-share-0.05": (
+        "ACE0 --min-new-share 0.05: the loop ends after a round that registers under 5% of the images new",
+        _ace0(min_new_share=0.05),
+    ),
     "sparse-colmap-ace0": (
         "COLMAP on every 3rd image, then ACE0 --init-from that model with all images",
         lambda name, device: SparseColmapAce0Method(device, name=name),

@@ -26,8 +26,6 @@ from ace0_core.reconstruct import _calibrate, _exif_start, require_reliable, run
 from benchmark.synthetic import look_at
 
 QUICK = ReconstructionConfig(short_side=240, buffer_passes=4, num_seeds=2, max_rounds=6)
-# The turntables' loops add an image a round; the polish's PnP poses the rest, a round sooner.
-TURNTABLE = dataclasses.replace(QUICK, min_new_share=0.1)
 
 
 # --- the checks, on their own --------------------------------------------------------------
@@ -101,7 +99,7 @@ def turntable(synthetic_scene):
 @pytest.mark.slow
 def test_a_turntable_without_masks_is_not_called_reliable(turntable, tmp_path):
     _, folder = turntable
-    rec = run_reconstruction(folder / "images", tmp_path / "out", TURNTABLE)
+    rec = run_reconstruction(folder / "images", tmp_path / "out", QUICK)
     stats = json.loads((tmp_path / "out" / "stats.json").read_text())
     assert rec.registered.sum() >= 8  # the still room registers ...
     assert not rec.reliable.any()  # ... and is not called reliable
@@ -116,7 +114,7 @@ def test_a_turntable_without_masks_is_not_called_reliable(turntable, tmp_path):
 @pytest.mark.slow
 def test_a_turntable_with_masks_follows_the_object(turntable, tmp_path):
     scene, folder = turntable
-    config = dataclasses.replace(TURNTABLE, masks=folder / "masks")
+    config = dataclasses.replace(QUICK, masks=folder / "masks")
     rec = run_reconstruction(folder / "images", tmp_path / "out", config)
     stats = json.loads((tmp_path / "out" / "stats.json").read_text())
     assert rec.registered.all() and not stats["checks"], (stats["checks"], stats["failures"])

@@ -138,6 +138,17 @@ def test_the_loop_ends_by_the_papers_rule_or_the_given_share():
     assert loop_ends(100, 102, 300, min_new_share=0.05) and not loop_ends(100, 115, 300, min_new_share=0.05)
 
 
+def test_the_cpu_preset_ends_the_loop_at_a_tenth_new_and_the_paper_preset_by_its_rule_alone():
+    assert ReconstructionConfig(device="cpu").engine.min_new_share == 0.1
+    assert ReconstructionConfig(device="cpu", preset="paper").engine.min_new_share == 0.0
+    assert ReconstructionConfig(device="cpu", min_new_share=0.0).engine.min_new_share == 0.0  # the flag wins
+    assert ReconstructionConfig(device="cpu", min_new_share=0.05).check().engine.min_new_share == 0.05
+    # templering's second round under the cpu preset: 14 -> 17 of 47 ends the loop; the paper's rule goes on.
+    assert loop_ends(14, 17, 47, PRESETS["cpu"].min_new_share) and not loop_ends(
+        14, 17, 47, PRESETS["paper"].min_new_share
+    )
+
+
 def test_seed_trials_end_at_a_seed_that_registers_most_of_the_others():
     cpu, paper = PRESETS["cpu"].seed_enough, PRESETS["paper"].seed_enough
     assert seed_trials_end(0.89, 19, 20, cpu)  # kitti_seq00_f100's first trial: the later ones did worse
@@ -181,7 +192,7 @@ def test_no_first_round_when_the_seed_model_registered_nearly_every_image():
 def test_the_rounds_end_by_the_loop_rule_and_an_idle_warm_refit_is_skipped(reconstruction):
     rec, _ = reconstruction
     rounds = [r for r in rec.rounds if isinstance(r["round"], int) and r["round"] > 0]
-    n, share = len(rec.names), QUICK.min_new_share
+    n, share = len(rec.names), QUICK.engine.min_new_share
     assert all(0 < r["inlier_share"] <= 1 for r in rounds)  # how far the mapping got, for stats.json
     assert not QUICK.engine.refit_from_scratch
     for r in rounds[:-1]:  # every round but the last grew enough to go on

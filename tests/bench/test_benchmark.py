@@ -325,12 +325,12 @@ def test_ace0_method_keeps_registered_frames_and_their_reliability(scene, tmp_pa
     # Short rounds (the default) are in the default's fingerprint: caches of the full-round default rerun.
     assert registry.METHODS["ace0"]("cpu").settings()["short_rounds"] is True
     assert "short_rounds" not in registry.METHODS["ace0-full-rounds"]("cpu").settings()
-    share = registry.METHODS["ace0-min-new-share-0.1"]("cpu")
-    run_method(share, scene, tmp_path / "share")
-    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", min_new_share=0.1)
-    assert (
-        share.settings()["min_new_share"] == 0.1 and "min_new_share" not in registry.METHODS["ace0"]("cpu").settings()
-    )
+    paper_rule = registry.METHODS["ace0-min-new-share-0"]("cpu")
+    run_method(paper_rule, scene, tmp_path / "share")
+    assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", min_new_share=0.0)
+    # The preset's share (the cpu preset's 0.1) is in the default's fingerprint: caches of the paper's rule rerun.
+    assert registry.METHODS["ace0"]("cpu").settings()["min_new_share"] == 0.1
+    assert "min_new_share" not in paper_rule.settings()
     (scene.folder / "masks").mkdir(exist_ok=True)
     run_method(registry.METHODS["ace0-masks"]("cpu"), scene, tmp_path / "masks")
     assert calls[-1][2] == reconstruct.ReconstructionConfig(device="cpu", masks=scene.folder / "masks")
