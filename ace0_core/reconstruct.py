@@ -548,7 +548,9 @@ def _grow(
             )
         )
         # Marked before saving, so a run killed in the refit resumes with the refit, not another round.
-        state.loop_done = run.refine_only or loop_ends(before, after, n, run.engine.min_new_share)
+        state.loop_done = run.refine_only or loop_ends(
+            before, after, n, run.engine.min_new_share, int(state.anchored.sum())
+        )
         state.save(run.output)
         CONSOLE.print(
             f"round {round_}: mapped {before}, now {after}/{n} registered, focal x{focal().item():.3f}, "
@@ -589,10 +591,11 @@ def round_schedule_factor(state: LoopState, round_: int) -> float:
     return float(min(1.0, max(SHORT_ROUND_FLOOR, SHORT_ROUND_GAIN * new / max(1, int(mapping.sum())))))
 
 
-def loop_ends(before: int, after: int, n: int, min_new_share: float = 0.0) -> bool:
+def loop_ends(before: int, after: int, n: int, min_new_share: float = 0.0, given: int = 0) -> bool:
     """Whether the loop stops after a round that took the registered images of `n` from `before` to
-    `after`: all registered, under 1% growth (the paper), or fewer new than `min_new_share` of `n`."""
-    return after == n or after < before * 1.01 or after - before < min_new_share * n
+    `after`: all registered, under 1% growth (the paper), or fewer new than `min_new_share` of the
+    images to pose (`n` less the `given` ones, whose poses came with --init-from)."""
+    return after == n or after < before * 1.01 or after - before < min_new_share * (n - given)
 
 
 def _match_register(run: _Run, state: LoopState, head, mapped: np.ndarray, focal_scale: float) -> int:
