@@ -90,7 +90,7 @@ class AdvancedOptions:
     max_rounds: int = 50
     """Safety cap on mapping/registration rounds."""
     min_new_share: Annotated[Optional[float], help_default("the preset's, 0.1 for cpu, 0 for paper")] = None
-    """Also end the loop after a round that registers fewer new images than this share of all images: fewer rounds, the polish's PnP on its tracks poses the rest (not in the paper; 0: only the paper's rule, under 1% growth)."""
+    """Also end the loop after a round that registers fewer new images than this share of the images to pose (with --init-from: of those without a given pose): fewer rounds, the polish's PnP on its tracks poses the rest (not in the paper; 0: only the paper's rule, under 1% growth)."""
     short_rounds: bool = True
     """A round that maps few images the last round did not runs a shorter schedule from the warm head: 4x its share of new images, at least half; when the seed model registers 90% of the images or more, no round: the final refit maps them (not in the paper; --no-short-rounds: every round in full, as in the paper)."""
     schedule_scale: float = 1.0
