@@ -29,9 +29,9 @@ class EnginePreset(ScrConfig):
     map_scale: float = 1.0
     """`ace0 map`'s iteration counts relative to a round's: a map is trained once and no polish follows."""
     min_new_share: float = 0.0
-    """The loop also ends after a round that registers fewer new images than this share of all images
-    (`loop_ends`; 0: only the paper's rule, under 1% growth): the polish's PnP on its tracks and the
-    extension pose the rest instead of a round per straggler."""
+    """The loop also ends after a round that registers fewer new images than this share of the images
+    to pose (`loop_ends`; 0: only the paper's rule, under 1% growth): the polish's PnP on its tracks and
+    the extension pose the rest instead of a round per straggler."""
 
     @property
     def trial_batch_size(self) -> int:

@@ -408,8 +408,8 @@ class Ace0Method:
     short_rounds: bool = True
     """Shorter schedules for rounds that map few new images (the engine's default; `ace0 reconstruct --no-short-rounds` when False)."""
     min_new_share: float | None = None
-    """End the loop after a round that registers fewer new images than this share of all (`ace0 reconstruct
-    --min-new-share`; None: the preset's)."""
+    """End the loop after a round that registers fewer new images than this share of the images to pose
+    (`ace0 reconstruct --min-new-share`; None: the preset's)."""
 
     def settings(self) -> dict:
         extra = {"match_register": True} if self.match_register else {}  # earlier caches stay valid
