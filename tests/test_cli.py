@@ -42,8 +42,10 @@ def _options(text: str) -> list[str]:
     """Each option of `--help` as one line: its flags and its help, wrapped lines joined."""
     options: list[str] = []
     for line in text.splitlines():
-        row = line.strip().strip("│").strip()
-        if row.startswith("-"):
+        inner = line.strip().strip("│")
+        row = inner.strip()
+        # An option's flags start its row; a flag named in a wrapped help line sits in the help column.
+        if row.startswith("-") and len(inner) - len(inner.lstrip()) <= 2:
             options.append(row)
         elif line.lstrip().startswith(("╭", "╰")):
             options.append("")  # a group's heading or end: its description is no option's help
